@@ -1,0 +1,73 @@
+/* Volume rendering with a medium: paper eq. 22, forward and backward.
+ *
+ * A ray is a sorted list of disjoint sample intervals [t0_i, t1_i] (distance
+ * along the unit ray direction from the camera centre, normalised units) with
+ * object density sigma_i and colour c_i.  Everything between intervals
+ * (before the first, between two, after the last up to `far`) is empty of
+ * objects, and because the medium is constant along the ray its contribution
+ * there is closed-form:  T (e^{-sigma_bs a} - e^{-sigma_bs b}) c_med.  The
+ * medium starts at the camera (t = 0).  `far` may be INFINITY: a ray that hits
+ * nothing then renders exactly c_med = B_inf.
+ *
+ * With tau_i = sigma_i (t1_i - t0_i), T_i = exp(-sum_{j<i} tau_j),
+ * alpha_i = 1 - e^{-tau_i} (computed as -expm1(-tau_i)), s_i = t0_i:
+ *   direct      = sum_i T_i alpha_i e^{-sigma_attn s_i} c_i
+ *   backscatter = sum over intervals and gaps [a,b] of T (e^{-sigma_bs a} - e^{-sigma_bs b}) c_med
+ *   rgb = direct + backscatter;  clean J = sum_i T_i alpha_i c_i
+ * (on a sample interval e^{-sigma_bs s_i}(1 - e^{-sigma_bs delta_i}) equals
+ * e^{-sigma_bs t0} - e^{-sigma_bs t1}, so this is eq. 22 exactly).
+ * Per channel sigma_bs / sigma_attn / c_med come from the medium network
+ * (st_field.h, ST_MED_* channels).  All per-ray work is O(samples). */
+#ifndef ST_RENDER_H
+#define ST_RENDER_H
+
+#include <stddef.h>
+#include <stdint.h>
+
+#ifdef __cplusplus
+extern "C" {
+#endif
+
+typedef struct {
+  size_t nrays;
+  const int64_t *ray_start; /* nrays + 1 offsets into the sample arrays */
+  const float *t0, *t1;     /* sample intervals */
+  const float *sigma;       /* object density */
+  const float *r, *g, *b;   /* object colour */
+  const float *med;         /* [ST_MED_NCH][nrays], NULL = no medium */
+  const float *far;         /* per ray end of the medium integral; NULL = INFINITY for all */
+} st_render_input;
+
+typedef struct {
+  /* each [3][nrays] (channel-major) unless said otherwise; any may be NULL */
+  float *rgb;         /* image with the medium */
+  float *clean;       /* J, no medium */
+  float *direct;      /* object term with attenuation */
+  float *backscatter; /* medium term */
+  float *trans;       /* [nrays] object transmittance after the last sample */
+  float *depth;       /* [nrays] expected distance sum w_i tmid_i / sum w_i (0 if sum w = 0) */
+  float *depth_median;/* [nrays] distance where the accumulated weight reaches 0.5 (0 if never) */
+  float *opacity;     /* [nrays] 1 - trans */
+} st_render_output;
+
+int st_render_forward(const st_render_input *in, st_render_output *out);
+
+/* Gradients of L = sum_rays d_rgb . rgb + prior_weight * mean_i P(T_i) where
+ * P(T) = -log(6 e^{-|1-T|/0.1} + e^{-|T|/0.1}) is the transmittance prior of
+ * the official code (mean over all samples of the batch).  Outputs
+ * d_sigma[nsamples], d_r/d_g/d_b[nsamples], d_med[ST_MED_NCH][nrays] (may be
+ * NULL when in->med is NULL); returns the prior loss through *prior_loss. */
+typedef struct {
+  float *d_sigma, *d_r, *d_g, *d_b, *d_med;
+} st_render_grads;
+
+int st_render_backward(const st_render_input *in, const float *d_rgb, float prior_weight, st_render_grads *grads,
+                       double *prior_loss);
+
+/* Transmittance prior value and derivative for one T (exposed for tests). */
+double st_prior_value(double T, double *dP_dT);
+
+#ifdef __cplusplus
+}
+#endif
+#endif

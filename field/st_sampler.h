@@ -1,0 +1,74 @@
+/* Sampling without samples in open water: an occupancy grid over the object
+ * density in the contracted grid frame, and a ray marcher that emits sample
+ * intervals only inside occupied cells.  Everything it skips is handled in
+ * closed form by the renderer (st_render.h), so a ray through open water
+ * costs no network evaluation. */
+#ifndef ST_SAMPLER_H
+#define ST_SAMPLER_H
+
+#include <stddef.h>
+#include <stdint.h>
+
+#include "core/st_rng.h"
+#include "field/st_field.h"
+
+#ifdef __cplusplus
+extern "C" {
+#endif
+
+typedef struct st_occupancy st_occupancy;
+
+/* resolution^3 cells over the grid frame [0,1]^3 (which holds the whole
+ * contracted space). */
+int st_occ_create(st_occupancy **out, int resolution);
+void st_occ_free(st_occupancy *o);
+int st_occ_resolution(const st_occupancy *o);
+/* instant-ngp style update: density at a jittered point in every cell (or a
+ * random subset), EMA max with `decay`, occupied where sigma * step_size >
+ * threshold.  Cells marked never-visible stay empty. */
+int st_occ_update(st_occupancy *o, const st_field *f, st_field_ws *ws, st_rng *rng, float decay, float threshold);
+/* Marks cells that no training camera sees as permanently empty (restricts
+ * the field to what the cameras saw). */
+void st_occ_mark_visible(st_occupancy *o, const uint8_t *visible /* resolution^3, 1 = seen */);
+int st_occ_is_occupied(const st_occupancy *o, float gx, float gy, float gz);
+double st_occ_fraction(const st_occupancy *o);
+/* Raw access for checkpoints: density EMA per cell and the bitfield. */
+size_t st_occ_num_cells(const st_occupancy *o);
+float *st_occ_density(st_occupancy *o);
+void st_occ_rebuild_bits(st_occupancy *o, float threshold);
+
+typedef struct {
+  float dt_min;          /* smallest step (normalised units), e.g. sqrt(3)/1024 * 2 */
+  float cone_angle;      /* step grows as t * cone_angle in contracted space */
+  int max_samples_per_ray;
+  int jitter;            /* random offset of the first step (training) */
+} st_march_config;
+void st_march_config_default(st_march_config *c);
+
+/* Sample intervals, SoA, grown by the marcher as needed (owned buffers). */
+typedef struct {
+  size_t nrays, nsamples, cap_rays, cap_samples;
+  int64_t *ray_start;     /* nrays + 1 */
+  float *t0, *t1;         /* interval in ray distance */
+  float *gx, *gy, *gz;    /* contracted grid coordinates of the interval midpoint */
+  uint32_t *ray_index;    /* ray of each sample */
+} st_samples;
+
+void st_samples_init(st_samples *s);
+void st_samples_free(st_samples *s);
+
+/* Marches nrays rays (normalised frame) from near[i] to far[i] (far may be
+ * INFINITY: the march stops where contracted space ends). */
+int st_march_rays(const st_occupancy *o, const st_march_config *c, size_t nrays, const float *ox, const float *oy,
+                  const float *oz, const float *dx, const float *dy, const float *dz, const float *near,
+                  const float *far, st_rng *rng, st_samples *out);
+
+/* Drops, per ray, the samples after the object transmittance fell below
+ * t_min (given sigma of every sample), compacting the arrays in place and
+ * keeping `sigma` aligned. */
+void st_samples_truncate(st_samples *s, float *sigma, float t_min);
+
+#ifdef __cplusplus
+}
+#endif
+#endif
