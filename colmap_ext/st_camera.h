@@ -66,6 +66,20 @@ void st_camera_unproject_batch(const st_camera *cam, size_t n, const float *u, c
 /* Focal length in pixels averaged over x and y (for pixel-footprint radii). */
 double st_camera_mean_focal(const st_camera *cam);
 
+/* Additions (engineer B). */
+/* fx, fy, cx, cy of any model (single-focal models give fx == fy). */
+void st_camera_intrinsics(const st_camera *cam, double *fx, double *fy, double *cx, double *cy);
+/* 1 for the models whose radial mapping is in the angle theta off the axis
+ * (OPENCV_FISHEYE, SIMPLE_RADIAL_FISHEYE, RADIAL_FISHEYE, THIN_PRISM_FISHEYE):
+ * these project and unproject rays beyond 90 degrees; 0 otherwise. */
+int st_camera_model_is_fisheye(int model_id);
+/* Normalised (distorted) image coordinates -> pixel and back, the two halves
+ * of project/unproject (x = (u - cx) / fx as in COLMAP's ImageToWorld). */
+void st_camera_pixel_to_normalized(const st_camera *cam, const double uv[2], double xy[2]);
+void st_camera_normalized_to_pixel(const st_camera *cam, const double xy[2], double uv[2]);
+/* The batch unprojection writes NaN directions for pixels whose distortion
+ * cannot be inverted (outside the model's valid region). */
+
 #ifdef __cplusplus
 }
 #endif
