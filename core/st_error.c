@@ -19,17 +19,24 @@ int st_error_set(int code, const char *fmt, ...) {
 }
 
 int st_error_wrap(int code, const char *fmt, ...) {
-  char prefix[ST_ERROR_CAP];
-  char old[ST_ERROR_CAP];
+  char joined[ST_ERROR_CAP];
   va_list ap;
   va_start(ap, fmt);
-  vsnprintf(prefix, sizeof prefix, fmt, ap);
+  int n = vsnprintf(joined, sizeof joined, fmt, ap);
   va_end(ap);
-  memcpy(old, g_msg, sizeof old);
-  if (old[0])
-    snprintf(g_msg, sizeof g_msg, "%s: %s", prefix, old);
-  else
-    snprintf(g_msg, sizeof g_msg, "%s", prefix);
+  size_t len = n < 0 ? 0 : ((size_t)n < sizeof joined ? (size_t)n : sizeof joined - 1);
+  /* Append ": old message" by hand: the old text may fill the buffer, and the
+   * joined message is simply cut at the cap. */
+  if (g_msg[0] && len + 2 < sizeof joined) {
+    joined[len++] = ':';
+    joined[len++] = ' ';
+    size_t old = strlen(g_msg), room = sizeof joined - 1 - len;
+    if (old > room) old = room;
+    memcpy(joined + len, g_msg, old);
+    len += old;
+  }
+  joined[len] = 0;
+  memcpy(g_msg, joined, len + 1);
   g_code = code;
   return code;
 }

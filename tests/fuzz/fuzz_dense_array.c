@@ -1,0 +1,17 @@
+/* libFuzzer target: the COLMAP dense array parser. */
+#include <stdint.h>
+#include <stdlib.h>
+
+#include "colmap_ext/st_dense.h"
+
+int LLVMFuzzerTestOneInput(const uint8_t *data, size_t size) {
+  float *d = NULL;
+  int64_t w, h;
+  int c;
+  if (st_dense_parse_array(data, size, "fuzz", &d, &w, &h, &c) == 0) {
+    volatile float s = 0;
+    for (int64_t i = 0; i < w * h * c; i++) s += d[i];
+    free(d);
+  }
+  return 0;
+}
