@@ -1,0 +1,98 @@
+/* Surface nets on analytic fields: a sphere comes out closed, manifold,
+ * consistently oriented outwards, with the right radius and volume. */
+#include <math.h>
+#include <stdlib.h>
+#include <string.h>
+
+#include "core/st_error.h"
+#include "mesh/st_surface.h"
+#include "tests/st_test.h"
+
+static float *sample(int64_t n, double lo, double step, double (*f)(double, double, double)) {
+  float *v = malloc(sizeof(float) * (size_t)(n * n * n));
+  for (int64_t z = 0; z < n; z++)
+    for (int64_t y = 0; y < n; y++)
+      for (int64_t x = 0; x < n; x++)
+        v[(z * n + y) * n + x] = (float)f(lo + x * step, lo + y * step, lo + z * step);
+  return v;
+}
+
+static double sphere(double x, double y, double z) { return 0.8 - sqrt(x * x + y * y + z * z); }
+static double two_spheres(double x, double y, double z) {
+  double a = 0.5 - sqrt((x - 0.5) * (x - 0.5) + y * y + z * z);
+  double b = 0.2 - sqrt((x + 0.7) * (x + 0.7) + y * y + z * z);
+  return fmax(a, b);
+}
+
+typedef struct { uint32_t a, b; } edge;
+static int cmp_edge(const void *p, const void *q) {
+  const edge *x = p, *y = q;
+  if (x->a != y->a) return x->a < y->a ? -1 : 1;
+  return x->b < y->b ? -1 : x->b > y->b;
+}
+
+ST_TEST(sphere_closed_oriented_accurate) {
+  const int64_t n = 48;
+  const double lo = -1.2, step = 2.4 / (double)(n - 1);
+  float *v = sample(n, lo, step, sphere);
+  st_trimesh m;
+  double lo3[3] = {lo, lo, lo};
+  CHECK_OK(st_surface_nets(v, n, n, n, lo3, step, 0.0f, &m));
+  free(v);
+  CHECK(m.num_triangles > 1000);
+  double max_dev = 0, vol = 0;
+  for (size_t i = 0; i < m.num_vertices; i++) {
+    const float *p = m.vertices + 3 * i;
+    max_dev = fmax(max_dev, fabs(sqrt(p[0] * p[0] + p[1] * p[1] + p[2] * p[2]) - 0.8));
+  }
+  CHECK_MSG(max_dev < 0.5 * step, "vertex off the sphere by %g (step %g)", max_dev, step);
+  for (size_t t = 0; t < m.num_triangles; t++) {
+    const float *a = m.vertices + 3 * m.triangles[3 * t], *b = m.vertices + 3 * m.triangles[3 * t + 1],
+                *c = m.vertices + 3 * m.triangles[3 * t + 2];
+    vol += (a[0] * (b[1] * c[2] - b[2] * c[1]) - a[1] * (b[0] * c[2] - b[2] * c[0]) + a[2] * (b[0] * c[1] - b[1] * c[0])) / 6.0;
+  }
+  double truth = 4.0 / 3.0 * M_PI * 0.8 * 0.8 * 0.8;
+  CHECK_MSG(fabs(vol - truth) < 0.02 * truth, "volume %g, sphere %g (positive = outward orientation)", vol, truth);
+  /* Every directed edge appears once and its reverse once: closed, manifold
+   * and consistently oriented. */
+  size_t ne = 3 * m.num_triangles;
+  edge *e = malloc(ne * sizeof(edge));
+  for (size_t t = 0; t < m.num_triangles; t++)
+    for (int k = 0; k < 3; k++) e[3 * t + k] = (edge){m.triangles[3 * t + k], m.triangles[3 * t + (k + 1) % 3]};
+  qsort(e, ne, sizeof(edge), cmp_edge);
+  size_t bad = 0;
+  for (size_t i = 0; i < ne; i++) {
+    if (i + 1 < ne && !cmp_edge(&e[i], &e[i + 1])) bad++; /* directed edge twice */
+    edge r = {e[i].b, e[i].a};
+    if (!bsearch(&r, e, ne, sizeof(edge), cmp_edge)) bad++;
+  }
+  free(e);
+  CHECK_MSG(bad == 0, "%zu edges not shared by exactly two opposite half-edges", bad);
+  /* Euler characteristic of a sphere: V - E + F = 2. */
+  long euler = (long)m.num_vertices - (long)(ne / 2) + (long)m.num_triangles;
+  CHECK_MSG(euler == 2, "Euler characteristic %ld", euler);
+  st_trimesh_free(&m);
+}
+
+ST_TEST(small_components_removed) {
+  const int64_t n = 48;
+  const double lo = -1.2, step = 2.4 / (double)(n - 1);
+  float *v = sample(n, lo, step, two_spheres);
+  st_trimesh m;
+  double lo3[3] = {lo, lo, lo};
+  CHECK_OK(st_surface_nets(v, n, n, n, lo3, step, 0.0f, &m));
+  free(v);
+  size_t before = m.num_triangles;
+  CHECK_OK(st_trimesh_remove_small_components(&m, 0, 1));
+  CHECK(m.num_triangles < before && m.num_triangles > before / 2);
+  for (size_t i = 0; i < m.num_vertices; i++) CHECK(m.vertices[3 * i] > -0.05f); /* the small sphere is gone */
+  for (size_t i = 0; i < 3 * m.num_triangles; i++) CHECK(m.triangles[i] < m.num_vertices);
+  st_trimesh_free(&m);
+}
+
+ST_TEST(rejects_tiny_grid) {
+  float v[4] = {0};
+  st_trimesh m;
+  double lo[3] = {0, 0, 0};
+  CHECK(st_surface_nets(v, 1, 2, 2, lo, 1.0, 0.0f, &m) == ST_ERR_ARG);
+}
