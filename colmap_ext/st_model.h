@@ -10,6 +10,7 @@
 
 #include <stddef.h>
 #include <stdint.h>
+#include <stdio.h>
 
 #include "colmap_ext/st_camera.h"
 
@@ -71,6 +72,54 @@ void st_quat_to_rotmat(const double q[4], double R[9]);
 void st_rotmat_to_quat(const double R[9], double q[4]);
 void st_image_center(const st_image_rec *im, double c[3]);
 void st_image_world_to_cam(const st_image_rec *im, const double xw[3], double xc[3]);
+
+
+/* ---- Additions (engineer A): flags, per-file parsers and writers. ---- */
+
+/* Quaternion handling.  Default (flags 0): a quaternion whose norm is within
+ * 1e-12 of 1 is kept bit for bit, others are normalised exactly as COLMAP
+ * does, so BIN -> BIN is lossless and rewriting is idempotent.
+ * ST_MODEL_QVEC_COLMAP: normalise every quaternion on read AND on write, as
+ * COLMAP 3.8 does (q / |q| with Eigen's summation order); with it every record
+ * equals the one `colmap model_converter` writes, bit for bit.  COLMAP's
+ * double normalisation is not idempotent: it changes ~2% of the quaternions of
+ * a COLMAP-written model by one ulp on each rewrite. */
+#define ST_MODEL_QVEC_COLMAP 1u
+
+/* A quaternion whose norm is outside [1 - 0.1, 1 + 0.1] is rejected as
+ * corrupt on read; st_model_validate requires |norm - 1| <= 1e-6. */
+#define ST_MODEL_QNORM_READ_TOL 0.1
+#define ST_MODEL_QNORM_VALID_TOL 1e-6
+
+typedef enum { ST_MODEL_CAMERAS = 0, ST_MODEL_IMAGES = 1, ST_MODEL_POINTS3D = 2 } st_model_part;
+
+int st_model_read_ex(st_model *out, const char *dir, st_model_format fmt, unsigned flags);
+int st_model_write_ex(const st_model *m, const char *dir, st_model_format fmt, unsigned flags);
+
+/* In-memory parsers of one file (fmt BIN or TXT; `what` names it in
+ * messages).  Each checks its own records (sizes, finiteness, quaternion norm,
+ * duplicate ids, unknown camera models) but not references to the other two
+ * files; st_model_check_refs does that.  On error *out is NULL and *n 0. */
+int st_model_parse_cameras(const uint8_t *buf, size_t len, st_model_format fmt, const char *what, st_camera **out,
+                           size_t *n);
+int st_model_parse_images(const uint8_t *buf, size_t len, st_model_format fmt, const char *what, unsigned flags,
+                          st_image_rec **out, size_t *n);
+int st_model_parse_points3D(const uint8_t *buf, size_t len, st_model_format fmt, const char *what,
+                            st_point3d **out, size_t *n);
+/* Cross-file consistency: unique ids, image -> camera, image observation ->
+ * point3D, and every track element (image_id, point2D_idx) names an existing
+ * image and point2D whose point3D_id is that point (observations and tracks
+ * are the same set). */
+int st_model_check_refs(const st_model *m, const char *cameras_what, const char *images_what,
+                        const char *points_what);
+/* Writes one file to fp in COLMAP 3.8's layout (TXT: its exact formatting,
+ * header comments included). */
+int st_model_write_part(FILE *fp, const st_model *m, st_model_part part, st_model_format fmt, unsigned flags);
+void st_model_free_images(st_image_rec *images, size_t n);
+void st_model_free_points(st_point3d *points, size_t n);
+/* COLMAP's NormalizeQuaternion: q / |q| with |q|^2 summed as Eigen's SSE2
+ * reduction does, (w^2 + y^2) + (x^2 + z^2); (1,0,0,0) for a zero q. */
+void st_quat_normalize_colmap(const double q[4], double out[4]);
 
 #ifdef __cplusplus
 }
