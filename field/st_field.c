@@ -1,0 +1,748 @@
+/* The SeaThru object field and medium network on the CPU (st_field.h).
+ *
+ * Forward and backward run per thread over a contiguous sample range, tile by
+ * tile (ST_TILE samples), through the hash encoding and all layers, with the
+ * activations stored [channel][n] in the workspace.  MLP weight gradients are
+ * accumulated per thread and reduced in thread order; hash-table gradients
+ * are scattered with one thread per level, so there are no atomics and the
+ * result depends only on the seed and the thread count. */
+#include <math.h>
+#include <omp.h>
+#include <stdlib.h>
+#include <string.h>
+
+#include "core/st_error.h"
+#include "core/st_rng.h"
+#include "field/st_field_priv.h"
+#include "field/st_mlp.h"
+#include "field/st_sh.h"
+
+/* Head weights start this much smaller than Glorot so that the initial medium
+ * outputs are within ~1% of medium_sigma_init / medium_cmed_init. */
+#define ST_MED_HEAD_SCALE 0.01f
+
+struct st_field_ws {
+  size_t max_samples, max_rays;
+  int nthreads;
+  size_t last_n, last_rays; /* sizes of the last forward, for backward */
+  int have_fwd, have_med;
+  int maxdim;
+  /* object activations, [ch][last_n] */
+  float *pos;  /* [3] */
+  float *enc;  /* [enc_dim] */
+  float *h1;   /* [density_hidden] after ReLU */
+  float *dout; /* [1 + geo + sh]: raw density, geo features, SH(dir) = colour input rows 1.. */
+  float *hc;   /* [color_layers][color_hidden] after ReLU */
+  float *rgb;  /* [3] after sigmoid */
+  float *d_enc;
+  /* medium activations, [ch][last_rays] */
+  float *m_sh, *m_z, *m_a, *m_raw, *m_draw, *m_da;
+  /* per-thread scratch: 2 x [maxdim][ST_TILE] */
+  float *scratch;
+  /* per-thread partial gradients of groups 1..3, and transposed weights */
+  float *partial;
+  size_t partial_stride;
+  float *wt[ST_NGROUPS];
+};
+
+/* ------------------------------------------------------------------ config */
+
+void st_field_config_default(st_field_config *c) {
+  memset(c, 0, sizeof *c);
+  c->n_levels = 16;
+  c->n_features = 2;
+  c->log2_table_size = 19;
+  c->base_resolution = 16;
+  c->max_resolution = 2048;
+  c->density_hidden = 64;
+  c->geo_features = 15;
+  c->color_hidden = 64;
+  c->color_layers = 2;
+  c->view_dependent = 0;
+  c->dir_sh_degree = 4;
+  c->medium_kind = ST_MEDIUM_6;
+  c->medium_hidden = 128;
+  c->medium_sigma_init = 0.1f;
+  c->medium_cmed_init = 0.2f;
+  c->seed = 0;
+}
+
+static int valid_medium_kind(int k) { return k == 0 || k == 1 || k == 3 || k == 6; }
+
+static int check_config(const st_field_config *c) {
+  if (c->density_hidden < 1 || c->density_hidden > 1024 || c->color_hidden < 1 || c->color_hidden > 1024 ||
+      c->medium_hidden < 1 || c->medium_hidden > 1024)
+    return st_error_set(ST_ERR_ARG, "field config: hidden widths %d/%d/%d out of 1..1024", c->density_hidden,
+                        c->color_hidden, c->medium_hidden);
+  if (c->geo_features < 0 || c->geo_features > 256)
+    return st_error_set(ST_ERR_ARG, "field config: geo_features %d out of 0..256", c->geo_features);
+  if (c->color_layers < 1 || c->color_layers > ST_MAX_LAYERS - 3)
+    return st_error_set(ST_ERR_ARG, "field config: color_layers %d out of 1..%d", c->color_layers, ST_MAX_LAYERS - 3);
+  if (c->dir_sh_degree < 1 || c->dir_sh_degree > ST_SH_MAX_DEGREE)
+    return st_error_set(ST_ERR_ARG, "field config: dir_sh_degree %d out of 1..%d", c->dir_sh_degree, ST_SH_MAX_DEGREE);
+  if (!valid_medium_kind(c->medium_kind))
+    return st_error_set(ST_ERR_ARG, "field config: medium_kind %d (0, 1, 3 or 6)", c->medium_kind);
+  if (!(c->medium_sigma_init > 0 && c->medium_sigma_init < 1e6f))
+    return st_error_set(ST_ERR_ARG, "field config: medium_sigma_init %g must be > 0", (double)c->medium_sigma_init);
+  if (!(c->medium_cmed_init > 0 && c->medium_cmed_init < 1))
+    return st_error_set(ST_ERR_ARG, "field config: medium_cmed_init %g must be in (0,1)", (double)c->medium_cmed_init);
+  if (!c->view_dependent && c->geo_features == 0)
+    return st_error_set(ST_ERR_ARG, "field config: the colour MLP has no input (geo_features 0, not view dependent)");
+  return ST_OK;
+}
+
+/* ------------------------------------------------------------------ create */
+
+static void *xcalloc(size_t n, size_t sz) { return n ? calloc(n, sz) : calloc(1, 1); }
+
+static st_layer_desc add_layer(size_t *cursor, int group, int O, int I) {
+  st_layer_desc d = {O, I, group, *cursor, *cursor + (size_t)O * I};
+  *cursor += (size_t)O * I + O;
+  return d;
+}
+
+static void init_uniform(st_rng *r, float *w, size_t n, float a) {
+  for (size_t k = 0; k < n; k++) w[k] = (2.0f * st_rng_f32(r) - 1.0f) * a;
+}
+
+/* He-uniform for layers followed by ReLU, Glorot-uniform otherwise; bias 0. */
+static void init_layer(st_field *f, const st_layer_desc *d, st_rng *r, int relu, float scale) {
+  float a = relu ? sqrtf(6.0f / d->I) : sqrtf(6.0f / (d->I + d->O));
+  init_uniform(r, f->p[d->group] + d->w, (size_t)d->O * d->I, a * scale);
+  memset(f->p[d->group] + d->b, 0, sizeof(float) * d->O);
+}
+
+int st_field_create(st_field **out, const st_field_config *cfg) {
+  *out = NULL;
+  int rc = check_config(cfg);
+  if (rc) return rc;
+  st_field *f = calloc(1, sizeof *f);
+  if (!f) return st_error_set(ST_ERR_NOMEM, "field: out of memory");
+  f->cfg = *cfg;
+  rc = st_hashgrid_init(&f->hg, cfg->n_levels, cfg->n_features, cfg->log2_table_size, cfg->base_resolution,
+                        cfg->max_resolution);
+  if (rc) {
+    free(f);
+    return rc;
+  }
+  f->simd = st_cpu_simd_level();
+  f->enc_dim = cfg->n_levels * cfg->n_features;
+  f->dens_out = 1 + cfg->geo_features;
+  f->sh_dim = st_sh_num_coeffs(cfg->dir_sh_degree);
+  f->col_in = cfg->geo_features + (cfg->view_dependent ? f->sh_dim : 0);
+
+  size_t c1 = 0, c2 = 0, c3 = 0;
+  f->layer[0] = add_layer(&c1, 1, cfg->density_hidden, f->enc_dim);
+  f->layer[1] = add_layer(&c1, 1, f->dens_out, cfg->density_hidden);
+  f->layer[2] = add_layer(&c2, 2, cfg->color_hidden, f->col_in);
+  for (int k = 1; k < cfg->color_layers; k++) f->layer[2 + k] = add_layer(&c2, 2, cfg->color_hidden, cfg->color_hidden);
+  f->layer[2 + cfg->color_layers] = add_layer(&c2, 2, 3, cfg->color_hidden);
+  f->n_layers = 3 + cfg->color_layers;
+  f->med_hidden = add_layer(&c3, 3, cfg->medium_hidden, f->sh_dim);
+  f->med_head = add_layer(&c3, 3, ST_MED_NCH, cfg->medium_hidden);
+  f->count[0] = st_hashgrid_num_params(&f->hg);
+  f->count[1] = c1;
+  f->count[2] = c2;
+  f->count[3] = c3;
+  for (int g = 0; g < ST_NGROUPS; g++) {
+    f->p[g] = xcalloc(f->count[g], sizeof(float));
+    f->g[g] = xcalloc(f->count[g], sizeof(float));
+    f->m[g] = xcalloc(f->count[g], sizeof(float));
+    f->v[g] = xcalloc(f->count[g], sizeof(float));
+    if (!f->p[g] || !f->g[g] || !f->m[g] || !f->v[g]) {
+      size_t cnt = f->count[g];
+      st_field_free(f);
+      return st_error_set(ST_ERR_NOMEM, "field: out of memory for %zu parameters", cnt);
+    }
+  }
+  size_t rows = f->hg.row_offset[f->hg.n_levels];
+  f->touched = xcalloc(rows, 1);
+  f->list = xcalloc(rows, sizeof(uint32_t));
+  if (!f->touched || !f->list) {
+    st_field_free(f);
+    return st_error_set(ST_ERR_NOMEM, "field: out of memory for %zu table rows", rows);
+  }
+
+  /* Independent streams per group so that changing one part of the config
+   * does not reshuffle the initial values of the others. */
+  st_rng r;
+  st_rng_seed(&r, cfg->seed, 1);
+  init_uniform(&r, f->p[0], f->count[0], 1e-4f);
+  st_rng_seed(&r, cfg->seed, 2);
+  init_layer(f, &f->layer[0], &r, 1, 1.0f);
+  init_layer(f, &f->layer[1], &r, 0, 1.0f);
+  st_rng_seed(&r, cfg->seed, 3);
+  for (int k = 2; k < f->n_layers; k++) init_layer(f, &f->layer[k], &r, k < f->n_layers - 1, 1.0f);
+  st_rng_seed(&r, cfg->seed, 4);
+  init_layer(f, &f->med_hidden, &r, 0, 1.0f);
+  init_layer(f, &f->med_head, &r, 0, ST_MED_HEAD_SCALE);
+  /* inverse activations: logit(c) and softplus^-1(s) = log(expm1(s)) */
+  float *bh = f->p[3] + f->med_head.b;
+  double cm = cfg->medium_cmed_init, s = cfg->medium_sigma_init;
+  for (int c = 0; c < 3; c++) {
+    bh[ST_MED_CMED_R + c] = (float)log(cm / (1.0 - cm));
+    float sb = (float)(s > 30 ? s : log(expm1(s)));
+    bh[ST_MED_BS_R + c] = sb;
+    bh[ST_MED_ATTN_R + c] = sb;
+  }
+  *out = f;
+  return ST_OK;
+}
+
+void st_field_free(st_field *f) {
+  if (!f) return;
+  for (int g = 0; g < ST_NGROUPS; g++) {
+    free(f->p[g]);
+    free(f->g[g]);
+    free(f->m[g]);
+    free(f->v[g]);
+  }
+  free(f->touched);
+  free(f->list);
+  free(f);
+}
+
+const st_field_config *st_field_get_config(const st_field *f) { return &f->cfg; }
+
+size_t st_field_num_params(const st_field *f) {
+  size_t n = 0;
+  for (int g = 0; g < ST_NGROUPS; g++) n += f->count[g];
+  return n;
+}
+
+int st_field_set_medium_kind(st_field *f, int kind) {
+  if (!valid_medium_kind(kind)) return st_error_set(ST_ERR_ARG, "medium kind %d (0, 1, 3 or 6)", kind);
+  f->cfg.medium_kind = kind;
+  return ST_OK;
+}
+
+size_t st_field_param_count(const st_field *f, int group) {
+  return group >= 0 && group < ST_NGROUPS ? f->count[group] : 0;
+}
+float *st_field_params(st_field *f, int group) { return group >= 0 && group < ST_NGROUPS ? f->p[group] : NULL; }
+float *st_field_grads(st_field *f, int group) { return group >= 0 && group < ST_NGROUPS ? f->g[group] : NULL; }
+
+/* ------------------------------------------------------------------ workspace */
+
+static int imax(int a, int b) { return a > b ? a : b; }
+
+int st_field_ws_create(st_field_ws **out, const st_field *f, size_t max_samples, size_t max_rays) {
+  *out = NULL;
+  const st_field_config *c = &f->cfg;
+  if (max_samples > ((size_t)1 << 31) || max_rays > ((size_t)1 << 31))
+    return st_error_set(ST_ERR_ARG, "field workspace: %zu samples / %zu rays is too many", max_samples, max_rays);
+  st_field_ws *w = calloc(1, sizeof *w);
+  if (!w) return st_error_set(ST_ERR_NOMEM, "field workspace: out of memory");
+  w->max_samples = max_samples;
+  w->max_rays = max_rays;
+  w->nthreads = omp_get_max_threads();
+  if (w->nthreads < 1) w->nthreads = 1;
+  int md = imax(f->enc_dim, imax(c->density_hidden, imax(1 + c->geo_features + f->sh_dim, c->color_hidden)));
+  md = imax(md, imax(c->medium_hidden, imax(ST_MED_NCH, f->sh_dim)));
+  w->maxdim = md;
+  size_t S = max_samples, R = max_rays;
+  int ok = 1;
+#define WS_ALLOC(ptr, n) ok &= ((ptr) = xcalloc((n), sizeof(float))) != NULL
+  WS_ALLOC(w->pos, 3 * S);
+  WS_ALLOC(w->enc, (size_t)f->enc_dim * S);
+  WS_ALLOC(w->h1, (size_t)c->density_hidden * S);
+  WS_ALLOC(w->dout, (size_t)(1 + c->geo_features + f->sh_dim) * S);
+  WS_ALLOC(w->hc, (size_t)c->color_layers * c->color_hidden * S);
+  WS_ALLOC(w->rgb, 3 * S);
+  WS_ALLOC(w->d_enc, (size_t)f->enc_dim * S);
+  WS_ALLOC(w->m_sh, (size_t)f->sh_dim * R);
+  WS_ALLOC(w->m_z, (size_t)c->medium_hidden * R);
+  WS_ALLOC(w->m_a, (size_t)c->medium_hidden * R);
+  WS_ALLOC(w->m_raw, (size_t)ST_MED_NCH * R);
+  WS_ALLOC(w->m_draw, (size_t)ST_MED_NCH * R);
+  WS_ALLOC(w->m_da, (size_t)c->medium_hidden * R);
+  WS_ALLOC(w->scratch, (size_t)w->nthreads * 2 * md * ST_TILE);
+  w->partial_stride = f->count[1] + f->count[2] + f->count[3];
+  WS_ALLOC(w->partial, (size_t)w->nthreads * w->partial_stride);
+  for (int g = 1; g < ST_NGROUPS; g++) WS_ALLOC(w->wt[g], f->count[g]);
+#undef WS_ALLOC
+  if (!ok) {
+    st_field_ws_free(w);
+    return st_error_set(ST_ERR_NOMEM, "field workspace: out of memory for %zu samples", max_samples);
+  }
+  *out = w;
+  return ST_OK;
+}
+
+void st_field_ws_free(st_field_ws *w) {
+  if (!w) return;
+  free(w->pos);
+  free(w->enc);
+  free(w->h1);
+  free(w->dout);
+  free(w->hc);
+  free(w->rgb);
+  free(w->d_enc);
+  free(w->m_sh);
+  free(w->m_z);
+  free(w->m_a);
+  free(w->m_raw);
+  free(w->m_draw);
+  free(w->m_da);
+  free(w->scratch);
+  free(w->partial);
+  for (int g = 1; g < ST_NGROUPS; g++) free(w->wt[g]);
+  free(w);
+}
+
+/* Thread t of T gets [*n0, *n1); boundaries are multiples of 16 so that every
+ * tile but the last of the batch is a whole number of vectors. */
+static void thread_range(size_t n, int t, int T, size_t *n0, size_t *n1) {
+  size_t chunk = (n + (size_t)T - 1) / (size_t)T;
+  chunk = (chunk + 15) & ~(size_t)15;
+  size_t a = (size_t)t * chunk, b = a + chunk;
+  if (a > n) a = n;
+  if (b > n) b = n;
+  *n0 = a;
+  *n1 = b;
+}
+
+/* ------------------------------------------------------------------ contraction */
+
+void st_field_contract(size_t n, const float *x, const float *y, const float *z, float *gx, float *gy, float *gz) {
+#pragma omp parallel for schedule(static)
+  for (size_t k = 0; k < n; k++) {
+    float a = x[k], b = y[k], c = z[k];
+    float m = fmaxf(fabsf(a), fmaxf(fabsf(b), fabsf(c)));
+    if (m > 1.0f) {
+      if (isinf(m)) {
+        /* the limit of (2 - 1/m) x/m: +-2 on infinite axes, 0 elsewhere */
+        a = isinf(a) ? copysignf(2.0f, a) : 0.0f;
+        b = isinf(b) ? copysignf(2.0f, b) : 0.0f;
+        c = isinf(c) ? copysignf(2.0f, c) : 0.0f;
+      } else {
+        float s = (2.0f - 1.0f / m) / m;
+        a *= s;
+        b *= s;
+        c *= s;
+      }
+    }
+    gx[k] = (a + 2.0f) * 0.25f;
+    gy[k] = (b + 2.0f) * 0.25f;
+    gz[k] = (c + 2.0f) * 0.25f;
+  }
+}
+
+/* ------------------------------------------------------------------ object forward */
+
+static void relu_rows(float *x, size_t ld, int rows, size_t ns) {
+  for (int r = 0; r < rows; r++) {
+    float *p = x + (size_t)r * ld;
+    for (size_t n = 0; n < ns; n++) p[n] = p[n] > 0.0f ? p[n] : 0.0f;
+  }
+}
+
+static const float *LW(const st_field *f, int k) { return f->p[f->layer[k].group] + f->layer[k].w; }
+static const float *LB(const st_field *f, int k) { return f->p[f->layer[k].group] + f->layer[k].b; }
+
+int st_field_density(const st_field *f, st_field_ws *ws, size_t n, const float *gx, const float *gy, const float *gz,
+                     float *sigma) {
+  if (n == 0) return ST_OK;
+  const st_field_config *c = &f->cfg;
+  const int E = f->enc_dim, H = c->density_hidden, D = f->dens_out;
+  int T = ws->nthreads;
+  /* the density pass keeps nothing: chunks of ST_TILE go to threads dynamically
+   * (every sample's value is independent of the split). */
+  size_t ntiles = (n + ST_TILE - 1) / ST_TILE;
+#pragma omp parallel num_threads(T)
+  {
+    int t = omp_get_thread_num();
+    float *A = ws->scratch + (size_t)t * 2 * ws->maxdim * ST_TILE, *B = A + (size_t)ws->maxdim * ST_TILE;
+#pragma omp for schedule(dynamic, 4)
+    for (size_t k = 0; k < ntiles; k++) {
+      size_t n0 = k * ST_TILE, ns = n - n0 < ST_TILE ? n - n0 : ST_TILE;
+      /* encode into A with the tile as its own frame (ld = ST_TILE) */
+      st_hashgrid_encode(&f->hg, f->p[0], gx + n0, gy + n0, gz + n0, 0, ns, A, ST_TILE);
+      st_layer_fwd(f->simd, H, E, LW(f, 0), LB(f, 0), A, ST_TILE, B, ST_TILE, ns);
+      relu_rows(B, ST_TILE, H, ns);
+      /* only the density row of the second layer is needed */
+      st_layer_fwd(f->simd, 1, H, LW(f, 1), LB(f, 1), B, ST_TILE, A, ST_TILE, ns);
+      (void)D;
+      for (size_t s = 0; s < ns; s++) sigma[n0 + s] = st_trunc_expf(A[s]);
+    }
+  }
+  return ST_OK;
+}
+
+int st_field_forward(const st_field *f, st_field_ws *ws, size_t n, const float *gx, const float *gy, const float *gz,
+                     const float *dx, const float *dy, const float *dz, float *sigma, float *r, float *g, float *b) {
+  const st_field_config *c = &f->cfg;
+  if (n > ws->max_samples)
+    return st_error_set(ST_ERR_ARG, "field forward: %zu samples > workspace %zu", n, ws->max_samples);
+  if (c->view_dependent && (!dx || !dy || !dz))
+    return st_error_set(ST_ERR_ARG, "field forward: view-dependent colour needs directions");
+  ws->last_n = n;
+  ws->have_fwd = 1;
+  if (n == 0) return ST_OK;
+  const int E = f->enc_dim, H = c->density_hidden, D = f->dens_out, G = c->geo_features, CH = c->color_hidden;
+  const int CL = c->color_layers;
+  const size_t ld = n;
+  memcpy(ws->pos, gx, n * sizeof(float));
+  memcpy(ws->pos + ld, gy, n * sizeof(float));
+  memcpy(ws->pos + 2 * ld, gz, n * sizeof(float));
+  int T = ws->nthreads;
+#pragma omp parallel num_threads(T)
+  {
+    int t = omp_get_thread_num(), nt = omp_get_num_threads();
+    size_t a, e;
+    thread_range(n, t, nt, &a, &e);
+    for (size_t n0 = a; n0 < e; n0 += ST_TILE) {
+      size_t ns = e - n0 < ST_TILE ? e - n0 : ST_TILE;
+      st_hashgrid_encode(&f->hg, f->p[0], gx, gy, gz, n0, n0 + ns, ws->enc, ld);
+      st_layer_fwd(f->simd, H, E, LW(f, 0), LB(f, 0), ws->enc + n0, ld, ws->h1 + n0, ld, ns);
+      relu_rows(ws->h1 + n0, ld, H, ns);
+      st_layer_fwd(f->simd, D, H, LW(f, 1), LB(f, 1), ws->h1 + n0, ld, ws->dout + n0, ld, ns);
+      for (size_t s = 0; s < ns; s++) sigma[n0 + s] = st_trunc_expf(ws->dout[n0 + s]);
+      if (c->view_dependent)
+        st_sh_eval(c->dir_sh_degree, ns, dx + n0, dy + n0, dz + n0, ws->dout + (size_t)(1 + G) * ld + n0, ld);
+      const float *in = ws->dout + ld + n0;
+      for (int k = 0; k < CL; k++) {
+        float *o = ws->hc + (size_t)k * CH * ld + n0;
+        st_layer_fwd(f->simd, CH, f->layer[2 + k].I, LW(f, 2 + k), LB(f, 2 + k), in, ld, o, ld, ns);
+        relu_rows(o, ld, CH, ns);
+        in = o;
+      }
+      float *o = ws->rgb + n0;
+      st_layer_fwd(f->simd, 3, CH, LW(f, 2 + CL), LB(f, 2 + CL), in, ld, o, ld, ns);
+      float *outs[3] = {r, g, b};
+      for (int ch = 0; ch < 3; ch++)
+        for (size_t s = 0; s < ns; s++) {
+          float v = st_sigmoidf(o[(size_t)ch * ld + s]);
+          o[(size_t)ch * ld + s] = v;
+          outs[ch][n0 + s] = v;
+        }
+    }
+  }
+  return ST_OK;
+}
+
+/* ------------------------------------------------------------------ object backward */
+
+static void mask_relu(float *d, size_t ldd, const float *act, size_t lda, int rows, size_t ns) {
+  for (int r = 0; r < rows; r++) {
+    float *p = d + (size_t)r * ldd;
+    const float *q = act + (size_t)r * lda;
+    for (size_t n = 0; n < ns; n++) p[n] = q[n] > 0.0f ? p[n] : 0.0f;
+  }
+}
+
+/* Sums per-thread partial gradients into the field's gradient in thread
+ * order (deterministic), and clears the partials. */
+static void reduce_partials(st_field *f, st_field_ws *ws, int nt, int g0, int g1) {
+  size_t off = 0;
+  for (int g = 1; g < g0; g++) off += f->count[g];
+  for (int g = g0; g <= g1; g++) {
+    size_t cnt = f->count[g];
+    float *dst = f->g[g];
+#pragma omp parallel for schedule(static) num_threads(ws->nthreads)
+    for (size_t k = 0; k < cnt; k++) {
+      float s = dst[k];
+      for (int t = 0; t < nt; t++) {
+        float *p = ws->partial + (size_t)t * ws->partial_stride + off + k;
+        s += *p;
+        *p = 0.0f;
+      }
+      dst[k] = s;
+    }
+    off += cnt;
+  }
+}
+
+static float *partial_of(st_field_ws *ws, const st_field *f, int t, int group, size_t off) {
+  size_t base = 0;
+  for (int g = 1; g < group; g++) base += f->count[g];
+  return ws->partial + (size_t)t * ws->partial_stride + base + off;
+}
+
+int st_field_backward(st_field *f, st_field_ws *ws, size_t n, const float *d_sigma, const float *d_r, const float *d_g,
+                      const float *d_b) {
+  if (!ws->have_fwd || n != ws->last_n)
+    return st_error_set(ST_ERR_STATE, "field backward: %zu samples but the last forward had %zu", n, ws->last_n);
+  if (n == 0) return ST_OK;
+  const st_field_config *c = &f->cfg;
+  const int E = f->enc_dim, H = c->density_hidden, D = f->dens_out, G = c->geo_features, CH = c->color_hidden;
+  const int CL = c->color_layers;
+  const size_t ld = n;
+  for (int k = 0; k < f->n_layers; k++) {
+    const st_layer_desc *L = &f->layer[k];
+    st_transpose(L->O, L->I, f->p[L->group] + L->w, ws->wt[L->group] + L->w);
+  }
+  int T = ws->nthreads, used = T;
+#pragma omp parallel num_threads(T)
+  {
+    int t = omp_get_thread_num(), nt = omp_get_num_threads();
+#pragma omp single
+    used = nt;
+    size_t a, e;
+    thread_range(n, t, nt, &a, &e);
+    float *A = ws->scratch + (size_t)t * 2 * ws->maxdim * ST_TILE, *B = A + (size_t)ws->maxdim * ST_TILE;
+    const float *dc[3] = {d_r, d_g, d_b};
+    for (size_t n0 = a; n0 < e; n0 += ST_TILE) {
+      size_t ns = e - n0 < ST_TILE ? e - n0 : ST_TILE;
+      /* colour head: d raw = d rgb * s (1 - s) */
+      for (int ch = 0; ch < 3; ch++) {
+        const float *sv = ws->rgb + (size_t)ch * ld + n0;
+        float *d = A + (size_t)ch * ST_TILE;
+        for (size_t s = 0; s < ns; s++) d[s] = dc[ch] ? dc[ch][n0 + s] * sv[s] * (1.0f - sv[s]) : 0.0f;
+      }
+      float *cur = A, *nxt = B;
+      for (int k = CL; k >= 0; k--) {
+        const st_layer_desc *L = &f->layer[2 + k];
+        const float *in = k > 0 ? ws->hc + (size_t)(k - 1) * CH * ld + n0 : ws->dout + ld + n0;
+        float *pw = partial_of(ws, f, t, 2, L->w), *pb = partial_of(ws, f, t, 2, L->b);
+        st_layer_bwd_w(f->simd, L->O, L->I, cur, ST_TILE, in, ld, ns, pw, pb);
+        if (k > 0) {
+          st_layer_fwd(f->simd, L->I, L->O, ws->wt[2] + L->w, NULL, cur, ST_TILE, nxt, ST_TILE, ns);
+          mask_relu(nxt, ST_TILE, in, ld, L->I, ns);
+        } else if (G > 0) {
+          /* only the geo-feature rows of the colour input need a gradient;
+           * they land in rows 1..G of nxt, row 0 is the density */
+          st_layer_fwd(f->simd, G, L->O, ws->wt[2] + L->w, NULL, cur, ST_TILE, nxt + ST_TILE, ST_TILE, ns);
+        }
+        float *tmp = cur;
+        cur = nxt;
+        nxt = tmp;
+      }
+      /* cur = d(density MLP output) [D][TILE]; row 0 through trunc_exp */
+      for (size_t s = 0; s < ns; s++)
+        cur[s] = d_sigma ? d_sigma[n0 + s] * st_trunc_expf(ws->dout[n0 + s]) : 0.0f;
+      const st_layer_desc *L1 = &f->layer[1], *L0 = &f->layer[0];
+      st_layer_bwd_w(f->simd, D, H, cur, ST_TILE, ws->h1 + n0, ld, ns, partial_of(ws, f, t, 1, L1->w),
+                     partial_of(ws, f, t, 1, L1->b));
+      st_layer_fwd(f->simd, H, D, ws->wt[1] + L1->w, NULL, cur, ST_TILE, nxt, ST_TILE, ns);
+      mask_relu(nxt, ST_TILE, ws->h1 + n0, ld, H, ns);
+      st_layer_bwd_w(f->simd, H, E, nxt, ST_TILE, ws->enc + n0, ld, ns, partial_of(ws, f, t, 1, L0->w),
+                     partial_of(ws, f, t, 1, L0->b));
+      st_layer_fwd(f->simd, E, H, ws->wt[1] + L0->w, NULL, nxt, ST_TILE, ws->d_enc + n0, ld, ns);
+    }
+  }
+  reduce_partials(f, ws, used, 1, 2);
+  /* table scatter: one level per thread, so no two threads write one row */
+  const st_hashgrid *hg = &f->hg;
+#pragma omp parallel for schedule(dynamic, 1) num_threads(T)
+  for (int l = 0; l < hg->n_levels; l++)
+    st_hashgrid_backward_level(hg, l, ws->pos, ws->pos + ld, ws->pos + 2 * ld, n, ws->d_enc, ld, f->g[0], f->touched,
+                               f->list + hg->row_offset[l], &f->list_count[l]);
+  return ST_OK;
+}
+
+/* ------------------------------------------------------------------ medium */
+
+int st_medium_forward(const st_field *f, st_field_ws *ws, size_t nrays, const float *dx, const float *dy,
+                      const float *dz, float *med) {
+  const st_field_config *c = &f->cfg;
+  if (nrays > ws->max_rays)
+    return st_error_set(ST_ERR_ARG, "medium forward: %zu rays > workspace %zu", nrays, ws->max_rays);
+  ws->last_rays = nrays;
+  ws->have_med = 1;
+  if (c->medium_kind == ST_MEDIUM_NONE) {
+    memset(med, 0, sizeof(float) * ST_MED_NCH * nrays);
+    return ST_OK;
+  }
+  if (nrays == 0) return ST_OK;
+  const int S = f->sh_dim, M = c->medium_hidden, kind = c->medium_kind;
+  const size_t ld = nrays;
+  const float *W0 = f->p[3] + f->med_hidden.w, *b0 = f->p[3] + f->med_hidden.b;
+  const float *W1 = f->p[3] + f->med_head.w, *b1 = f->p[3] + f->med_head.b;
+#pragma omp parallel num_threads(ws->nthreads)
+  {
+    int t = omp_get_thread_num(), nt = omp_get_num_threads();
+    size_t a, e;
+    thread_range(nrays, t, nt, &a, &e);
+    for (size_t n0 = a; n0 < e; n0 += ST_TILE) {
+      size_t ns = e - n0 < ST_TILE ? e - n0 : ST_TILE;
+      st_sh_eval(c->dir_sh_degree, ns, dx + n0, dy + n0, dz + n0, ws->m_sh + n0, ld);
+      st_layer_fwd(f->simd, M, S, W0, b0, ws->m_sh + n0, ld, ws->m_z + n0, ld, ns);
+      for (int h = 0; h < M; h++)
+        for (size_t s = 0; s < ns; s++) ws->m_a[(size_t)h * ld + n0 + s] = st_softplusf(ws->m_z[(size_t)h * ld + n0 + s]);
+      st_layer_fwd(f->simd, ST_MED_NCH, M, W1, b1, ws->m_a + n0, ld, ws->m_raw + n0, ld, ns);
+      const float *raw = ws->m_raw;
+      for (size_t s = n0; s < n0 + ns; s++) {
+        for (int ch = 0; ch < 3; ch++) {
+          med[(size_t)(ST_MED_CMED_R + ch) * ld + s] = st_sigmoidf(raw[(size_t)(ST_MED_CMED_R + ch) * ld + s]);
+          float bs, at;
+          if (kind == ST_MEDIUM_1) {
+            bs = at = st_softplusf(raw[(size_t)ST_MED_BS_R * ld + s]);
+          } else if (kind == ST_MEDIUM_3) {
+            bs = at = st_softplusf(raw[(size_t)(ST_MED_BS_R + ch) * ld + s]);
+          } else {
+            bs = st_softplusf(raw[(size_t)(ST_MED_BS_R + ch) * ld + s]);
+            at = st_softplusf(raw[(size_t)(ST_MED_ATTN_R + ch) * ld + s]);
+          }
+          med[(size_t)(ST_MED_BS_R + ch) * ld + s] = bs;
+          med[(size_t)(ST_MED_ATTN_R + ch) * ld + s] = at;
+        }
+      }
+    }
+  }
+  return ST_OK;
+}
+
+int st_medium_backward(st_field *f, st_field_ws *ws, size_t nrays, const float *d_med) {
+  const st_field_config *c = &f->cfg;
+  if (!ws->have_med || nrays != ws->last_rays)
+    return st_error_set(ST_ERR_STATE, "medium backward: %zu rays but the last medium forward had %zu", nrays,
+                        ws->last_rays);
+  if (c->medium_kind == ST_MEDIUM_NONE || nrays == 0) return ST_OK;
+  const int S = f->sh_dim, M = c->medium_hidden, kind = c->medium_kind;
+  const size_t ld = nrays;
+  st_transpose(ST_MED_NCH, M, f->p[3] + f->med_head.w, ws->wt[3] + f->med_head.w);
+  int T = ws->nthreads, used = T;
+#pragma omp parallel num_threads(T)
+  {
+    int t = omp_get_thread_num(), nt = omp_get_num_threads();
+#pragma omp single
+    used = nt;
+    size_t a, e;
+    thread_range(nrays, t, nt, &a, &e);
+    for (size_t n0 = a; n0 < e; n0 += ST_TILE) {
+      size_t ns = e - n0 < ST_TILE ? e - n0 : ST_TILE;
+      const float *raw = ws->m_raw;
+      float *dr = ws->m_draw;
+      for (size_t s = n0; s < n0 + ns; s++) {
+#define RAW(k) raw[(size_t)(k) * ld + s]
+#define DM(k) d_med[(size_t)(k) * ld + s]
+#define DR(k) dr[(size_t)(k) * ld + s]
+        for (int ch = 0; ch < 3; ch++) {
+          float sg = st_sigmoidf(RAW(ST_MED_CMED_R + ch));
+          DR(ST_MED_CMED_R + ch) = DM(ST_MED_CMED_R + ch) * sg * (1.0f - sg);
+        }
+        /* softplus' = sigmoid; tied channels sum the gradients of their copies */
+        if (kind == ST_MEDIUM_1) {
+          float sum = 0.0f;
+          for (int k = ST_MED_BS_R; k < ST_MED_NCH; k++) sum += DM(k);
+          for (int k = ST_MED_BS_R; k < ST_MED_NCH; k++) DR(k) = 0.0f;
+          DR(ST_MED_BS_R) = sum * st_sigmoidf(RAW(ST_MED_BS_R));
+        } else if (kind == ST_MEDIUM_3) {
+          for (int ch = 0; ch < 3; ch++) {
+            DR(ST_MED_BS_R + ch) = (DM(ST_MED_BS_R + ch) + DM(ST_MED_ATTN_R + ch)) * st_sigmoidf(RAW(ST_MED_BS_R + ch));
+            DR(ST_MED_ATTN_R + ch) = 0.0f;
+          }
+        } else {
+          for (int k = ST_MED_BS_R; k < ST_MED_NCH; k++) DR(k) = DM(k) * st_sigmoidf(RAW(k));
+        }
+#undef RAW
+#undef DM
+#undef DR
+      }
+      st_layer_bwd_w(f->simd, ST_MED_NCH, M, dr + n0, ld, ws->m_a + n0, ld, ns, partial_of(ws, f, t, 3, f->med_head.w),
+                     partial_of(ws, f, t, 3, f->med_head.b));
+      float *da = ws->m_da + n0;
+      st_layer_fwd(f->simd, M, ST_MED_NCH, ws->wt[3] + f->med_head.w, NULL, dr + n0, ld, da, ld, ns);
+      for (int h = 0; h < M; h++)
+        for (size_t s = 0; s < ns; s++) da[(size_t)h * ld + s] *= st_sigmoidf(ws->m_z[(size_t)h * ld + n0 + s]);
+      st_layer_bwd_w(f->simd, M, S, da, ld, ws->m_sh + n0, ld, ns, partial_of(ws, f, t, 3, f->med_hidden.w),
+                     partial_of(ws, f, t, 3, f->med_hidden.b));
+    }
+  }
+  reduce_partials(f, ws, used, 3, 3);
+  return ST_OK;
+}
+
+/* ------------------------------------------------------------------ Adam */
+
+void st_adam_config_default(st_adam_config *c) {
+  c->lr = 1e-2f;
+  c->beta1 = 0.9f;
+  c->beta2 = 0.99f;
+  c->eps = 1e-15f;
+  c->clip_norm = 0.0f;
+  c->weight_decay_mlp = 0.0f;
+}
+
+void st_field_zero_grad(st_field *f) {
+  for (int g = 1; g < ST_NGROUPS; g++) memset(f->g[g], 0, sizeof(float) * f->count[g]);
+  const int F = f->hg.n_features;
+#pragma omp parallel for schedule(dynamic, 1)
+  for (int l = 0; l < f->hg.n_levels; l++) {
+    const uint32_t *list = f->list + f->hg.row_offset[l];
+    for (size_t k = 0; k < f->list_count[l]; k++) {
+      uint32_t r = list[k];
+      memset(f->g[0] + (size_t)r * F, 0, sizeof(float) * F);
+      f->touched[r] = 0;
+    }
+    f->list_count[l] = 0;
+  }
+}
+
+/* Sum of squares in double, in a fixed order; *finite = 0 on NaN/Inf. */
+static double grad_sq(const st_field *f, int *finite) {
+  double per_level[ST_HG_MAX_LEVELS] = {0};
+  int bad[ST_HG_MAX_LEVELS] = {0};
+  const int F = f->hg.n_features;
+#pragma omp parallel for schedule(dynamic, 1)
+  for (int l = 0; l < f->hg.n_levels; l++) {
+    const uint32_t *list = f->list + f->hg.row_offset[l];
+    double s = 0.0;
+    for (size_t k = 0; k < f->list_count[l]; k++) {
+      const float *g = f->g[0] + (size_t)list[k] * F;
+      for (int j = 0; j < F; j++) s += (double)g[j] * g[j];
+    }
+    per_level[l] = s;
+    bad[l] = !isfinite(s);
+  }
+  double s = 0.0;
+  int ok = 1;
+  for (int l = 0; l < f->hg.n_levels; l++) {
+    s += per_level[l];
+    ok &= !bad[l];
+  }
+  for (int g = 1; g < ST_NGROUPS; g++) {
+    double sg = 0.0;
+    for (size_t k = 0; k < f->count[g]; k++) sg += (double)f->g[g][k] * f->g[g][k];
+    ok &= isfinite(sg) != 0;
+    s += sg;
+  }
+  if (finite) *finite = ok && isfinite(s);
+  return s;
+}
+
+double st_field_grad_norm(const st_field *f) { return sqrt(grad_sq(f, NULL)); }
+
+static inline void adam_update(float *p, float *m, float *v, float g, float b1, float b2, float lr_t, float eps_t) {
+  float mm = b1 * *m + (1.0f - b1) * g;
+  float vv = b2 * *v + (1.0f - b2) * g * g;
+  *m = mm;
+  *v = vv;
+  *p -= lr_t * mm / (sqrtf(vv) + eps_t);
+}
+
+int st_field_adam_step(st_field *f, const st_adam_config *c) {
+  int finite = 1;
+  double sq = grad_sq(f, &finite);
+  if (!finite) {
+    st_field_zero_grad(f);
+    return st_error_set(ST_ERR_NUMERIC, "adam step %llu: gradient has NaN/Inf; step skipped",
+                        (unsigned long long)(f->step + 1));
+  }
+  double norm = sqrt(sq);
+  float scale = (c->clip_norm > 0 && norm > c->clip_norm) ? (float)(c->clip_norm / norm) : 1.0f;
+  f->step++;
+  /* bias correction folded into the step size: p -= lr sqrt(1-b2^t)/(1-b1^t) m/(sqrt v + eps sqrt(1-b2^t)) */
+  double bc1 = 1.0 - pow((double)c->beta1, (double)f->step), bc2 = 1.0 - pow((double)c->beta2, (double)f->step);
+  float lr_t = (float)(c->lr * sqrt(bc2) / bc1), eps_t = (float)(c->eps * sqrt(bc2));
+  float b1 = c->beta1, b2 = c->beta2, wd = c->weight_decay_mlp;
+  for (int g = 1; g < ST_NGROUPS; g++) {
+    float *p = f->p[g], *gr = f->g[g], *m = f->m[g], *v = f->v[g];
+    size_t cnt = f->count[g];
+    for (size_t k = 0; k < cnt; k++) adam_update(p + k, m + k, v + k, gr[k] * scale + wd * p[k], b1, b2, lr_t, eps_t);
+  }
+  const int F = f->hg.n_features;
+#pragma omp parallel for schedule(dynamic, 1)
+  for (int l = 0; l < f->hg.n_levels; l++) {
+    const uint32_t *list = f->list + f->hg.row_offset[l];
+    for (size_t k = 0; k < f->list_count[l]; k++) {
+      size_t base = (size_t)list[k] * F;
+      for (int j = 0; j < F; j++)
+        adam_update(f->p[0] + base + j, f->m[0] + base + j, f->v[0] + base + j, f->g[0][base + j] * scale, b1, b2, lr_t,
+                    eps_t);
+    }
+  }
+  st_field_zero_grad(f);
+  return ST_OK;
+}

@@ -1,0 +1,395 @@
+#include "field/st_mlp.h"
+
+#include <string.h>
+
+#if defined(__x86_64__) || defined(__i386__)
+#include <immintrin.h>
+#define ST_X86 1
+#endif
+
+/* ---------------------------------------------------------------- scalar */
+
+static void fwd_scalar(int O, int I, const float *W, const float *b, const float *in, size_t ldi, float *out,
+                       size_t ldo, size_t ns) {
+  for (int o = 0; o < O; o++) {
+    float *y = out + (size_t)o * ldo;
+    float bo = b ? b[o] : 0.0f;
+    for (size_t n = 0; n < ns; n++) y[n] = bo;
+    /* i outer so the inner loop streams one input row; same per-sample
+     * summation order (bias, then i = 0..I-1) as the SIMD kernels. */
+    for (int i = 0; i < I; i++) {
+      float w = W[(size_t)o * I + i];
+      const float *x = in + (size_t)i * ldi;
+      for (size_t n = 0; n < ns; n++) y[n] += w * x[n];
+    }
+  }
+}
+
+static void bwdw_scalar(int O, int I, const float *dout, size_t ldd, const float *in, size_t ldi, size_t ns,
+                        float *dW, float *db) {
+  for (int o = 0; o < O; o++) {
+    const float *d = dout + (size_t)o * ldd;
+    for (int i = 0; i < I; i++) {
+      const float *x = in + (size_t)i * ldi;
+      float s = 0.0f;
+      for (size_t n = 0; n < ns; n++) s += d[n] * x[n];
+      dW[(size_t)o * I + i] += s;
+    }
+    if (db) {
+      float s = 0.0f;
+      for (size_t n = 0; n < ns; n++) s += d[n];
+      db[o] += s;
+    }
+  }
+}
+
+#ifdef ST_X86
+/* ---------------------------------------------------------------- AVX2 */
+#define T_AVX2 __attribute__((target("avx2,fma")))
+
+T_AVX2 static inline __m256i avx2_tail_mask(size_t rem) {
+  /* lanes < rem active */
+  const __m256i idx = _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7);
+  return _mm256_cmpgt_epi32(_mm256_set1_epi32((int)rem), idx);
+}
+
+T_AVX2 static void fwd_avx2(int O, int I, const float *W, const float *b, const float *in, size_t ldi, float *out,
+                            size_t ldo, size_t ns) {
+  size_t n = 0;
+  /* 4 outputs x 16 samples = 8 independent accumulators (FMA latency 4 x 2 ports). */
+  for (; n + 16 <= ns; n += 16) {
+    int o = 0;
+    for (; o + 4 <= O; o += 4) {
+      __m256 a[4][2];
+      for (int k = 0; k < 4; k++) a[k][0] = a[k][1] = _mm256_set1_ps(b ? b[o + k] : 0.0f);
+      const float *w0 = W + (size_t)o * I;
+      for (int i = 0; i < I; i++) {
+        const float *x = in + (size_t)i * ldi + n;
+        __m256 x0 = _mm256_loadu_ps(x), x1 = _mm256_loadu_ps(x + 8);
+        for (int k = 0; k < 4; k++) {
+          __m256 w = _mm256_broadcast_ss(w0 + (size_t)k * I + i);
+          a[k][0] = _mm256_fmadd_ps(w, x0, a[k][0]);
+          a[k][1] = _mm256_fmadd_ps(w, x1, a[k][1]);
+        }
+      }
+      for (int k = 0; k < 4; k++) {
+        _mm256_storeu_ps(out + (size_t)(o + k) * ldo + n, a[k][0]);
+        _mm256_storeu_ps(out + (size_t)(o + k) * ldo + n + 8, a[k][1]);
+      }
+    }
+    for (; o < O; o++) {
+      __m256 a0 = _mm256_set1_ps(b ? b[o] : 0.0f), a1 = a0;
+      for (int i = 0; i < I; i++) {
+        const float *x = in + (size_t)i * ldi + n;
+        __m256 w = _mm256_broadcast_ss(W + (size_t)o * I + i);
+        a0 = _mm256_fmadd_ps(w, _mm256_loadu_ps(x), a0);
+        a1 = _mm256_fmadd_ps(w, _mm256_loadu_ps(x + 8), a1);
+      }
+      _mm256_storeu_ps(out + (size_t)o * ldo + n, a0);
+      _mm256_storeu_ps(out + (size_t)o * ldo + n + 8, a1);
+    }
+  }
+  for (; n < ns; n += 8) {
+    size_t rem = ns - n;
+    __m256i m = avx2_tail_mask(rem > 8 ? 8 : rem);
+    for (int o = 0; o < O; o++) {
+      __m256 a = _mm256_set1_ps(b ? b[o] : 0.0f);
+      for (int i = 0; i < I; i++) {
+        __m256 w = _mm256_broadcast_ss(W + (size_t)o * I + i);
+        a = _mm256_fmadd_ps(w, _mm256_maskload_ps(in + (size_t)i * ldi + n, m), a);
+      }
+      _mm256_maskstore_ps(out + (size_t)o * ldo + n, m, a);
+    }
+  }
+}
+
+T_AVX2 static inline float avx2_hsum(__m256 v) {
+  __m128 s = _mm_add_ps(_mm256_castps256_ps128(v), _mm256_extractf128_ps(v, 1));
+  s = _mm_add_ps(s, _mm_movehl_ps(s, s));
+  s = _mm_add_ss(s, _mm_shuffle_ps(s, s, 1));
+  return _mm_cvtss_f32(s);
+}
+
+T_AVX2 static void bwdw_avx2(int O, int I, const float *dout, size_t ldd, const float *in, size_t ldi, size_t ns,
+                             float *dW, float *db) {
+  size_t nv = ns & ~(size_t)7;
+  __m256i m = avx2_tail_mask(ns - nv);
+  int o = 0;
+  /* 2 outputs x 4 inputs = 8 vector accumulators, one hsum each per call. */
+  for (; o + 2 <= O; o += 2) {
+    const float *d0 = dout + (size_t)o * ldd, *d1 = d0 + ldd;
+    int i = 0;
+    for (; i + 4 <= I; i += 4) {
+      __m256 a[2][4];
+      for (int p = 0; p < 2; p++)
+        for (int q = 0; q < 4; q++) a[p][q] = _mm256_setzero_ps();
+      const float *x0 = in + (size_t)i * ldi;
+      for (size_t n = 0; n < ns; n += 8) {
+        __m256 e0, e1, xs[4];
+        if (n < nv) {
+          e0 = _mm256_loadu_ps(d0 + n);
+          e1 = _mm256_loadu_ps(d1 + n);
+          for (int q = 0; q < 4; q++) xs[q] = _mm256_loadu_ps(x0 + (size_t)q * ldi + n);
+        } else {
+          e0 = _mm256_maskload_ps(d0 + n, m);
+          e1 = _mm256_maskload_ps(d1 + n, m);
+          for (int q = 0; q < 4; q++) xs[q] = _mm256_maskload_ps(x0 + (size_t)q * ldi + n, m);
+        }
+        for (int q = 0; q < 4; q++) {
+          a[0][q] = _mm256_fmadd_ps(e0, xs[q], a[0][q]);
+          a[1][q] = _mm256_fmadd_ps(e1, xs[q], a[1][q]);
+        }
+      }
+      for (int p = 0; p < 2; p++)
+        for (int q = 0; q < 4; q++) dW[(size_t)(o + p) * I + i + q] += avx2_hsum(a[p][q]);
+    }
+    for (; i < I; i++) {
+      __m256 a0 = _mm256_setzero_ps(), a1 = a0;
+      const float *x = in + (size_t)i * ldi;
+      for (size_t n = 0; n < ns; n += 8) {
+        __m256 xv = n < nv ? _mm256_loadu_ps(x + n) : _mm256_maskload_ps(x + n, m);
+        __m256 e0 = n < nv ? _mm256_loadu_ps(d0 + n) : _mm256_maskload_ps(d0 + n, m);
+        __m256 e1 = n < nv ? _mm256_loadu_ps(d1 + n) : _mm256_maskload_ps(d1 + n, m);
+        a0 = _mm256_fmadd_ps(e0, xv, a0);
+        a1 = _mm256_fmadd_ps(e1, xv, a1);
+      }
+      dW[(size_t)o * I + i] += avx2_hsum(a0);
+      dW[(size_t)(o + 1) * I + i] += avx2_hsum(a1);
+    }
+  }
+  for (; o < O; o++) {
+    const float *d0 = dout + (size_t)o * ldd;
+    for (int i = 0; i < I; i++) {
+      __m256 a0 = _mm256_setzero_ps();
+      const float *x = in + (size_t)i * ldi;
+      for (size_t n = 0; n < ns; n += 8) {
+        __m256 xv = n < nv ? _mm256_loadu_ps(x + n) : _mm256_maskload_ps(x + n, m);
+        __m256 e0 = n < nv ? _mm256_loadu_ps(d0 + n) : _mm256_maskload_ps(d0 + n, m);
+        a0 = _mm256_fmadd_ps(e0, xv, a0);
+      }
+      dW[(size_t)o * I + i] += avx2_hsum(a0);
+    }
+  }
+  if (db)
+    for (o = 0; o < O; o++) {
+      const float *d0 = dout + (size_t)o * ldd;
+      __m256 a0 = _mm256_setzero_ps();
+      for (size_t n = 0; n < ns; n += 8) a0 = _mm256_add_ps(a0, n < nv ? _mm256_loadu_ps(d0 + n) : _mm256_maskload_ps(d0 + n, m));
+      db[o] += avx2_hsum(a0);
+    }
+}
+
+/* ---------------------------------------------------------------- AVX-512 */
+#define T_AVX512 __attribute__((target("avx512f,avx512bw,avx512vl")))
+
+T_AVX512 static inline __mmask16 avx512_mask(size_t rem) {
+  return rem >= 16 ? (__mmask16)0xffff : (__mmask16)((1u << rem) - 1u);
+}
+
+T_AVX512 static void fwd_avx512(int O, int I, const float *W, const float *b, const float *in, size_t ldi, float *out,
+                                size_t ldo, size_t ns) {
+  size_t n = 0;
+  /* 8 outputs x 32 samples = 16 accumulators; the weight broadcasts fold
+   * into the FMA's memory operand, so per 16 FMAs only 2 vector loads. */
+  for (; n + 32 <= ns; n += 32) {
+    int o = 0;
+    for (; o + 8 <= O; o += 8) {
+      __m512 a[8][2];
+      for (int k = 0; k < 8; k++) a[k][0] = a[k][1] = _mm512_set1_ps(b ? b[o + k] : 0.0f);
+      const float *w0 = W + (size_t)o * I;
+      for (int i = 0; i < I; i++) {
+        const float *x = in + (size_t)i * ldi + n;
+        __m512 x0 = _mm512_loadu_ps(x), x1 = _mm512_loadu_ps(x + 16);
+        for (int k = 0; k < 8; k++) {
+          __m512 w = _mm512_set1_ps(w0[(size_t)k * I + i]);
+          a[k][0] = _mm512_fmadd_ps(w, x0, a[k][0]);
+          a[k][1] = _mm512_fmadd_ps(w, x1, a[k][1]);
+        }
+      }
+      for (int k = 0; k < 8; k++) {
+        _mm512_storeu_ps(out + (size_t)(o + k) * ldo + n, a[k][0]);
+        _mm512_storeu_ps(out + (size_t)(o + k) * ldo + n + 16, a[k][1]);
+      }
+    }
+    for (; o + 2 <= O; o += 2) {
+      __m512 a00 = _mm512_set1_ps(b ? b[o] : 0.0f), a01 = a00;
+      __m512 a10 = _mm512_set1_ps(b ? b[o + 1] : 0.0f), a11 = a10;
+      for (int i = 0; i < I; i++) {
+        const float *x = in + (size_t)i * ldi + n;
+        __m512 x0 = _mm512_loadu_ps(x), x1 = _mm512_loadu_ps(x + 16);
+        __m512 w0 = _mm512_set1_ps(W[(size_t)o * I + i]), w1 = _mm512_set1_ps(W[(size_t)(o + 1) * I + i]);
+        a00 = _mm512_fmadd_ps(w0, x0, a00);
+        a01 = _mm512_fmadd_ps(w0, x1, a01);
+        a10 = _mm512_fmadd_ps(w1, x0, a10);
+        a11 = _mm512_fmadd_ps(w1, x1, a11);
+      }
+      _mm512_storeu_ps(out + (size_t)o * ldo + n, a00);
+      _mm512_storeu_ps(out + (size_t)o * ldo + n + 16, a01);
+      _mm512_storeu_ps(out + (size_t)(o + 1) * ldo + n, a10);
+      _mm512_storeu_ps(out + (size_t)(o + 1) * ldo + n + 16, a11);
+    }
+    for (; o < O; o++) {
+      __m512 a0 = _mm512_set1_ps(b ? b[o] : 0.0f), a1 = a0;
+      for (int i = 0; i < I; i++) {
+        const float *x = in + (size_t)i * ldi + n;
+        __m512 w = _mm512_set1_ps(W[(size_t)o * I + i]);
+        a0 = _mm512_fmadd_ps(w, _mm512_loadu_ps(x), a0);
+        a1 = _mm512_fmadd_ps(w, _mm512_loadu_ps(x + 16), a1);
+      }
+      _mm512_storeu_ps(out + (size_t)o * ldo + n, a0);
+      _mm512_storeu_ps(out + (size_t)o * ldo + n + 16, a1);
+    }
+  }
+  for (; n < ns; n += 16) {
+    __mmask16 m = avx512_mask(ns - n);
+    int o = 0;
+    for (; o + 4 <= O; o += 4) {
+      __m512 a[4];
+      for (int k = 0; k < 4; k++) a[k] = _mm512_set1_ps(b ? b[o + k] : 0.0f);
+      for (int i = 0; i < I; i++) {
+        __m512 x = _mm512_maskz_loadu_ps(m, in + (size_t)i * ldi + n);
+        for (int k = 0; k < 4; k++) a[k] = _mm512_fmadd_ps(_mm512_set1_ps(W[(size_t)(o + k) * I + i]), x, a[k]);
+      }
+      for (int k = 0; k < 4; k++) _mm512_mask_storeu_ps(out + (size_t)(o + k) * ldo + n, m, a[k]);
+    }
+    for (; o < O; o++) {
+      __m512 a = _mm512_set1_ps(b ? b[o] : 0.0f);
+      for (int i = 0; i < I; i++)
+        a = _mm512_fmadd_ps(_mm512_set1_ps(W[(size_t)o * I + i]), _mm512_maskz_loadu_ps(m, in + (size_t)i * ldi + n), a);
+      _mm512_mask_storeu_ps(out + (size_t)o * ldo + n, m, a);
+    }
+  }
+}
+
+T_AVX512 static void bwdw_avx512(int O, int I, const float *dout, size_t ldd, const float *in, size_t ldi, size_t ns,
+                                 float *dW, float *db) {
+  int o = 0;
+  /* 4 outputs x 4 inputs = 16 accumulators over the samples. */
+  for (; o + 4 <= O; o += 4) {
+    const float *d0 = dout + (size_t)o * ldd;
+    int i = 0;
+    for (; i + 4 <= I; i += 4) {
+      __m512 a[4][4];
+      for (int p = 0; p < 4; p++)
+        for (int q = 0; q < 4; q++) a[p][q] = _mm512_setzero_ps();
+      const float *x0 = in + (size_t)i * ldi;
+      for (size_t n = 0; n < ns; n += 16) {
+        __mmask16 m = avx512_mask(ns - n);
+        __m512 e[4], xs[4];
+        for (int p = 0; p < 4; p++) e[p] = _mm512_maskz_loadu_ps(m, d0 + (size_t)p * ldd + n);
+        for (int q = 0; q < 4; q++) xs[q] = _mm512_maskz_loadu_ps(m, x0 + (size_t)q * ldi + n);
+        for (int p = 0; p < 4; p++)
+          for (int q = 0; q < 4; q++) a[p][q] = _mm512_fmadd_ps(e[p], xs[q], a[p][q]);
+      }
+      for (int p = 0; p < 4; p++)
+        for (int q = 0; q < 4; q++) dW[(size_t)(o + p) * I + i + q] += _mm512_reduce_add_ps(a[p][q]);
+    }
+    for (; i < I; i++) {
+      __m512 a[4];
+      for (int p = 0; p < 4; p++) a[p] = _mm512_setzero_ps();
+      const float *x = in + (size_t)i * ldi;
+      for (size_t n = 0; n < ns; n += 16) {
+        __mmask16 m = avx512_mask(ns - n);
+        __m512 xv = _mm512_maskz_loadu_ps(m, x + n);
+        for (int p = 0; p < 4; p++) a[p] = _mm512_fmadd_ps(_mm512_maskz_loadu_ps(m, d0 + (size_t)p * ldd + n), xv, a[p]);
+      }
+      for (int p = 0; p < 4; p++) dW[(size_t)(o + p) * I + i] += _mm512_reduce_add_ps(a[p]);
+    }
+  }
+  for (; o < O; o++) {
+    const float *d0 = dout + (size_t)o * ldd;
+    int i = 0;
+    for (; i + 4 <= I; i += 4) {
+      __m512 a[4];
+      for (int q = 0; q < 4; q++) a[q] = _mm512_setzero_ps();
+      for (size_t n = 0; n < ns; n += 16) {
+        __mmask16 m = avx512_mask(ns - n);
+        __m512 e = _mm512_maskz_loadu_ps(m, d0 + n);
+        for (int q = 0; q < 4; q++) a[q] = _mm512_fmadd_ps(e, _mm512_maskz_loadu_ps(m, in + (size_t)(i + q) * ldi + n), a[q]);
+      }
+      for (int q = 0; q < 4; q++) dW[(size_t)o * I + i + q] += _mm512_reduce_add_ps(a[q]);
+    }
+    for (; i < I; i++) {
+      __m512 a = _mm512_setzero_ps();
+      for (size_t n = 0; n < ns; n += 16) {
+        __mmask16 m = avx512_mask(ns - n);
+        a = _mm512_fmadd_ps(_mm512_maskz_loadu_ps(m, d0 + n), _mm512_maskz_loadu_ps(m, in + (size_t)i * ldi + n), a);
+      }
+      dW[(size_t)o * I + i] += _mm512_reduce_add_ps(a);
+    }
+  }
+  if (db)
+    for (o = 0; o < O; o++) {
+      __m512 a = _mm512_setzero_ps();
+      for (size_t n = 0; n < ns; n += 16) a = _mm512_add_ps(a, _mm512_maskz_loadu_ps(avx512_mask(ns - n), dout + (size_t)o * ldd + n));
+      db[o] += _mm512_reduce_add_ps(a);
+    }
+}
+#endif /* ST_X86 */
+
+/* ---------------------------------------------------------------- dispatch */
+
+st_simd_level st_mlp_effective_level(st_simd_level want) {
+  st_simd_level hw = st_cpu_simd_hw();
+  return want < hw ? want : hw;
+}
+
+void st_layer_fwd(st_simd_level level, int O, int I, const float *W, const float *b, const float *in, size_t ldi,
+                  float *out, size_t ldo, size_t ns) {
+  if (ns == 0) return;
+#ifdef ST_X86
+  level = st_mlp_effective_level(level);
+  if (level == ST_SIMD_AVX512) return fwd_avx512(O, I, W, b, in, ldi, out, ldo, ns);
+  if (level == ST_SIMD_AVX2) return fwd_avx2(O, I, W, b, in, ldi, out, ldo, ns);
+#else
+  (void)level;
+#endif
+  fwd_scalar(O, I, W, b, in, ldi, out, ldo, ns);
+}
+
+void st_layer_bwd_w(st_simd_level level, int O, int I, const float *dout, size_t ldd, const float *in, size_t ldi,
+                    size_t ns, float *dW, float *db) {
+  if (ns == 0) return;
+#ifdef ST_X86
+  level = st_mlp_effective_level(level);
+  if (level == ST_SIMD_AVX512) return bwdw_avx512(O, I, dout, ldd, in, ldi, ns, dW, db);
+  if (level == ST_SIMD_AVX2) return bwdw_avx2(O, I, dout, ldd, in, ldi, ns, dW, db);
+#else
+  (void)level;
+#endif
+  bwdw_scalar(O, I, dout, ldd, in, ldi, ns, dW, db);
+}
+
+void st_transpose(int O, int I, const float *W, float *Wt) {
+  for (int o = 0; o < O; o++)
+    for (int i = 0; i < I; i++) Wt[(size_t)i * O + o] = W[(size_t)o * I + i];
+}
+
+/* ---------------------------------------------------------------- double reference */
+
+void st_layer_fwd_f64(int O, int I, const double *W, const double *b, const double *in, size_t ldi, double *out,
+                      size_t ldo, size_t ns) {
+  for (int o = 0; o < O; o++)
+    for (size_t n = 0; n < ns; n++) {
+      double s = b ? b[o] : 0.0;
+      for (int i = 0; i < I; i++) s += W[(size_t)o * I + i] * in[(size_t)i * ldi + n];
+      out[(size_t)o * ldo + n] = s;
+    }
+}
+
+void st_layer_bwd_f64(int O, int I, const double *W, const double *dout, size_t ldd, const double *in, size_t ldi,
+                      size_t ns, double *dW, double *db, double *din) {
+  for (int o = 0; o < O; o++)
+    for (size_t n = 0; n < ns; n++) {
+      double d = dout[(size_t)o * ldd + n];
+      for (int i = 0; i < I; i++) dW[(size_t)o * I + i] += d * in[(size_t)i * ldi + n];
+      if (db) db[o] += d;
+    }
+  if (din)
+    for (int i = 0; i < I; i++)
+      for (size_t n = 0; n < ns; n++) {
+        double s = 0.0;
+        for (int o = 0; o < O; o++) s += W[(size_t)o * I + i] * dout[(size_t)o * ldd + n];
+        din[(size_t)i * ldi + n] = s;
+      }
+}

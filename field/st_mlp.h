@@ -1,0 +1,69 @@
+/* Dense-layer kernels and activations for the field MLPs.
+ *
+ * Layout: activations are struct-of-arrays, channel c of sample n at
+ * x[c * ld + n] (samples contiguous), weights row-major W[o * I + i].  Each
+ * kernel exists as a scalar reference, an AVX2+FMA and an AVX-512 variant;
+ * the `level` argument picks one (capped by what the hardware has), so tests
+ * can compare the paths directly.  The *_f64 kernels are a double-precision
+ * reference of the same formulas, used by the gradient tests only. */
+#ifndef ST_MLP_H
+#define ST_MLP_H
+
+#include <math.h>
+#include <stddef.h>
+
+#include "core/st_cpu.h"
+
+#ifdef __cplusplus
+extern "C" {
+#endif
+
+/* out[o][n] = b[o] + sum_i W[o][i] in[i][n] for n < ns (b may be NULL = 0).
+ * The backward data pass d_in = W^T d_out is the same kernel on W^T. */
+void st_layer_fwd(st_simd_level level, int O, int I, const float *W, const float *b, const float *in, size_t ldi,
+                  float *out, size_t ldo, size_t ns);
+/* dW[o][i] += sum_n d_out[o][n] in[i][n];  db[o] += sum_n d_out[o][n] (db may be NULL).
+ * Sums run in a fixed order for a given level and ns. */
+void st_layer_bwd_w(st_simd_level level, int O, int I, const float *dout, size_t ldd, const float *in, size_t ldi,
+                    size_t ns, float *dW, float *db);
+/* Transposes W[O][I] into Wt[I][O]. */
+void st_transpose(int O, int I, const float *W, float *Wt);
+
+void st_layer_fwd_f64(int O, int I, const double *W, const double *b, const double *in, size_t ldi, double *out,
+                      size_t ldo, size_t ns);
+void st_layer_bwd_f64(int O, int I, const double *W, const double *dout, size_t ldd, const double *in, size_t ldi,
+                      size_t ns, double *dW, double *db, double *din /* may be NULL */);
+
+/* The level the dispatcher really runs for a request (min of it and the hardware). */
+st_simd_level st_mlp_effective_level(st_simd_level want);
+
+/* Activations.  softplus(x) = max(x,0) + log1p(exp(-|x|)): never overflows,
+ * exact to rounding for large |x|.  Its derivative is sigmoid(x). */
+static inline float st_softplusf(float x) { return fmaxf(x, 0.0f) + log1pf(expf(-fabsf(x))); }
+static inline double st_softplus(double x) { return fmax(x, 0.0) + log1p(exp(-fabs(x))); }
+/* sigmoid without overflow: exp of a non-positive argument only. */
+static inline float st_sigmoidf(float x) {
+  float e = expf(-fabsf(x));
+  return x >= 0 ? 1.0f / (1.0f + e) : e / (1.0f + e);
+}
+static inline double st_sigmoid(double x) {
+  double e = exp(-fabs(x));
+  return x >= 0 ? 1.0 / (1.0 + e) : e / (1.0 + e);
+}
+/* trunc_exp (instant-ngp): sigma = exp(clamp(x, -ST_TRUNC_EXP_MAX, ST_TRUNC_EXP_MAX)),
+ * and the gradient used in backward is that same clamped exponential, so a
+ * saturated density can still come back.  exp(15) = 3.3e6 per normalised unit
+ * is opaque over any sample interval longer than ~1e-5 yet sigma * delta * (a
+ * few thousand samples) stays far from float overflow. */
+#define ST_TRUNC_EXP_MAX 15.0f
+static inline float st_trunc_expf(float x) {
+  return expf(fminf(fmaxf(x, -ST_TRUNC_EXP_MAX), ST_TRUNC_EXP_MAX));
+}
+static inline double st_trunc_exp(double x) {
+  return exp(fmin(fmax(x, -(double)ST_TRUNC_EXP_MAX), (double)ST_TRUNC_EXP_MAX));
+}
+
+#ifdef __cplusplus
+}
+#endif
+#endif
