@@ -37,6 +37,15 @@ int st_undistort_camera(const st_camera *cam, const st_undistort_opts *opts, st_
   double fx, fy, cx, cy;
   st_camera_intrinsics(cam, &fx, &fy, &cx, &cy);
   const double w = (double)cam->width, h = (double)cam->height;
+  if (cam->model_id == ST_CAM_SIMPLE_PINHOLE || cam->model_id == ST_CAM_PINHOLE) {
+    /* COLMAP 3.8 passes pinhole cameras through unchanged (the border rule
+     * would crop a pixel through its half-pixel asymmetry). */
+    st_camera o = {0};
+    o.camera_id = cam->camera_id, o.model_id = ST_CAM_PINHOLE, o.width = cam->width, o.height = cam->height;
+    o.params[0] = fx, o.params[1] = fy, o.params[2] = cx, o.params[3] = cy;
+    *out = o;
+    return ST_OK;
+  }
   if (!(cx > 0 && cx < w && cy > 0 && cy < h))
     return st_error_set(ST_ERR_RANGE, "undistort: camera %u: principal point (%g, %g) outside the %gx%g image",
                         cam->camera_id, cx, cy, w, h);
@@ -45,30 +54,33 @@ int st_undistort_camera(const st_camera *cam, const st_undistort_opts *opts, st_
   double left_in = -INFINITY, left_out = INFINITY, right_in = INFINITY, right_out = -INFINITY;
   double top_in = -INFINITY, top_out = INFINITY, bot_in = INFINITY, bot_out = -INFINITY;
   double p[2];
-  /* The image edges themselves (u = 0 and u = w), sampled once per pixel. */
-  for (uint64_t j = 0; j <= cam->height; j++) {
-    const double v = (double)j;
-    if (border_point(cam, fx, fy, cx, cy, 0, v, p)) left_in = fmax(left_in, p[0]), left_out = fmin(left_out, p[0]);
+  /* Border pixel centres, as COLMAP samples them. */
+  for (uint64_t j = 0; j < cam->height; j++) {
+    const double v = (double)j + 0.5;
+    if (border_point(cam, fx, fy, cx, cy, 0.5, v, p)) left_in = fmax(left_in, p[0]), left_out = fmin(left_out, p[0]);
     else left_out = -INFINITY;
-    if (border_point(cam, fx, fy, cx, cy, w, v, p)) right_in = fmin(right_in, p[0]), right_out = fmax(right_out, p[0]);
+    if (border_point(cam, fx, fy, cx, cy, w - 0.5, v, p))
+      right_in = fmin(right_in, p[0]), right_out = fmax(right_out, p[0]);
     else right_out = INFINITY;
   }
-  for (uint64_t i = 0; i <= cam->width; i++) {
-    const double u = (double)i;
-    if (border_point(cam, fx, fy, cx, cy, u, 0, p)) top_in = fmax(top_in, p[1]), top_out = fmin(top_out, p[1]);
+  for (uint64_t i = 0; i < cam->width; i++) {
+    const double u = (double)i + 0.5;
+    if (border_point(cam, fx, fy, cx, cy, u, 0.5, p)) top_in = fmax(top_in, p[1]), top_out = fmin(top_out, p[1]);
     else top_out = -INFINITY;
-    if (border_point(cam, fx, fy, cx, cy, u, h, p)) bot_in = fmin(bot_in, p[1]), bot_out = fmax(bot_out, p[1]);
+    if (border_point(cam, fx, fy, cx, cy, u, h - 0.5, p)) bot_in = fmin(bot_in, p[1]), bot_out = fmax(bot_out, p[1]);
     else bot_out = INFINITY;
   }
   if (!(left_in < cx && right_in > cx && top_in < cy && bot_in > cy))
     return st_error_set(ST_ERR_RANGE, "undistort: camera %u (%s): image borders do not unproject around the principal point",
                         cam->camera_id, st_camera_model_name(cam->model_id));
-  /* Ratio of old to new half-extent on each side; the tight rule takes the
-   * side that shrinks most so that both new edges lie inside the source. */
-  const double sx_tight = fmax(cx / (cx - left_in), (w - cx) / (right_in - cx));
-  const double sy_tight = fmax(cy / (cy - top_in), (h - cy) / (bot_in - cy));
-  const double sx_loose = fmin(cx / (cx - left_out), (w - cx) / (right_out - cx));
-  const double sy_loose = fmin(cy / (cy - top_out), (h - cy) / (bot_out - cy));
+  /* Ratio of old to new half-extent on each side, with COLMAP's exact
+   * (slightly asymmetric: cx on the left, w - 0.5 - cx on the right)
+   * formulas so the cameras match `colmap image_undistorter` to the bit; the
+   * tight rule takes the side that shrinks most. */
+  const double sx_tight = fmax(cx / (cx - left_in), (w - 0.5 - cx) / (right_in - cx));
+  const double sy_tight = fmax(cy / (cy - top_in), (h - 0.5 - cy) / (bot_in - cy));
+  const double sx_loose = fmin(cx / (cx - left_out), (w - 0.5 - cx) / (right_out - cx));
+  const double sy_loose = fmin(cy / (cy - top_out), (h - 0.5 - cy) / (bot_out - cy));
   /* Scale of the new image relative to the old one: 1 / (shrink ratio). */
   const double b = opts->blank_pixels;
   double scale_x = 1.0 / (sx_loose * b + sx_tight * (1 - b));
@@ -80,8 +92,8 @@ int st_undistort_camera(const st_camera *cam, const st_undistort_opts *opts, st_
   st_camera o = {0};
   o.camera_id = cam->camera_id;
   o.model_id = ST_CAM_PINHOLE;
-  o.width = (uint64_t)fmax(1.0, round(scale_x * w));
-  o.height = (uint64_t)fmax(1.0, round(scale_y * h));
+  o.width = (uint64_t)fmax(1.0, scale_x * w); /* truncation, as COLMAP */
+  o.height = (uint64_t)fmax(1.0, scale_y * h);
   o.params[0] = fx;
   o.params[1] = fy;
   o.params[2] = cx * (double)o.width / w;

@@ -1,21 +1,27 @@
 /* Undistortion of a COLMAP camera to a PINHOLE camera, and image resampling.
  *
- * Camera rule (COLMAP's image_undistorter, UndistortCamera): the PINHOLE
- * camera keeps the focal lengths fx, fy of the distorted camera; the image
- * size is scaled per axis and the principal point scaled with it.  The four
- * borders of the distorted image are sampled at every pixel, unprojected with
- * the distorted model and projected with (fx, fy, cx, cy) and no distortion.
- * With blank_pixels = 0 the new image border is put at the innermost of these
- * curves on each axis, so every undistorted pixel has a source pixel (no
- * blank borders, some pixels of the source cropped); blank_pixels = 1 puts it
- * at the outermost, keeping every source pixel at the price of blank
- * borders; values between interpolate the scale as COLMAP does.  Scales are
- * clamped to [min_scale, max_scale].  Border pixels whose rays do not reach
- * the image plane (fisheye beyond 90 deg) count as infinitely far out, so
- * they never limit the blank-free crop.  A PINHOLE input gives itself.
+ * Camera rule: exactly COLMAP 3.8's image_undistorter (UndistortCamera), so
+ * the cameras equal what `colmap image_undistorter` writes (checked against
+ * the binary in tests/test_undistort.c).  The PINHOLE camera keeps the focal
+ * lengths fx, fy; SIMPLE_PINHOLE/PINHOLE inputs pass through unchanged.  For
+ * the others the border pixel centres of the distorted image ((0.5, y+0.5),
+ * (w-0.5, y+0.5), (x+0.5, 0.5), (x+0.5, h-0.5)) are unprojected and
+ * projected with (fx, fy, cx, cy) and no distortion, giving per border the
+ * innermost and outermost undistorted coordinate.  The per-axis shrink ratio
+ * is, e.g. for x, max(cx / (cx - left_inner), (w - 0.5 - cx) / (right_inner
+ * - cx)) for no blank pixels (blank_pixels = 0, the default: every
+ * undistorted pixel has a source, some source pixels are cropped) and the
+ * min over the outermost values for blank_pixels = 1 (every source pixel
+ * kept, blank borders); values between interpolate.  scale = 1 / ratio is
+ * clamped to [min_scale, max_scale], new size = max(1, floor(scale * size))
+ * and the principal point is scaled by new size / old size.  Border pixels
+ * whose rays do not reach the image plane (fisheye beyond 90 deg) count as
+ * infinitely far out, so they never limit the blank-free crop (COLMAP
+ * itself has no such case).
  *
  * Maps are computed in C with st_camera_project/unproject; the resampling is
- * cv::remap (bilinear, zero outside the source) in st_undistort_cv.cpp. */
+ * cv::remap (bilinear, zero outside the source; OpenCV quantises the
+ * sample positions to 1/32 px) in st_undistort_cv.cpp. */
 #ifndef ST_UNDISTORT_H
 #define ST_UNDISTORT_H
 

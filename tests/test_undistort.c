@@ -1,6 +1,8 @@
 /* Undistortion to a pinhole camera: chosen camera, maps, and the resampled
  * image against a direct rendering through the pinhole camera. */
 #include <math.h>
+#include <stdint.h>
+#include <stdio.h>
 #include <stdlib.h>
 #include <string.h>
 
@@ -52,13 +54,14 @@ static void check_against_pinhole(const st_camera *dist, double max_tol, double 
   for (size_t i = 0; i < w * h; i++)
     if (!(mu[i] >= 0 && mu[i] <= (float)dist->width && mv[i] >= 0 && mv[i] <= (float)dist->height)) outside++;
   CHECK_MSG(outside == 0, "%zu of %zu undistorted pixels have no source", outside, w * h);
-  /* ... and the crop is tight: some border pixel sources lie within 1.5 px
-   * of the source border on each side. */
+  /* ... and the crop is tight: some border pixel sources lie within 2.5 px
+   * of the source border (COLMAP's rule samples border pixel centres and
+   * truncates the size, which costs up to ~1.5 px). */
   double minu = 1e9, maxu = -1e9, minv = 1e9, maxv = -1e9;
   for (size_t i = 0; i < w * h; i++)
     minu = fmin(minu, mu[i]), maxu = fmax(maxu, mu[i]), minv = fmin(minv, mv[i]), maxv = fmax(maxv, mv[i]);
-  CHECK(minu < 1.5 || maxu > dist->width - 1.5);
-  CHECK(minv < 1.5 || maxv > dist->height - 1.5);
+  CHECK(minu < 2.5 || maxu > dist->width - 2.5);
+  CHECK(minv < 2.5 || maxv > dist->height - 2.5);
 
   float *src = render(dist, 3), *ref = render(&pin, 3);
   float *out = malloc(sizeof(float) * w * h * 3);
@@ -111,16 +114,19 @@ ST_TEST(blank_pixels_option) {
   o.blank_pixels = 1;
   CHECK_OK(st_undistort_camera(&c, &o, &loose));
   CHECK(loose.width > tight.width && loose.height > tight.height);
-  /* With blank_pixels = 1 every source border pixel lands inside. */
-  for (int k = 0; k <= 320; k += 8) {
-    const double pts[4][2] = {{k, 0}, {k, 240}, {0, k * 0.75}, {320, k * 0.75}};
+  /* With blank_pixels = 1 every source border pixel centre lands inside
+   * (to the half pixel that COLMAP's asymmetric rule leaves). */
+  double excess = 0;
+  for (int k = 0; k < 320; k += 4) {
+    const double pts[4][2] = {{k + 0.5, 0.5}, {k + 0.5, 239.5}, {0.5, k * 0.75 + 0.5}, {319.5, k * 0.75 + 0.5}};
     for (int q = 0; q < 4; q++) {
       double d[3], uv[2];
       CHECK_OK(st_camera_unproject(&c, pts[q], d));
       CHECK_OK(st_camera_project(&loose, d, uv));
-      CHECK(uv[0] >= -0.51 && uv[0] <= loose.width + 0.51 && uv[1] >= -0.51 && uv[1] <= loose.height + 0.51);
+      excess = fmax(excess, fmax(fmax(-uv[0], uv[0] - loose.width), fmax(-uv[1], uv[1] - loose.height)));
     }
   }
+  CHECK_MSG(excess < 0.05, "source border %.3f px outside the loose image", excess);
   o.max_scale = 1.0;
   CHECK_OK(st_undistort_camera(&c, &o, &loose));
   CHECK(loose.width == 320 && loose.height == 240);
@@ -152,9 +158,135 @@ ST_TEST(bad_input_rejected) {
   st_camera pin;
   c.params[0] = -1;
   CHECK(st_undistort_camera(&c, NULL, &pin) == ST_ERR_RANGE);
-  c.params[0] = 60, c.params[2] = 100; /* principal point outside */
-  CHECK(st_undistort_camera(&c, NULL, &pin) == ST_ERR_RANGE);
+  st_camera r = make_cam(ST_CAM_SIMPLE_RADIAL, 64, 48, (double[]){60, 100, 24, -0.1}); /* principal point outside */
+  CHECK(st_undistort_camera(&r, NULL, &pin) == ST_ERR_RANGE);
+  c.params[0] = 60;
   float px = 0;
   c.params[2] = 31.5;
   CHECK(st_undistort_image(&c, &c, &px, 0, &px) == ST_ERR_ARG);
+}
+
+/* ---- against the real colmap binary ------------------------------------ */
+
+static const char *colmap_bin(void) {
+  const char *b = getenv("COLMAP_BIN");
+  return b && *b ? b : "colmap";
+}
+
+static int write_pgm(const char *path, int w, int h, const unsigned char *g) {
+  FILE *f = fopen(path, "wb");
+  if (!f) return -1;
+  fprintf(f, "P5\n%d %d\n255\n", w, h);
+  size_t n = fwrite(g, 1, (size_t)w * h, f);
+  return fclose(f) == 0 && n == (size_t)w * h ? 0 : -1;
+}
+
+/* Reads a binary PGM/PPM (P5/P6, maxval 255) as grey (first channel). */
+static unsigned char *read_pnm(const char *path, int *w, int *h) {
+  FILE *f = fopen(path, "rb");
+  if (!f) return NULL;
+  char magic[3] = {0};
+  int maxv = 0;
+  if (fscanf(f, "%2s %d %d %d", magic, w, h, &maxv) != 4 || maxv != 255 || fgetc(f) == EOF ||
+      (strcmp(magic, "P5") && strcmp(magic, "P6"))) {
+    fclose(f);
+    return NULL;
+  }
+  const int nc = magic[1] == '6' ? 3 : 1;
+  unsigned char *raw = malloc((size_t)*w * *h * nc), *g = malloc((size_t)*w * *h);
+  if (fread(raw, 1, (size_t)*w * *h * nc, f) != (size_t)*w * *h * nc) {
+    free(raw), free(g), fclose(f);
+    return NULL;
+  }
+  for (size_t i = 0; i < (size_t)*w * *h; i++) g[i] = raw[i * nc];
+  free(raw);
+  fclose(f);
+  return g;
+}
+
+ST_TEST(agrees_with_colmap_image_undistorter) {
+  const char *dir = st_test_tmpdir("colmap_undistort");
+  char path[4200];
+  enum { W = 200, H = 150, NCAM = 4 };
+  st_camera cams[NCAM] = {
+      make_cam(ST_CAM_OPENCV, W, H, (double[]){160, 163, 101, 74, -0.2, 0.05, 0.001, -0.001}),
+      make_cam(ST_CAM_OPENCV_FISHEYE, W, H, (double[]){120, 121, 99.5, 75.5, 0.05, -0.01, 0.001, 0}),
+      make_cam(ST_CAM_RADIAL, W, H, (double[]){150, 100, 75, 0.1, -0.02}),
+      make_cam(ST_CAM_FULL_OPENCV, W, H, (double[]){160, 160, 100, 75, -0.1, 0.02, 0, 0, 0.001, 0.05, 0, 0}),
+  };
+  snprintf(path, sizeof path, "%s/images", dir);
+  CHECK(st_test_system("mkdir -p '%s/images' '%s/sparse'", dir, dir) == 0);
+  /* smooth grey pattern so that both resamplers agree to a grey level or so */
+  unsigned char *g = malloc(W * H);
+  for (int j = 0; j < H; j++)
+    for (int i = 0; i < W; i++)
+      g[j * W + i] = (unsigned char)lround(128 + 100 * sin(0.21 * (i + 0.5)) * cos(0.17 * (j + 0.5)));
+  FILE *fc, *fi;
+  snprintf(path, sizeof path, "%s/sparse/cameras.txt", dir);
+  fc = fopen(path, "w");
+  snprintf(path, sizeof path, "%s/sparse/images.txt", dir);
+  fi = fopen(path, "w");
+  CHECK(fc && fi);
+  if (!fc || !fi) return;
+  for (int k = 0; k < NCAM; k++) {
+    cams[k].camera_id = (uint32_t)(k + 1);
+    fprintf(fc, "%d %s %d %d", k + 1, st_camera_model_name(cams[k].model_id), W, H);
+    for (int q = 0; q < st_camera_model_num_params(cams[k].model_id); q++) fprintf(fc, " %.17g", cams[k].params[q]);
+    fprintf(fc, "\n");
+    fprintf(fi, "%d 1 0 0 0 0 0 0 %d im%d.pgm\n\n", k + 1, k + 1, k);
+    snprintf(path, sizeof path, "%s/images/im%d.pgm", dir, k);
+    CHECK(write_pgm(path, W, H, g) == 0);
+  }
+  fclose(fc), fclose(fi);
+  snprintf(path, sizeof path, "%s/sparse/points3D.txt", dir);
+  fclose(fopen(path, "w"));
+  int rc = st_test_system("cd '%s' && '%s' image_undistorter --image_path images --input_path sparse --output_path out "
+                          "--output_type COLMAP > log.txt 2>&1",
+                          dir, colmap_bin());
+  CHECK_MSG(rc == 0, "colmap image_undistorter failed (%d), see %s/log.txt", rc, dir);
+  /* cameras.bin: u64 count, then (i32 id, i32 model, u64 w, u64 h, 4 doubles) */
+  snprintf(path, sizeof path, "%s/out/sparse/cameras.bin", dir);
+  FILE *f = fopen(path, "rb");
+  CHECK(f != NULL);
+  uint64_t n = 0;
+  CHECK(f && fread(&n, 8, 1, f) == 1 && n == NCAM);
+  for (uint64_t r = 0; f && r < n; r++) {
+    int32_t id, model;
+    uint64_t cw, ch;
+    double p[4];
+    CHECK(fread(&id, 4, 1, f) == 1 && fread(&model, 4, 1, f) == 1 && fread(&cw, 8, 1, f) == 1 &&
+          fread(&ch, 8, 1, f) == 1 && fread(p, 8, 4, f) == 4);
+    CHECK(id >= 1 && id <= NCAM && model == ST_CAM_PINHOLE);
+    if (id < 1 || id > NCAM) break;
+    st_camera ours;
+    CHECK_OK(st_undistort_camera(&cams[id - 1], NULL, &ours));
+    CHECK_MSG(ours.width == cw && ours.height == ch, "%s: ours %llux%llu, colmap %llux%llu",
+              st_camera_model_name(cams[id - 1].model_id), (unsigned long long)ours.width,
+              (unsigned long long)ours.height, (unsigned long long)cw, (unsigned long long)ch);
+    for (int q = 0; q < 4; q++) CHECK_NEAR(ours.params[q], p[q], 1e-9 * fabs(p[q]));
+    /* the undistorted image, pixel by pixel away from the border */
+    snprintf(path, sizeof path, "%s/out/images/im%d.pgm", dir, id - 1);
+    int cwi = 0, chi = 0;
+    unsigned char *cg = read_pnm(path, &cwi, &chi);
+    CHECK_MSG(cg != NULL, "cannot read %s", path);
+    if (!cg || (uint64_t)cwi != ours.width || (uint64_t)chi != ours.height) {
+      free(cg);
+      continue;
+    }
+    float *src = malloc(sizeof(float) * W * H), *out = malloc(sizeof(float) * cwi * chi);
+    for (int i = 0; i < W * H; i++) src[i] = g[i];
+    CHECK_OK(st_undistort_image(&cams[id - 1], &ours, src, 1, out));
+    double worst = 0, sum = 0;
+    size_t cnt = 0;
+    for (int j = 2; j < chi - 2; j++)
+      for (int i = 2; i < cwi - 2; i++) {
+        const double e = fabs(out[j * cwi + i] - cg[j * cwi + i]);
+        worst = fmax(worst, e), sum += e, cnt++;
+      }
+    CHECK_MSG(worst <= 3.0 && sum / cnt < 0.6, "%s: vs colmap image max %.2f mean %.3f grey levels",
+              st_camera_model_name(cams[id - 1].model_id), worst, sum / cnt);
+    free(src), free(out), free(cg);
+  }
+  if (f) fclose(f);
+  free(g);
 }
