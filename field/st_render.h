@@ -67,6 +67,38 @@ int st_render_backward(const st_render_input *in, const float *d_rgb, float prio
 /* Transmittance prior value and derivative for one T (exposed for tests). */
 double st_prior_value(double T, double *dP_dT);
 
+/* Notes on the calls above (docs/rendering.md has the derivation):
+ * - Samples of ray r are ray_start[r] .. ray_start[r+1]-1; intervals must
+ *   satisfy 0 <= t0 <= t1, t0 >= the previous t1, finite; sigma >= 0 (+inf
+ *   allowed), colours finite, sigma_bs/sigma_attn finite >= 0, c_med finite,
+ *   far >= 0 or +inf (far below the last t1 means no medium after it).
+ *   Anything else returns ST_ERR_NUMERIC (NaN) or ST_ERR_RANGE, naming the
+ *   ray and sample, and the outputs are then unspecified.
+ * - Per ray everything is accumulated in double; outputs are rounded once.
+ * - backward: every gradient output is written (not accumulated); any may be
+ *   NULL; d_rgb may be NULL (prior only).  *prior_loss (may be NULL) is the
+ *   prior's contribution to L, prior_weight * mean_i P(T_i), the mean over
+ *   all samples of the batch; prior_weight == 0 skips the prior entirely.
+ *   The medium gradient of sigma_bs is 0 where sigma_bs == 0 and far is
+ *   infinite (the rendered value jumps there; the limit is unbounded). */
+
+/* Double-precision twins of the calls above, for finite-difference tests and
+ * as a reference: the same code path (the float calls convert per value). */
+typedef struct {
+  size_t nrays;
+  const int64_t *ray_start;
+  const double *t0, *t1, *sigma, *r, *g, *b, *med, *far;
+} st_render_input_d;
+typedef struct {
+  double *rgb, *clean, *direct, *backscatter, *trans, *depth, *depth_median, *opacity;
+} st_render_output_d;
+typedef struct {
+  double *d_sigma, *d_r, *d_g, *d_b, *d_med;
+} st_render_grads_d;
+int st_render_forward_d(const st_render_input_d *in, st_render_output_d *out);
+int st_render_backward_d(const st_render_input_d *in, const double *d_rgb, double prior_weight, st_render_grads_d *grads,
+                         double *prior_loss);
+
 #ifdef __cplusplus
 }
 #endif

@@ -1,0 +1,425 @@
+/* Volume rendering with the medium (paper eq. 22), forward and backward.
+ *
+ * One per-ray core serves the float and the double API: inputs are read
+ * through ld() and outputs written through st(), which convert per value, and
+ * everything in between is double.  So the production float path and the
+ * double path used by the finite-difference tests are literally the same
+ * arithmetic, and accumulating in double costs nothing measurable next to the
+ * exp() calls.  docs/rendering.md has the equations and the derivation of the
+ * backward pass. */
+#include "field/st_render.h"
+
+#include <math.h>
+#include <omp.h>
+#include <stdlib.h>
+#include <string.h>
+
+#include "core/st_error.h"
+#include "field/st_field.h"
+
+#define LN2 0.69314718055994530942
+
+/* ------------------------------------------------------------------ */
+/* generic element access                                              */
+
+typedef struct {
+  int dbl; /* 1: arrays are double, 0: float */
+  size_t nrays;
+  const int64_t *ray_start;
+  const void *t0, *t1, *sigma, *c[3], *med, *far;
+} gin;
+
+typedef struct {
+  void *rgb, *clean, *direct, *backscatter, *trans, *depth, *median, *opacity;
+} gout;
+
+typedef struct {
+  void *d_sigma, *d_c[3], *d_med;
+} ggrad;
+
+static inline double ld(const void *p, int64_t i, int dbl) {
+  return dbl ? ((const double *)p)[i] : (double)((const float *)p)[i];
+}
+static inline void st(void *p, int64_t i, double v, int dbl) {
+  if (!p) return;
+  if (dbl)
+    ((double *)p)[i] = v;
+  else
+    ((float *)p)[i] = (float)v;
+}
+
+/* ------------------------------------------------------------------ */
+/* closed-form medium pieces                                           */
+
+/* e^{-sb p} - e^{-sb (p+L)} written as e^{-sb p} (-expm1(-sb L)): exact for
+ * tiny L, and for L = +inf it is e^{-sb p} without ever forming inf * 0.
+ * sb == 0 means no medium at all: the piece is 0 even for L = inf. */
+static inline double med_seg(double sb, double p, double L) {
+  if (!(sb > 0.0) || !(L > 0.0)) return 0.0;
+  return exp(-sb * p) * -expm1(-sb * L);
+}
+
+/* d/d sb of med_seg: e^{-sb p} (L e^{-sb L} - p (1 - e^{-sb L})).  With
+ * L = inf the first term vanishes for sb > 0; at sb == 0 the value jumps from
+ * 0 to e^0 (no finite derivative), we return 0 there. */
+static inline double med_seg_dsb(double sb, double p, double L) {
+  if (!(L > 0.0)) return 0.0;
+  if (isinf(L)) return sb > 0.0 ? -p * exp(-sb * p) : 0.0;
+  return exp(-sb * p) * (L * exp(-sb * L) - p * -expm1(-sb * L));
+}
+
+/* tau = sigma delta, with delta == 0 giving 0 even for sigma = inf. */
+static inline double tau_of(double sigma, double delta) { return (delta > 0.0 && sigma > 0.0) ? sigma * delta : 0.0; }
+
+/* ------------------------------------------------------------------ */
+/* the transmittance prior                                             */
+
+/* P(T) = -log(6 e^{-|1-T|/0.1} + e^{-|T|/0.1}) as a log-sum-exp of
+ * x1 = log 6 - 10|1-T| and x2 = -10|T|.  Subgradient: sign(0) = +1 for both
+ * kinks, i.e. at T = 0 and T = 1 the derivative is the one-sided limit from
+ * inside [0,1], where every real transmittance lies. */
+double st_prior_value(double T, double *dP_dT) {
+  const double log6 = 1.79175946922805500081;
+  double u = 1.0 - T;
+  double s1 = u >= 0.0 ? 1.0 : -1.0, s2 = T >= 0.0 ? 1.0 : -1.0;
+  double x1 = log6 - 10.0 * fabs(u), x2 = -10.0 * fabs(T);
+  double m = x1 > x2 ? x1 : x2, lo = x1 > x2 ? x2 : x1;
+  double lse = m + log1p(exp(lo - m));
+  if (dP_dT) {
+    double p1 = exp(x1 - lse), p2 = exp(x2 - lse);
+    /* dx1/dT = 10 sign(1-T), dx2/dT = -10 sign(T) */
+    *dP_dT = -10.0 * (p1 * s1 - p2 * s2);
+  }
+  return -lse;
+}
+
+/* ------------------------------------------------------------------ */
+/* validation                                                          */
+
+typedef struct {
+  int code;        /* 0 = fine */
+  int64_t sample;  /* index within the ray, -1 = per-ray value */
+  const char *what;
+} vfail;
+
+static vfail validate_ray(const gin *in, size_t r) {
+  vfail f = {0, -1, NULL};
+  int dbl = in->dbl;
+  int64_t s0 = in->ray_start[r], n = in->ray_start[r + 1] - s0;
+  if (in->far) {
+    double fr = ld(in->far, (int64_t)r, dbl);
+    if (isnan(fr)) return (vfail){ST_ERR_NUMERIC, -1, "far is NaN"};
+    if (!(fr >= 0.0)) return (vfail){ST_ERR_RANGE, -1, "far < 0"};
+  }
+  if (in->med) {
+    for (int ch = 0; ch < ST_MED_NCH; ch++) {
+      double v = ld(in->med, (int64_t)ch * (int64_t)in->nrays + (int64_t)r, dbl);
+      if (isnan(v)) return (vfail){ST_ERR_NUMERIC, -1, "medium channel is NaN"};
+      if (!isfinite(v)) return (vfail){ST_ERR_RANGE, -1, "medium channel is infinite"};
+      if (ch >= ST_MED_BS_R && v < 0.0) return (vfail){ST_ERR_RANGE, -1, "sigma_bs/sigma_attn < 0"};
+    }
+  }
+  double prev = 0.0;
+  for (int64_t i = 0; i < n; i++) {
+    int64_t k = s0 + i;
+    double a = ld(in->t0, k, dbl), b = ld(in->t1, k, dbl), sg = ld(in->sigma, k, dbl);
+    if (isnan(a) || isnan(b)) return (vfail){ST_ERR_NUMERIC, i, "interval bound is NaN"};
+    if (!isfinite(a) || !isfinite(b)) return (vfail){ST_ERR_RANGE, i, "interval bound is infinite"};
+    if (!(a >= prev)) return (vfail){ST_ERR_RANGE, i, "t0 < previous t1 (or < 0): intervals must be sorted and disjoint"};
+    if (!(b >= a)) return (vfail){ST_ERR_RANGE, i, "t1 < t0"};
+    if (isnan(sg)) return (vfail){ST_ERR_NUMERIC, i, "sigma is NaN"};
+    if (sg < 0.0) return (vfail){ST_ERR_RANGE, i, "sigma < 0"};
+    for (int c = 0; c < 3; c++) {
+      double v = ld(in->c[c], k, dbl);
+      if (isnan(v)) return (vfail){ST_ERR_NUMERIC, i, "colour is NaN"};
+      if (!isfinite(v)) return (vfail){ST_ERR_RANGE, i, "colour is infinite"};
+    }
+    prev = b;
+  }
+  return f;
+}
+
+/* Runs validate_ray over all rays in parallel and reports the lowest failing
+ * ray, so the message does not depend on the thread schedule.  The error
+ * message is per thread, hence it is set here, outside the parallel region. */
+static int validate_all(const gin *in, const char *fn) {
+  if (!in->ray_start || (in->nrays && (!in->t0 || !in->t1 || !in->sigma || !in->c[0] || !in->c[1] || !in->c[2])))
+    return st_error_set(ST_ERR_ARG, "%s: missing input arrays", fn);
+  if (in->ray_start[0] < 0) return st_error_set(ST_ERR_RANGE, "%s: ray_start[0] = %lld < 0", fn, (long long)in->ray_start[0]);
+  for (size_t r = 0; r < in->nrays; r++)
+    if (in->ray_start[r + 1] < in->ray_start[r])
+      return st_error_set(ST_ERR_RANGE, "%s: ray_start decreases at ray %zu", fn, r);
+  size_t bad = in->nrays;
+#pragma omp parallel for schedule(dynamic, 256) reduction(min : bad) if (in->nrays > 1024)
+  for (size_t r = 0; r < in->nrays; r++) {
+    if (r >= bad) continue;
+    vfail f = validate_ray(in, r);
+    if (f.code && r < bad) bad = r;
+  }
+  if (bad < in->nrays) {
+    vfail f = validate_ray(in, bad);
+    if (f.sample >= 0)
+      return st_error_set(f.code, "%s: ray %zu sample %lld: %s", fn, bad, (long long)f.sample, f.what);
+    return st_error_set(f.code, "%s: ray %zu: %s", fn, bad, f.what);
+  }
+  return ST_OK;
+}
+
+/* ------------------------------------------------------------------ */
+/* per-ray medium parameters                                           */
+
+typedef struct {
+  int on;
+  double cm[3], bs[3], at[3];
+  double far;
+} rmed;
+
+static inline void load_med(const gin *in, size_t r, rmed *m) {
+  int dbl = in->dbl;
+  int64_t nr = (int64_t)in->nrays;
+  m->on = in->med != NULL;
+  for (int c = 0; c < 3; c++) {
+    m->cm[c] = m->on ? ld(in->med, (ST_MED_CMED_R + c) * nr + (int64_t)r, dbl) : 0.0;
+    m->bs[c] = m->on ? ld(in->med, (ST_MED_BS_R + c) * nr + (int64_t)r, dbl) : 0.0;
+    m->at[c] = m->on ? ld(in->med, (ST_MED_ATTN_R + c) * nr + (int64_t)r, dbl) : 0.0;
+  }
+  m->far = in->far ? ld(in->far, (int64_t)r, dbl) : INFINITY;
+}
+
+/* ------------------------------------------------------------------ */
+/* forward                                                             */
+
+static void forward_ray(const gin *in, const gout *out, size_t r) {
+  int dbl = in->dbl;
+  int64_t s0 = in->ray_start[r], n = in->ray_start[r + 1] - s0;
+  rmed m;
+  load_med(in, r, &m);
+
+  double S = 0.0; /* log-space transmittance: T_i = e^{-S}, S = sum_{j<i} tau_j */
+  double prev = 0.0; /* end of the previous interval; the medium starts at the camera */
+  double clean[3] = {0, 0, 0}, direct[3] = {0, 0, 0}, bsum[3] = {0, 0, 0};
+  double wsum = 0.0, wt = 0.0, median = 0.0;
+  int median_found = 0;
+  for (int64_t i = 0; i < n; i++) {
+    int64_t k = s0 + i;
+    double a = ld(in->t0, k, dbl), b = ld(in->t1, k, dbl), sg = ld(in->sigma, k, dbl);
+    double tau = tau_of(sg, b - a);
+    double T = exp(-S);
+    double w = T * -expm1(-tau);
+    for (int c = 0; c < 3; c++) {
+      double col = ld(in->c[c], k, dbl);
+      clean[c] += w * col;
+      if (m.on) {
+        direct[c] += w * exp(-m.at[c] * a) * col;
+        /* the gap before this interval and the interval itself share T_i */
+        bsum[c] += T * med_seg(m.bs[c], prev, b - prev);
+      }
+    }
+    wsum += w;
+    wt += w * 0.5 * (a + b);
+    /* Median: accumulated weight 1 - e^{-S} reaches 0.5 where S = ln 2; inside
+     * the interval S grows linearly, so the crossing is exact. */
+    if (!median_found && S + tau >= LN2) {
+      median_found = 1;
+      double t = a + (LN2 - S) / sg; /* tau > 0 here, so sg > 0 */
+      median = t < a ? a : (t > b ? b : t);
+    }
+    S += tau;
+    prev = b;
+  }
+  double Tn = exp(-S);
+  if (m.on)
+    for (int c = 0; c < 3; c++) bsum[c] += Tn * med_seg(m.bs[c], prev, m.far - prev);
+
+  int64_t nr = (int64_t)in->nrays, ri = (int64_t)r;
+  for (int c = 0; c < 3; c++) {
+    double d = m.on ? direct[c] : clean[c];
+    double bs = m.cm[c] * bsum[c];
+    st(out->rgb, c * nr + ri, d + bs, dbl);
+    st(out->clean, c * nr + ri, clean[c], dbl);
+    st(out->direct, c * nr + ri, d, dbl);
+    st(out->backscatter, c * nr + ri, bs, dbl);
+  }
+  st(out->trans, ri, Tn, dbl);
+  st(out->opacity, ri, -expm1(-S), dbl);
+  st(out->depth, ri, wsum > 0.0 ? wt / wsum : 0.0, dbl);
+  st(out->median, ri, median, dbl);
+}
+
+static int forward_gen(const gin *in, const gout *out, const char *fn) {
+  int rc = validate_all(in, fn);
+  if (rc) return rc;
+#pragma omp parallel for schedule(dynamic, 64) if (in->nrays > 256)
+  for (size_t r = 0; r < in->nrays; r++) forward_ray(in, out, r);
+  return ST_OK;
+}
+
+int st_render_forward(const st_render_input *in, st_render_output *out) {
+  if (!in || !out) return st_error_set(ST_ERR_ARG, "st_render_forward: NULL argument");
+  gin g = {0, in->nrays, in->ray_start, in->t0, in->t1, in->sigma, {in->r, in->g, in->b}, in->med, in->far};
+  gout o = {out->rgb, out->clean, out->direct, out->backscatter, out->trans, out->depth, out->depth_median, out->opacity};
+  return forward_gen(&g, &o, "st_render_forward");
+}
+
+int st_render_forward_d(const st_render_input_d *in, st_render_output_d *out) {
+  if (!in || !out) return st_error_set(ST_ERR_ARG, "st_render_forward_d: NULL argument");
+  gin g = {1, in->nrays, in->ray_start, in->t0, in->t1, in->sigma, {in->r, in->g, in->b}, in->med, in->far};
+  gout o = {out->rgb, out->clean, out->direct, out->backscatter, out->trans, out->depth, out->depth_median, out->opacity};
+  return forward_gen(&g, &o, "st_render_forward_d");
+}
+
+/* ------------------------------------------------------------------ */
+/* backward                                                            */
+
+/* Per ray, with D_i = sum_c d_c e^{-attn_c s_i} c_ic, M_i = sum_c d_c cmed_c G_ic
+ * (G_i: medium piece from the previous interval's end to t1_i, G_N: the
+ * piece after the last interval) and L_ray = sum_i T_i (alpha_i D_i + M_i)
+ * + T_N M_N + lambda/Ntot sum_i P(T_i):
+ *   dL/dsigma_j = delta_j [ T_{j+1} D_j - R_j - lambda/Ntot Q_j ]
+ *   R_j = sum_{i>j} T_i (alpha_i D_i + M_i) + T_N M_N,  Q_j = sum_{i>j} P'(T_i) T_i
+ * since dT_i/dsigma_j = -delta_j T_i (i > j) and d alpha_j/dsigma_j = delta_j e^{-tau_j}.
+ * A forward sweep stores X_i = T_i (alpha_i D_i + M_i), Y_i = T_{i+1} D_i and
+ * Z_i = P'(T_i) T_i; a backward sweep forms the suffix sums. */
+static void backward_ray(const gin *in, const double *d_rgb_d, const float *d_rgb_f, double pscale, int prior_on,
+                         const ggrad *gr, double *scratch, size_t r, double *prior_sum) {
+  int dbl = in->dbl;
+  int64_t s0 = in->ray_start[r], n = in->ray_start[r + 1] - s0;
+  int64_t nr = (int64_t)in->nrays, ri = (int64_t)r;
+  rmed m;
+  load_med(in, r, &m);
+  double d[3];
+  for (int c = 0; c < 3; c++)
+    d[c] = d_rgb_d ? d_rgb_d[c * nr + ri] : (d_rgb_f ? (double)d_rgb_f[c * nr + ri] : 0.0);
+
+  double *X = scratch, *Y = scratch + n, *Z = scratch + 2 * n;
+  double S = 0.0, prev = 0.0, psum = 0.0;
+  double g_cm[3] = {0, 0, 0}, g_bs[3] = {0, 0, 0}, g_at[3] = {0, 0, 0};
+  for (int64_t i = 0; i < n; i++) {
+    int64_t k = s0 + i;
+    double a = ld(in->t0, k, dbl), b = ld(in->t1, k, dbl), sg = ld(in->sigma, k, dbl);
+    double tau = tau_of(sg, b - a);
+    double T = exp(-S), Tnext = exp(-(S + tau));
+    double w = T * -expm1(-tau);
+    double D = 0.0, M = 0.0;
+    for (int c = 0; c < 3; c++) {
+      double col = ld(in->c[c], k, dbl);
+      double A = 1.0;
+      if (m.on) {
+        A = exp(-m.at[c] * a);
+        double G = med_seg(m.bs[c], prev, b - prev);
+        M += d[c] * m.cm[c] * G;
+        g_cm[c] += T * G;
+        g_bs[c] += T * med_seg_dsb(m.bs[c], prev, b - prev);
+        g_at[c] -= w * col * a * A;
+      }
+      D += d[c] * A * col;
+      if (gr->d_c[c]) st(gr->d_c[c], k, d[c] * w * A, dbl);
+    }
+    X[i] = w * D + T * M;
+    Y[i] = Tnext * D;
+    if (prior_on) {
+      double dP;
+      psum += st_prior_value(T, &dP);
+      Z[i] = dP * T;
+    }
+    S += tau;
+    prev = b;
+  }
+  double Tn = exp(-S);
+  double R = 0.0;
+  if (m.on) {
+    for (int c = 0; c < 3; c++) {
+      double L = m.far - prev;
+      double G = med_seg(m.bs[c], prev, L);
+      R += d[c] * m.cm[c] * G;
+      g_cm[c] += Tn * G;
+      g_bs[c] += Tn * med_seg_dsb(m.bs[c], prev, L);
+    }
+    R *= Tn;
+  }
+  double Q = 0.0;
+  for (int64_t i = n - 1; i >= 0; i--) {
+    int64_t k = s0 + i;
+    double delta = ld(in->t1, k, dbl) - ld(in->t0, k, dbl);
+    double g = Y[i] - R - (prior_on ? pscale * Q : 0.0);
+    /* delta == 0: sigma does not enter the ray at all */
+    if (gr->d_sigma) st(gr->d_sigma, k, delta > 0.0 ? delta * g : 0.0, dbl);
+    R += X[i];
+    if (prior_on) Q += Z[i];
+  }
+  if (gr->d_med && m.on) {
+    for (int c = 0; c < 3; c++) {
+      st(gr->d_med, (ST_MED_CMED_R + c) * nr + ri, d[c] * g_cm[c], dbl);
+      st(gr->d_med, (ST_MED_BS_R + c) * nr + ri, d[c] * m.cm[c] * g_bs[c], dbl);
+      st(gr->d_med, (ST_MED_ATTN_R + c) * nr + ri, d[c] * g_at[c], dbl);
+    }
+  }
+  *prior_sum = psum;
+}
+
+static int backward_gen(const gin *in, const double *d_rgb_d, const float *d_rgb_f, double prior_weight, const ggrad *gr,
+                        double *prior_loss, const char *fn) {
+  if (prior_loss) *prior_loss = 0.0;
+  if (isnan(prior_weight)) return st_error_set(ST_ERR_ARG, "%s: prior_weight is NaN", fn);
+  int rc = validate_all(in, fn);
+  if (rc) return rc;
+  size_t nr = in->nrays;
+  if (nr == 0) return ST_OK;
+  int64_t nmax = 0, ntot = in->ray_start[nr] - in->ray_start[0];
+  for (size_t r = 0; r < nr; r++) {
+    int64_t n = in->ray_start[r + 1] - in->ray_start[r];
+    if (n > nmax) nmax = n;
+  }
+  int prior_on = prior_weight != 0.0 && ntot > 0;
+  double pscale = prior_on ? prior_weight / (double)ntot : 0.0;
+  /* per-ray prior sums, reduced afterwards in ray order: independent of the
+   * thread count */
+  double *psum = NULL;
+  if (prior_on) {
+    psum = malloc(nr * sizeof *psum);
+    if (!psum) return st_error_set(ST_ERR_NOMEM, "%s: %zu rays", fn, nr);
+  }
+  int nomem = 0;
+#pragma omp parallel if (nr > 256)
+  {
+    double *scratch = malloc((size_t)(3 * nmax + 1) * sizeof *scratch);
+    if (!scratch) {
+#pragma omp atomic write
+      nomem = 1;
+    }
+#pragma omp for schedule(dynamic, 64)
+    for (size_t r = 0; r < nr; r++) {
+      double ps = 0.0;
+      if (scratch) backward_ray(in, d_rgb_d, d_rgb_f, pscale, prior_on, gr, scratch, r, &ps);
+      if (psum) psum[r] = ps;
+    }
+    free(scratch);
+  }
+  if (nomem) {
+    free(psum);
+    return st_error_set(ST_ERR_NOMEM, "%s: scratch for %lld samples per ray", fn, (long long)nmax);
+  }
+  if (psum) {
+    double total = 0.0;
+    for (size_t r = 0; r < nr; r++) total += psum[r];
+    free(psum);
+    if (prior_loss) *prior_loss = pscale * total;
+  }
+  return ST_OK;
+}
+
+int st_render_backward(const st_render_input *in, const float *d_rgb, float prior_weight, st_render_grads *grads,
+                       double *prior_loss) {
+  if (!in || !grads) return st_error_set(ST_ERR_ARG, "st_render_backward: NULL argument");
+  gin g = {0, in->nrays, in->ray_start, in->t0, in->t1, in->sigma, {in->r, in->g, in->b}, in->med, in->far};
+  ggrad gr = {grads->d_sigma, {grads->d_r, grads->d_g, grads->d_b}, grads->d_med};
+  return backward_gen(&g, NULL, d_rgb, (double)prior_weight, &gr, prior_loss, "st_render_backward");
+}
+
+int st_render_backward_d(const st_render_input_d *in, const double *d_rgb, double prior_weight, st_render_grads_d *grads,
+                         double *prior_loss) {
+  if (!in || !grads) return st_error_set(ST_ERR_ARG, "st_render_backward_d: NULL argument");
+  gin g = {1, in->nrays, in->ray_start, in->t0, in->t1, in->sigma, {in->r, in->g, in->b}, in->med, in->far};
+  ggrad gr = {grads->d_sigma, {grads->d_r, grads->d_g, grads->d_b}, grads->d_med};
+  return backward_gen(&g, d_rgb, NULL, prior_weight, &gr, prior_loss, "st_render_backward_d");
+}
