@@ -1,6 +1,8 @@
 /* COLMAP camera models: hand-computed values, round trips, OpenCV agreement,
  * float batch agreement and validation. */
 #include <math.h>
+#include <stdint.h>
+#include <stdio.h>
 #include <stdlib.h>
 #include <string.h>
 
@@ -252,3 +254,107 @@ ST_TEST(non_invertible_pixel_reported) {
   CHECK_OK(st_camera_unproject(&c, (double[]){320 + 50, 240}, d));
 }
 
+
+/* ---- against the real colmap binary ------------------------------------ */
+
+/* `colmap image_undistorter` rewrites every 2D point as
+ * undistorted.WorldToImage(distorted.ImageToWorld(xy)), so the points it
+ * writes check our unprojection of every model against COLMAP's own. */
+ST_TEST(unprojection_agrees_with_colmap) {
+  const char *dir = st_test_tmpdir("colmap_points");
+  const char *cb = getenv("COLMAP_BIN");
+  if (!cb || !*cb) cb = "colmap";
+  enum { W = 96, H = 72, GX = 9, GY = 7 };
+  CHECK(st_test_system("mkdir -p '%s/images' '%s/sparse'", dir, dir) == 0);
+  char path[4200];
+  snprintf(path, sizeof path, "%s/sparse/cameras.txt", dir);
+  FILE *fc = fopen(path, "w");
+  snprintf(path, sizeof path, "%s/sparse/images.txt", dir);
+  FILE *fi = fopen(path, "w");
+  CHECK(fc && fi);
+  if (!fc || !fi) return;
+  st_camera cams[ST_CAM_NUM_MODELS];
+  for (int m = 0; m < ST_CAM_NUM_MODELS; m++) {
+    /* the realistic calibrations scaled to a small image */
+    st_camera c = realistic(m);
+    const int nf = (m == 0 || m == 2 || m == 3 || m == 8 || m == 9) ? 1 : 2;
+    for (int q = 0; q < nf + 2; q++) c.params[q] *= 0.15;
+    c.width = W, c.height = H, c.camera_id = (uint32_t)(m + 1);
+    cams[m] = c;
+    fprintf(fc, "%d %s %d %d", m + 1, st_camera_model_name(m), W, H);
+    for (int q = 0; q < st_camera_model_num_params(m); q++) fprintf(fc, " %.17g", c.params[q]);
+    fprintf(fc, "\n%s", "");
+    fprintf(fi, "%d 1 0 0 0 0 0 0 %d im%d.pgm\n", m + 1, m + 1, m);
+    for (int j = 0; j < GY; j++)
+      for (int i = 0; i < GX; i++) fprintf(fi, "%.17g %.17g -1 ", 1 + i * (W - 2.0) / (GX - 1), 1 + j * (H - 2.0) / (GY - 1));
+    fprintf(fi, "\n");
+    snprintf(path, sizeof path, "%s/images/im%d.pgm", dir, m);
+    FILE *f = fopen(path, "wb");
+    CHECK(f != NULL);
+    if (!f) continue;
+    fprintf(f, "P5\n%d %d\n255\n", W, H);
+    for (int k = 0; k < W * H; k++) fputc(k % 251, f);
+    fclose(f);
+  }
+  fclose(fc), fclose(fi);
+  snprintf(path, sizeof path, "%s/sparse/points3D.txt", dir);
+  fclose(fopen(path, "w"));
+  int rc = st_test_system("cd '%s' && '%s' image_undistorter --image_path images --input_path sparse --output_path out "
+                          "--output_type COLMAP > log.txt 2>&1",
+                          dir, cb);
+  CHECK_MSG(rc == 0, "colmap image_undistorter failed (%d), see %s/log.txt", rc, dir);
+  /* images.bin: u64 n; per image u32 id, 7 doubles, u32 camera, name\0,
+   * u64 npts, npts * (double x, double y, i64 id).  cameras.bin: u64 n; per
+   * camera i32 id, i32 model, u64 w, u64 h, params (PINHOLE: 4). */
+  st_camera und[ST_CAM_NUM_MODELS];
+  snprintf(path, sizeof path, "%s/out/sparse/cameras.bin", dir);
+  FILE *f = fopen(path, "rb");
+  uint64_t n = 0;
+  CHECK(f && fread(&n, 8, 1, f) == 1 && n == ST_CAM_NUM_MODELS);
+  for (uint64_t r = 0; f && r < n && r < ST_CAM_NUM_MODELS; r++) {
+    int32_t id, model;
+    uint64_t w, h;
+    double p[ST_CAMERA_MAX_PARAMS];
+    CHECK(fread(&id, 4, 1, f) == 1 && fread(&model, 4, 1, f) == 1 && fread(&w, 8, 1, f) == 1 &&
+          fread(&h, 8, 1, f) == 1);
+    /* PINHOLE, except that a SIMPLE_PINHOLE input stays as it is */
+    CHECK(model == ST_CAM_PINHOLE || model == ST_CAM_SIMPLE_PINHOLE);
+    if (!(model == ST_CAM_PINHOLE || model == ST_CAM_SIMPLE_PINHOLE) || id < 1 || id > ST_CAM_NUM_MODELS) break;
+    const int np = st_camera_model_num_params(model);
+    CHECK(fread(p, 8, (size_t)np, f) == (size_t)np);
+    und[id - 1] = make_cam(model, w, h, p);
+  }
+  if (f) fclose(f);
+  snprintf(path, sizeof path, "%s/out/sparse/images.bin", dir);
+  f = fopen(path, "rb");
+  CHECK(f && fread(&n, 8, 1, f) == 1 && n == ST_CAM_NUM_MODELS);
+  int seen = 0;
+  for (uint64_t r = 0; f && r < n; r++) {
+    uint32_t id, cid;
+    double qt[7];
+    uint64_t np;
+    if (fread(&id, 4, 1, f) != 1 || fread(qt, 8, 7, f) != 7 || fread(&cid, 4, 1, f) != 1) break;
+    int ch;
+    while ((ch = fgetc(f)) > 0) {
+    }
+    if (fread(&np, 8, 1, f) != 1 || cid < 1 || cid > ST_CAM_NUM_MODELS || np != GX * GY) break;
+    const st_camera *c = &cams[cid - 1];
+    double worst = 0;
+    for (uint64_t k = 0; k < np; k++) {
+      double xy[2];
+      int64_t pid;
+      if (fread(xy, 8, 2, f) != 2 || fread(&pid, 8, 1, f) != 1) break;
+      const int i = (int)(k % GX), j = (int)(k / GX);
+      const double uv[2] = {1 + i * (W - 2.0) / (GX - 1), 1 + j * (H - 2.0) / (GY - 1)};
+      double d[3], ours[2];
+      CHECK_OK(st_camera_unproject(c, uv, d));
+      CHECK_OK(st_camera_project(&und[cid - 1], d, ours));
+      worst = fmax(worst, hypot(ours[0] - xy[0], ours[1] - xy[1]));
+    }
+    /* COLMAP's iterative undistortion stops at ~1e-10 in normalised units */
+    CHECK_MSG(worst < 1e-6, "%s: unprojection differs from COLMAP by %.3g px", st_camera_model_name(c->model_id), worst);
+    seen++;
+  }
+  CHECK(seen == ST_CAM_NUM_MODELS);
+  if (f) fclose(f);
+}
