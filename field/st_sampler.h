@@ -37,6 +37,41 @@ size_t st_occ_num_cells(const st_occupancy *o);
 float *st_occ_density(st_occupancy *o);
 void st_occ_rebuild_bits(st_occupancy *o, float threshold);
 
+/* ---- Added by the sampler implementation (G1) ---------------------------
+ * Lower-level update with a density callback over grid-frame points, so the
+ * update rule is testable without a network; st_occ_update is this with
+ * st_field_density.  fraction >= 1: every visible cell is sampled; else each
+ * visible cell with probability `fraction` plus every occupied one (cells not
+ * sampled only decay).  The callback gets at most st_occ_batch() points. */
+typedef int (*st_occ_density_fn)(void *ctx, size_t n, const float *gx, const float *gy, const float *gz,
+                                 float *sigma);
+int st_occ_update_fn(st_occupancy *o, st_occ_density_fn fn, void *ctx, st_rng *rng, float decay, float threshold,
+                     double fraction);
+/* Points per density call (default 65536; st_occ_update needs a workspace
+ * that holds this many samples). */
+void st_occ_set_batch(st_occupancy *o, size_t n);
+size_t st_occ_batch(const st_occupancy *o);
+/* Smallest marching step (normalised units) used for the optical thickness
+ * of inner-box cells; keep equal to st_march_config.dt_min (default as in
+ * st_march_config_default). */
+void st_occ_set_min_step(st_occupancy *o, float dt_min);
+/* Typical marching step (normalised units) in cell `cell`: dt_min inside the
+ * unit box, half a cell in contracted space times the radial stretch m^2 in
+ * the shell.  Occupied means density * step > min(threshold, mean). */
+float st_occ_cell_step(const st_occupancy *o, size_t cell);
+/* Threshold actually used by the last bit rebuild (after the mean clamp). */
+float st_occ_last_threshold(const st_occupancy *o);
+/* Number of st_occ_update calls so far; the first ST_OCC_FULL_UPDATES sample
+ * every cell, later ones a random half plus the occupied cells. */
+#define ST_OCC_FULL_UPDATES 16
+int st_occ_update_count(const st_occupancy *o);
+/* Occupancy of cell (ix, iy, iz); 0 outside the grid. */
+int st_occ_cell_occupied(const st_occupancy *o, int ix, int iy, int iz);
+/* Grid-frame point of a normalised point (double precision version of
+ * st_field_contract, used by the marcher). */
+void st_occ_contract(double x, double y, double z, double g[3]);
+/* --------------------------------------------------------------------------- */
+
 typedef struct {
   float dt_min;          /* smallest step (normalised units), e.g. sqrt(3)/1024 * 2 */
   float cone_angle;      /* step grows as t * cone_angle in contracted space */
