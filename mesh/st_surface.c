@@ -5,19 +5,13 @@
 
 #include "core/st_error.h"
 
-void st_trimesh_free(st_trimesh *m) {
-  free(m->vertices);
-  free(m->triangles);
-  memset(m, 0, sizeof *m);
-}
-
 /* The 12 cube edges as pairs of corner indices; corner c has offset
  * (c & 1, (c >> 1) & 1, (c >> 2) & 1). */
 static const int k_edges[12][2] = {{0, 1}, {2, 3}, {4, 5}, {6, 7}, {0, 2}, {1, 3},
                                    {4, 6}, {5, 7}, {0, 4}, {1, 5}, {2, 6}, {3, 7}};
 
 int st_surface_nets(const float *values, int64_t nx, int64_t ny, int64_t nz, const double lo[3], double step,
-                    float iso, st_trimesh *out) {
+                    float iso, st_mesh *out) {
   memset(out, 0, sizeof *out);
   if (nx < 2 || ny < 2 || nz < 2) return st_error_set(ST_ERR_ARG, "surface nets: grid %lldx%lldx%lld too small",
                                                       (long long)nx, (long long)ny, (long long)nz);
@@ -127,7 +121,7 @@ int st_surface_nets(const float *values, int64_t nx, int64_t ny, int64_t nz, con
 #undef CELL
 #undef VAL
   free(cell_vertex);
-  out->vertices = verts;
+  out->positions = verts;
   out->num_vertices = nv;
   out->triangles = tris;
   out->num_triangles = nt;
@@ -144,7 +138,7 @@ static int cmp_size_desc(const void *a, const void *b) {
   return x < y ? 1 : x > y ? -1 : 0;
 }
 
-int st_trimesh_remove_small_components(st_trimesh *m, size_t min_triangles, size_t keep_largest) {
+int st_mesh_remove_small_components(st_mesh *m, size_t min_triangles, size_t keep_largest) {
   if (m->num_triangles == 0) return ST_OK;
   uint32_t *parent = malloc(m->num_vertices * sizeof(uint32_t));
   size_t *count = calloc(m->num_vertices, sizeof(size_t));
@@ -194,16 +188,22 @@ int st_trimesh_remove_small_components(st_trimesh *m, size_t min_triangles, size
     }
     nt++;
   }
-  /* Compact vertices in the order of their new indices. */
-  float *nverts = malloc((nv ? nv : 1) * 3 * sizeof(float));
-  if (!nverts) {
-    free(parent), free(count), free(vmap);
-    return st_error_set(ST_ERR_NOMEM, "mesh: out of memory");
+  /* Compact every per-vertex array in the order of the new indices. */
+  float **attr[4] = {&m->positions, &m->colors, &m->normals, &m->uvs};
+  const int width[4] = {3, 3, 3, 2};
+  for (int a = 0; a < 4; a++) {
+    if (!*attr[a]) continue;
+    float *dst = malloc((nv ? nv : 1) * (size_t)width[a] * sizeof(float));
+    if (!dst) {
+      free(parent), free(count), free(vmap);
+      return st_error_set(ST_ERR_NOMEM, "mesh: out of memory");
+    }
+    for (size_t i = 0; i < m->num_vertices; i++)
+      if (vmap[i] != UINT32_MAX)
+        memcpy(dst + (size_t)width[a] * vmap[i], *attr[a] + (size_t)width[a] * i, (size_t)width[a] * sizeof(float));
+    free(*attr[a]);
+    *attr[a] = dst;
   }
-  for (size_t i = 0; i < m->num_vertices; i++)
-    if (vmap[i] != UINT32_MAX) memcpy(nverts + 3 * (size_t)vmap[i], m->vertices + 3 * i, 3 * sizeof(float));
-  free(m->vertices);
-  m->vertices = nverts;
   m->num_vertices = nv;
   m->num_triangles = nt;
   free(parent), free(count), free(vmap);

@@ -11,26 +11,23 @@
 #include <stddef.h>
 #include <stdint.h>
 
+#include "mesh/st_meshio.h"
+
 #ifdef __cplusplus
 extern "C" {
 #endif
 
-typedef struct {
-  size_t num_vertices, num_triangles;
-  float *vertices;     /* 3 * num_vertices, xyz interleaved */
-  uint32_t *triangles; /* 3 * num_triangles, counter-clockwise seen from outside (low values) */
-} st_trimesh;
-
-void st_trimesh_free(st_trimesh *m);
-
 /* Samples: values[(z * ny + y) * nx + x] at the point lo + (x, y, z) * step.
  * The surface is values == iso; "inside" is values > iso (density). */
 int st_surface_nets(const float *values, int64_t nx, int64_t ny, int64_t nz, const double lo[3], double step,
-                    float iso, st_trimesh *out);
+                    float iso, st_mesh *out);
+/* Output: positions and triangles (counter-clockwise seen from outside, the
+ * low-value side); colours, normals and UVs NULL.  Free with st_mesh_free. */
 
 /* Removes connected components with fewer than min_triangles triangles, or,
- * when keep_largest > 0, all but the keep_largest largest components. */
-int st_trimesh_remove_small_components(st_trimesh *m, size_t min_triangles, size_t keep_largest);
+ * when keep_largest > 0, all but the keep_largest largest components.
+ * Per-vertex attributes (colours, normals, UVs) follow their vertices. */
+int st_mesh_remove_small_components(st_mesh *m, size_t min_triangles, size_t keep_largest);
 
 #ifdef __cplusplus
 }

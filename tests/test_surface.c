@@ -35,20 +35,20 @@ ST_TEST(sphere_closed_oriented_accurate) {
   const int64_t n = 48;
   const double lo = -1.2, step = 2.4 / (double)(n - 1);
   float *v = sample(n, lo, step, sphere);
-  st_trimesh m;
+  st_mesh m;
   double lo3[3] = {lo, lo, lo};
   CHECK_OK(st_surface_nets(v, n, n, n, lo3, step, 0.0f, &m));
   free(v);
   CHECK(m.num_triangles > 1000);
   double max_dev = 0, vol = 0;
   for (size_t i = 0; i < m.num_vertices; i++) {
-    const float *p = m.vertices + 3 * i;
+    const float *p = m.positions + 3 * i;
     max_dev = fmax(max_dev, fabs(sqrt(p[0] * p[0] + p[1] * p[1] + p[2] * p[2]) - 0.8));
   }
   CHECK_MSG(max_dev < 0.5 * step, "vertex off the sphere by %g (step %g)", max_dev, step);
   for (size_t t = 0; t < m.num_triangles; t++) {
-    const float *a = m.vertices + 3 * m.triangles[3 * t], *b = m.vertices + 3 * m.triangles[3 * t + 1],
-                *c = m.vertices + 3 * m.triangles[3 * t + 2];
+    const float *a = m.positions + 3 * m.triangles[3 * t], *b = m.positions + 3 * m.triangles[3 * t + 1],
+                *c = m.positions + 3 * m.triangles[3 * t + 2];
     vol += (a[0] * (b[1] * c[2] - b[2] * c[1]) - a[1] * (b[0] * c[2] - b[2] * c[0]) + a[2] * (b[0] * c[1] - b[1] * c[0])) / 6.0;
   }
   double truth = 4.0 / 3.0 * M_PI * 0.8 * 0.8 * 0.8;
@@ -71,28 +71,28 @@ ST_TEST(sphere_closed_oriented_accurate) {
   /* Euler characteristic of a sphere: V - E + F = 2. */
   long euler = (long)m.num_vertices - (long)(ne / 2) + (long)m.num_triangles;
   CHECK_MSG(euler == 2, "Euler characteristic %ld", euler);
-  st_trimesh_free(&m);
+  st_mesh_free(&m);
 }
 
 ST_TEST(small_components_removed) {
   const int64_t n = 48;
   const double lo = -1.2, step = 2.4 / (double)(n - 1);
   float *v = sample(n, lo, step, two_spheres);
-  st_trimesh m;
+  st_mesh m;
   double lo3[3] = {lo, lo, lo};
   CHECK_OK(st_surface_nets(v, n, n, n, lo3, step, 0.0f, &m));
   free(v);
   size_t before = m.num_triangles;
-  CHECK_OK(st_trimesh_remove_small_components(&m, 0, 1));
+  CHECK_OK(st_mesh_remove_small_components(&m, 0, 1));
   CHECK(m.num_triangles < before && m.num_triangles > before / 2);
-  for (size_t i = 0; i < m.num_vertices; i++) CHECK(m.vertices[3 * i] > -0.05f); /* the small sphere is gone */
+  for (size_t i = 0; i < m.num_vertices; i++) CHECK(m.positions[3 * i] > -0.05f); /* the small sphere is gone */
   for (size_t i = 0; i < 3 * m.num_triangles; i++) CHECK(m.triangles[i] < m.num_vertices);
-  st_trimesh_free(&m);
+  st_mesh_free(&m);
 }
 
 ST_TEST(rejects_tiny_grid) {
   float v[4] = {0};
-  st_trimesh m;
+  st_mesh m;
   double lo[3] = {0, 0, 0};
   CHECK(st_surface_nets(v, 1, 2, 2, lo, 1.0, 0.0f, &m) == ST_ERR_ARG);
 }
