@@ -1,0 +1,217 @@
+/* Hash-grid encoding: level resolutions and dense/hashed indexing in closed
+ * form, exact reproduction of linear functions, float vs double corner
+ * weights, and the backward scatter against a double accumulation and float
+ * central differences of the production encoder. */
+#include <stdlib.h>
+#include <string.h>
+
+#include "core/st_error.h"
+#include "core/st_rng.h"
+#include "field/st_hashgrid.h"
+#include "tests/st_test.h"
+
+ST_TEST(resolutions_and_dense_levels) {
+  st_hashgrid g;
+  CHECK_OK(st_hashgrid_init(&g, 16, 2, 19, 16, 2048));
+  size_t off = 0;
+  for (int l = 0; l < 16; l++) {
+    /* b = (2048/16)^(1/15) = 2^(7/15) */
+    uint32_t want = (uint32_t)floor(16.0 * pow(2.0, 7.0 * l / 15.0) + 1e-6);
+    CHECK_MSG(g.res[l] == want, "level %d: res %u, want %u", l, g.res[l], want);
+    uint64_t v = g.res[l] + 1ull;
+    CHECK(g.dense[l] == (v * v * v <= (1u << 19)));
+    CHECK(g.rows[l] == (g.dense[l] ? v * v * v : (1u << 19)));
+    CHECK(g.row_offset[l] == off);
+    off += g.rows[l];
+  }
+  CHECK(g.res[0] == 16 && g.res[15] == 2048);
+  CHECK(g.dense[0] && !g.dense[15]);
+  CHECK(st_hashgrid_num_params(&g) == off * 2);
+  /* one level: b = 1 */
+  CHECK_OK(st_hashgrid_init(&g, 1, 4, 10, 8, 8));
+  CHECK(g.res[0] == 8 && g.dense[0] && g.rows[0] == 729);
+  CHECK(st_hashgrid_init(&g, 0, 2, 19, 16, 2048) == ST_ERR_ARG);
+  CHECK(st_hashgrid_init(&g, 4, 2, 19, 64, 16) == ST_ERR_ARG);
+}
+
+ST_TEST(hashed_corner_index_closed_form) {
+  st_hashgrid g;
+  CHECK_OK(st_hashgrid_init(&g, 3, 2, 8, 4, 64)); /* T = 256: levels 4 (dense, 125), 16, 64 hashed */
+  CHECK(g.dense[0] && !g.dense[1] && !g.dense[2]);
+  int l = 2;
+  uint32_t N = g.res[l], i = 17, j = 40, k = 63;
+  uint32_t row[8];
+  float w[8];
+  st_hashgrid_corners(&g, l, (i + 0.25f) / N, (j + 0.5f) / N, (k + 0.75f) / N, row, w);
+  for (int c = 0; c < 8; c++) {
+    uint32_t x = i + (c & 1), y = j + ((c >> 1) & 1), z = k + ((c >> 2) & 1);
+    uint32_t h = (x ^ (y * 2654435761u) ^ (z * 805459861u)) % 256u;
+    CHECK(row[c] == g.row_offset[l] + h);
+    double wx = (c & 1) ? 0.25 : 0.75, wy = 0.5, wz = ((c >> 2) & 1) ? 0.75 : 0.25;
+    CHECK_NEAR(w[c], wx * wy * wz, 1e-6);
+  }
+  /* dense level: row = x + 5 (y + 5 z) */
+  st_hashgrid_corners(&g, 0, 0.3f, 0.6f, 1.0f, row, w);
+  /* 0.3*4 = 1.2 -> cell 1; 0.6*4 = 2.4 -> cell 2; z = 1 -> last cell 3 with fraction 1 */
+  CHECK(row[0] == 1 + 5 * (2 + 5 * 3));
+  CHECK(row[7] == 2 + 5 * (3 + 5 * 4));
+  CHECK_NEAR(w[7], 0.2 * 0.4 * 1.0, 1e-6);
+  CHECK_NEAR(w[0], 0.0, 1e-7); /* (1-fz) = 0 */
+  /* out of range and NaN clamp to the box, weights stay a partition of unity */
+  float pts[][3] = {{-3.f, 2.f, 0.5f}, {NAN, 0.5f, 0.5f}, {INFINITY, -INFINITY, 0.f}};
+  for (int p = 0; p < 3; p++)
+    for (int lv = 0; lv < 3; lv++) {
+      st_hashgrid_corners(&g, lv, pts[p][0], pts[p][1], pts[p][2], row, w);
+      double s = 0;
+      for (int c = 0; c < 8; c++) {
+        CHECK(w[c] >= 0 && row[c] < g.row_offset[3]);
+        s += w[c];
+      }
+      CHECK_NEAR(s, 1.0, 1e-6);
+    }
+}
+
+/* Trilinear interpolation reproduces a linear function of the position
+ * exactly when the table holds that function at the vertices. */
+ST_TEST(dense_level_reproduces_linear_function) {
+  st_hashgrid g;
+  CHECK_OK(st_hashgrid_init(&g, 2, 2, 16, 8, 20));
+  CHECK(g.dense[0] && g.dense[1]);
+  float *table = calloc(st_hashgrid_num_params(&g), sizeof(float));
+  for (int l = 0; l < 2; l++) {
+    uint32_t N = g.res[l], v = N + 1;
+    for (uint32_t z = 0; z <= N; z++)
+      for (uint32_t y = 0; y <= N; y++)
+        for (uint32_t x = 0; x <= N; x++) {
+          size_t r = g.row_offset[l] + x + v * (y + v * z);
+          double px = (double)x / N, py = (double)y / N, pz = (double)z / N;
+          table[r * 2] = (float)(0.3 + 1.5 * px - 0.7 * py + 0.25 * pz);
+          table[r * 2 + 1] = (float)(-2.0 * px + 3.0 * pz);
+        }
+  }
+  st_rng r;
+  st_rng_seed(&r, 7, 1);
+  enum { N = 200 };
+  float x[N], y[N], z[N], enc[4 * N];
+  for (int k = 0; k < N; k++) {
+    x[k] = st_rng_f32(&r);
+    y[k] = st_rng_f32(&r);
+    z[k] = st_rng_f32(&r);
+  }
+  x[0] = 1.0f; /* the far face */
+  st_hashgrid_encode(&g, table, x, y, z, 0, N, enc, N);
+  for (int k = 0; k < N; k++)
+    for (int l = 0; l < 2; l++) {
+      CHECK_NEAR(enc[(l * 2) * N + k], 0.3 + 1.5 * x[k] - 0.7 * y[k] + 0.25 * z[k], 2e-6);
+      CHECK_NEAR(enc[(l * 2 + 1) * N + k], -2.0 * x[k] + 3.0 * z[k], 2e-6);
+    }
+  free(table);
+}
+
+ST_TEST(float_corners_match_double) {
+  st_hashgrid g;
+  CHECK_OK(st_hashgrid_init(&g, 8, 2, 12, 4, 512));
+  st_rng r;
+  st_rng_seed(&r, 8, 1);
+  double worst = 0;
+  for (int k = 0; k < 2000; k++) {
+    float x = st_rng_f32(&r), y = st_rng_f32(&r), z = st_rng_f32(&r);
+    for (int l = 0; l < 8; l++) {
+      uint32_t r1[8], r2[8];
+      float w1[8];
+      double w2[8];
+      st_hashgrid_corners(&g, l, x, y, z, r1, w1);
+      st_hashgrid_corners_f64(&g, l, x, y, z, r2, w2);
+      /* the cell can differ only when x*N rounds across an integer */
+      if (memcmp(r1, r2, sizeof r1)) continue;
+      for (int c = 0; c < 8; c++) worst = fmax(worst, fabs(w1[c] - w2[c]));
+    }
+  }
+  printf("  float vs double trilinear weights: max abs diff %.3g\n", worst);
+  CHECK(worst < 1e-5); /* float rounding of x * N (N <= 512 here) */
+}
+
+/* Backward: the per-level scatter equals a double-precision accumulation of
+ * w * d over samples, touched rows are exactly the distinct corner rows, and
+ * d(sum c . enc)/d table[r] from float central differences of the production
+ * encoder matches. */
+ST_TEST(backward_scatter) {
+  st_hashgrid g;
+  CHECK_OK(st_hashgrid_init(&g, 4, 2, 8, 2, 40)); /* dense and hashed levels, many collisions */
+  CHECK(g.dense[0] && !g.dense[3]);
+  size_t np = st_hashgrid_num_params(&g), rows = g.row_offset[4];
+  enum { N = 300 };
+  st_rng r;
+  st_rng_seed(&r, 9, 1);
+  float x[N], y[N], z[N], d[8 * N], enc[8 * N];
+  for (int k = 0; k < N; k++) {
+    x[k] = st_rng_f32(&r);
+    y[k] = st_rng_f32(&r);
+    z[k] = st_rng_f32(&r);
+  }
+  for (int k = 0; k < 8 * N; k++) d[k] = 2.0f * st_rng_f32(&r) - 1.0f;
+  for (int k = 0; k < N; k += 7) d[0 * N + k] = d[1 * N + k] = 0.0f; /* zero-gradient samples skip level 0 */
+  float *table = malloc(np * sizeof(float)), *grad = calloc(np, sizeof(float));
+  double *ref = calloc(np, sizeof(double));
+  uint8_t *touched = calloc(rows, 1), *seen = calloc(rows, 1);
+  uint32_t *list = calloc(rows, sizeof(uint32_t));
+  size_t count[4] = {0};
+  for (size_t k = 0; k < np; k++) table[k] = 2.0f * st_rng_f32(&r) - 1.0f;
+  for (int l = 0; l < 4; l++)
+    st_hashgrid_backward_level(&g, l, x, y, z, N, d, N, grad, touched, list + g.row_offset[l], &count[l]);
+  for (int l = 0; l < 4; l++)
+    for (int k = 0; k < N; k++) {
+      uint32_t rw[8];
+      double w[8];
+      if (d[(2 * l) * N + k] == 0 && d[(2 * l + 1) * N + k] == 0) continue;
+      st_hashgrid_corners_f64(&g, l, x[k], y[k], z[k], rw, w);
+      for (int c = 0; c < 8; c++) {
+        ref[rw[c] * 2] += w[c] * d[(2 * l) * N + k];
+        ref[rw[c] * 2 + 1] += w[c] * d[(2 * l + 1) * N + k];
+        seen[rw[c]] = 1;
+      }
+    }
+  double worst = 0;
+  for (size_t k = 0; k < np; k++) worst = fmax(worst, fabs(grad[k] - ref[k]));
+  printf("  scatter vs double accumulation: max abs diff %.3g\n", worst);
+  CHECK(worst < 1e-4);
+  /* touched list = distinct rows seen, each once, within its level */
+  size_t nseen = 0, nlist = 0;
+  for (size_t k = 0; k < rows; k++) {
+    nseen += seen[k];
+    CHECK(seen[k] == touched[k]);
+  }
+  for (int l = 0; l < 4; l++) {
+    nlist += count[l];
+    for (size_t k = 0; k < count[l]; k++) {
+      uint32_t rw = list[g.row_offset[l] + k];
+      CHECK(rw >= g.row_offset[l] && rw < g.row_offset[l + 1]);
+    }
+  }
+  CHECK(nseen == nlist);
+  /* float central differences of L = sum d . enc with respect to table entries */
+  int checked = 0;
+  for (size_t k = 0; k < np && checked < 60; k += 13) {
+    if (!touched[k / 2]) continue;
+    float keep = table[k];
+    const float h = 1e-2f;
+    double lp = 0, lm = 0;
+    table[k] = keep + h;
+    st_hashgrid_encode(&g, table, x, y, z, 0, N, enc, N);
+    for (int j = 0; j < 8 * N; j++) lp += (double)d[j] * enc[j];
+    table[k] = keep - h;
+    st_hashgrid_encode(&g, table, x, y, z, 0, N, enc, N);
+    for (int j = 0; j < 8 * N; j++) lm += (double)d[j] * enc[j];
+    table[k] = keep;
+    double fd = (lp - lm) / (2 * h);
+    CHECK_CLOSE(fd, grad[k], 1e-2, 1e-3);
+    checked++;
+  }
+  CHECK(checked >= 30);
+  free(table);
+  free(grad);
+  free(ref);
+  free(touched);
+  free(seen);
+  free(list);
+}

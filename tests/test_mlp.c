@@ -1,0 +1,292 @@
+/* Dense-layer kernels: every SIMD path against the scalar reference (random
+ * and extreme inputs, all tail shapes), the double reference against double
+ * central differences, the activations, and a printed GFLOP/s figure. */
+#include <float.h>
+#include <stdlib.h>
+#include <string.h>
+#include <time.h>
+
+#include "core/st_cpu.h"
+#include "core/st_rng.h"
+#include "field/st_mlp.h"
+#include "tests/st_test.h"
+
+static float frand(st_rng *r, float a) { return (2.0f * st_rng_f32(r) - 1.0f) * a; }
+
+/* Fills with a mix: mode 0 uniform [-1,1]; 1 extreme magnitudes (1e-40 .. 1e15,
+ * zeros, negative zero). */
+static void fill(st_rng *r, float *x, size_t n, int mode) {
+  for (size_t k = 0; k < n; k++) {
+    if (mode == 0) {
+      x[k] = frand(r, 1.0f);
+    } else {
+      uint32_t c = st_rng_below(r, 6);
+      float v = frand(r, 1.0f);
+      x[k] = c == 0 ? 0.0f : c == 1 ? -0.0f : c == 2 ? v * 1e-40f : c == 3 ? v * 1e15f : c == 4 ? v * 1e-20f : v;
+    }
+  }
+}
+
+static const int Os[] = {1, 3, 4, 8, 9, 16, 17, 64};
+static const int Is[] = {1, 3, 4, 5, 15, 32, 64};
+static const size_t Ns[] = {1, 7, 8, 15, 16, 17, 31, 32, 33, 100, 512};
+
+ST_TEST(simd_forward_matches_scalar) {
+  st_rng r;
+  st_rng_seed(&r, 1, 1);
+  st_simd_level hw = st_cpu_simd_hw();
+  printf("  CPU: %s, hardware SIMD %s\n", st_cpu_model_name(), st_simd_name(hw));
+  for (int lvl = ST_SIMD_AVX2; lvl <= (int)hw; lvl++) {
+    for (int mode = 0; mode < 2; mode++) {
+      double maxrel = 0;
+      for (size_t a = 0; a < sizeof Os / sizeof *Os; a++)
+        for (size_t bb = 0; bb < sizeof Is / sizeof *Is; bb++)
+          for (size_t c = 0; c < sizeof Ns / sizeof *Ns; c++) {
+            int O = Os[a], I = Is[bb];
+            size_t ns = Ns[c], ldi = ns + 3, ldo = ns + 5;
+            float *W = malloc(sizeof(float) * O * I), *b = malloc(sizeof(float) * O);
+            float *in = malloc(sizeof(float) * I * ldi), *o1 = malloc(sizeof(float) * O * ldo),
+                  *o2 = malloc(sizeof(float) * O * ldo);
+            fill(&r, W, (size_t)O * I, mode);
+            fill(&r, b, O, mode);
+            fill(&r, in, (size_t)I * ldi, mode);
+            /* sentinels in the gaps between rows must survive */
+            for (size_t k = 0; k < (size_t)O * ldo; k++) o1[k] = o2[k] = 12345.0f;
+            st_layer_fwd(ST_SIMD_SCALAR, O, I, W, b, in, ldi, o1, ldo, ns);
+            st_layer_fwd((st_simd_level)lvl, O, I, W, b, in, ldi, o2, ldo, ns);
+            for (int o = 0; o < O; o++) {
+              for (size_t n = 0; n < ns; n++) {
+                double scale = fabs(b[o]);
+                for (int i = 0; i < I; i++) scale += fabs((double)W[o * I + i] * in[i * ldi + n]);
+                double d = fabs((double)o1[o * ldo + n] - o2[o * ldo + n]);
+                double rel = d / (scale + 1e-30);
+                if (rel > maxrel) maxrel = rel;
+                if (!(rel <= 1e-5)) {
+                  CHECK_MSG(0, "level %s O %d I %d ns %zu: out[%d][%zu] %g vs %g", st_simd_name(lvl), O, I, ns, o, n,
+                            o1[o * ldo + n], o2[o * ldo + n]);
+                  goto done;
+                }
+              }
+              for (size_t n = ns; n < ldo; n++) CHECK(o2[o * ldo + n] == 12345.0f);
+            }
+          done:
+            free(W);
+            free(b);
+            free(in);
+            free(o1);
+            free(o2);
+          }
+      printf("  forward %s vs scalar, %s inputs: max rel diff %.3g (of sum |w x|)\n", st_simd_name(lvl),
+             mode ? "extreme" : "random", maxrel);
+    }
+  }
+}
+
+ST_TEST(simd_weight_grad_matches_scalar) {
+  st_rng r;
+  st_rng_seed(&r, 2, 1);
+  st_simd_level hw = st_cpu_simd_hw();
+  for (int lvl = ST_SIMD_AVX2; lvl <= (int)hw; lvl++) {
+    for (int mode = 0; mode < 2; mode++) {
+      double maxrel = 0;
+      for (size_t a = 0; a < sizeof Os / sizeof *Os; a++)
+        for (size_t bb = 0; bb < sizeof Is / sizeof *Is; bb++)
+          for (size_t c = 0; c < sizeof Ns / sizeof *Ns; c++) {
+            int O = Os[a], I = Is[bb];
+            size_t ns = Ns[c], ldd = ns + 1, ldi = ns + 2;
+            float *d = malloc(sizeof(float) * O * ldd), *in = malloc(sizeof(float) * I * ldi);
+            float *w1 = malloc(sizeof(float) * O * I), *w2 = malloc(sizeof(float) * O * I);
+            float *b1 = malloc(sizeof(float) * O), *b2 = malloc(sizeof(float) * O);
+            fill(&r, d, (size_t)O * ldd, mode);
+            fill(&r, in, (size_t)I * ldi, mode);
+            fill(&r, w1, (size_t)O * I, 0);
+            fill(&r, b1, O, 0);
+            memcpy(w2, w1, sizeof(float) * O * I);
+            memcpy(b2, b1, sizeof(float) * O);
+            st_layer_bwd_w(ST_SIMD_SCALAR, O, I, d, ldd, in, ldi, ns, w1, b1);
+            st_layer_bwd_w((st_simd_level)lvl, O, I, d, ldd, in, ldi, ns, w2, b2);
+            for (int o = 0; o < O; o++) {
+              double sb = 1.0;
+              for (size_t n = 0; n < ns; n++) sb += fabs(d[o * ldd + n]);
+              double rb = fabs((double)b1[o] - b2[o]) / sb;
+              if (rb > maxrel) maxrel = rb;
+              CHECK_MSG(rb <= 1e-5, "db level %s O %d ns %zu: %g vs %g", st_simd_name(lvl), O, ns, b1[o], b2[o]);
+              for (int i = 0; i < I; i++) {
+                double s = 1.0; /* the initial dW is O(1) */
+                for (size_t n = 0; n < ns; n++) s += fabs((double)d[o * ldd + n] * in[i * ldi + n]);
+                double rel = fabs((double)w1[o * I + i] - w2[o * I + i]) / s;
+                if (rel > maxrel) maxrel = rel;
+                CHECK_MSG(rel <= 1e-5, "dW level %s O %d I %d ns %zu: %g vs %g", st_simd_name(lvl), O, I, ns,
+                          w1[o * I + i], w2[o * I + i]);
+              }
+            }
+            free(d);
+            free(in);
+            free(w1);
+            free(w2);
+            free(b1);
+            free(b2);
+          }
+      printf("  weight grad %s vs scalar, %s inputs: max rel diff %.3g\n", st_simd_name(lvl),
+             mode ? "extreme" : "random", maxrel);
+    }
+  }
+}
+
+/* Float kernels agree with the double reference kernels to float rounding. */
+ST_TEST(float_kernels_match_double_reference) {
+  st_rng r;
+  st_rng_seed(&r, 3, 1);
+  int O = 9, I = 13;
+  size_t ns = 37;
+  float W[9 * 13], b[9], in[13 * 37], out[9 * 37], dout[9 * 37], dW[9 * 13] = {0}, db[9] = {0}, din[13 * 37];
+  double Wd[9 * 13], bd[9], ind[13 * 37], outd[9 * 37], doutd[9 * 37], dWd[9 * 13] = {0}, dbd[9] = {0}, dind[13 * 37];
+  fill(&r, W, sizeof W / 4, 0);
+  fill(&r, b, 9, 0);
+  fill(&r, in, sizeof in / 4, 0);
+  fill(&r, dout, sizeof dout / 4, 0);
+  for (size_t k = 0; k < sizeof W / 4; k++) Wd[k] = W[k];
+  for (int k = 0; k < 9; k++) bd[k] = b[k];
+  for (size_t k = 0; k < sizeof in / 4; k++) ind[k] = in[k];
+  for (size_t k = 0; k < sizeof dout / 4; k++) doutd[k] = dout[k];
+  st_simd_level lv = st_cpu_simd_level();
+  st_layer_fwd(lv, O, I, W, b, in, ns, out, ns, ns);
+  st_layer_bwd_w(lv, O, I, dout, ns, in, ns, ns, dW, db);
+  float Wt[13 * 9];
+  st_transpose(O, I, W, Wt);
+  st_layer_fwd(lv, I, O, Wt, NULL, dout, ns, din, ns, ns);
+  st_layer_fwd_f64(O, I, Wd, bd, ind, ns, outd, ns, ns);
+  st_layer_bwd_f64(O, I, Wd, doutd, ns, ind, ns, ns, dWd, dbd, dind);
+  double m = 0;
+  for (size_t k = 0; k < sizeof out / 4; k++) m = fmax(m, fabs(out[k] - outd[k]));
+  for (size_t k = 0; k < sizeof dW / 4; k++) m = fmax(m, fabs(dW[k] - dWd[k]) / 10);
+  for (int k = 0; k < 9; k++) m = fmax(m, fabs(db[k] - dbd[k]) / 10);
+  for (size_t k = 0; k < sizeof din / 4; k++) m = fmax(m, fabs(din[k] - dind[k]));
+  printf("  float (%s) vs double reference: max abs diff %.3g\n", st_simd_name(lv), m);
+  CHECK(m < 1e-5);
+}
+
+/* Double reference backward against double central differences of
+ * L = sum c[o][n] tanh(out[o][n]). */
+static double layer_loss(int O, int I, const double *W, const double *b, const double *in, size_t ns, const double *c) {
+  double out[8 * 16], L = 0;
+  st_layer_fwd_f64(O, I, W, b, in, ns, out, ns, ns);
+  for (size_t k = 0; k < (size_t)O * ns; k++) L += c[k] * tanh(out[k]);
+  return L;
+}
+
+ST_TEST(double_layer_gradient_fd) {
+  st_rng r;
+  st_rng_seed(&r, 4, 1);
+  enum { O = 5, I = 7, NS = 11 };
+  double W[O * I], b[O], in[I * NS], c[O * NS], out[O * NS], d[O * NS], dW[O * I] = {0}, db[O] = {0}, din[I * NS];
+  for (int k = 0; k < O * I; k++) W[k] = st_rng_f64(&r) - 0.5;
+  for (int k = 0; k < O; k++) b[k] = st_rng_f64(&r) - 0.5;
+  for (int k = 0; k < I * NS; k++) in[k] = st_rng_f64(&r) - 0.5;
+  for (int k = 0; k < O * NS; k++) c[k] = st_rng_f64(&r) - 0.5;
+  st_layer_fwd_f64(O, I, W, b, in, NS, out, NS, NS);
+  for (int k = 0; k < O * NS; k++) d[k] = c[k] * (1 - tanh(out[k]) * tanh(out[k]));
+  st_layer_bwd_f64(O, I, W, d, NS, in, NS, NS, dW, db, din);
+  const double h = 1e-5;
+  double worst = 0;
+  double *groups[3] = {W, b, in}, *grads[3] = {dW, db, din};
+  int sizes[3] = {O * I, O, I * NS};
+  for (int g = 0; g < 3; g++)
+    for (int k = 0; k < sizes[g]; k++) {
+      double keep = groups[g][k];
+      groups[g][k] = keep + h;
+      double lp = layer_loss(O, I, W, b, in, NS, c);
+      groups[g][k] = keep - h;
+      double lm = layer_loss(O, I, W, b, in, NS, c);
+      groups[g][k] = keep;
+      double fd = (lp - lm) / (2 * h), e = fabs(fd - grads[g][k]) / fmax(1e-3, fabs(fd));
+      worst = fmax(worst, e);
+      CHECK_MSG(e < 1e-6, "group %d [%d]: fd %.12g analytic %.12g", g, k, fd, grads[g][k]);
+    }
+  printf("  double layer backward vs central differences: max rel err %.3g\n", worst);
+}
+
+ST_TEST(activations) {
+  /* large |x|: no overflow, exact limits */
+  CHECK(st_softplusf(1e4f) == 1e4f);
+  CHECK(st_softplusf(-1e4f) == 0.0f);
+  CHECK(st_softplusf(100.0f) == 100.0f);
+  CHECK(isfinite(st_softplusf(3e38f)));
+  CHECK_NEAR(st_softplusf(0.0f), log(2.0), 1e-7);
+  CHECK_CLOSE(st_softplusf(-30.0f), exp(-30.0), 1e-5, 0);
+  CHECK(st_sigmoidf(1e4f) == 1.0f && st_sigmoidf(-1e4f) == 0.0f);
+  CHECK(st_sigmoidf(-100.0f) > 0.0f); /* e^-100 = 3.7e-44, a float denormal, not 0 */
+  CHECK(st_trunc_expf(1e4f) == expf(ST_TRUNC_EXP_MAX));
+  CHECK(st_trunc_expf(-1e4f) == expf(-ST_TRUNC_EXP_MAX));
+  CHECK_CLOSE(st_trunc_expf(2.0f), exp(2.0), 1e-6, 0);
+  double worst = 0;
+  for (double x = -40; x <= 40; x += 0.37) {
+    const double h = 1e-5;
+    /* d softplus = sigmoid; d sigmoid = s (1 - s); d trunc_exp = trunc_exp inside the bound */
+    double fd1 = (st_softplus(x + h) - st_softplus(x - h)) / (2 * h);
+    /* sigmoid' is even: difference on the negative side, where sigmoid is
+     * small and the central difference does not cancel */
+    double xn = -fabs(x), sn = st_sigmoid(xn);
+    double fd2 = (st_sigmoid(xn + h) - st_sigmoid(xn - h)) / (2 * h);
+    double s = st_sigmoid(x);
+    CHECK_CLOSE(fd1, s, 1e-6, 1e-12);
+    CHECK_CLOSE(fd2, sn * (1 - sn), 1e-6, 1e-20);
+    CHECK_CLOSE(s * (1 - s), sn * (1 - sn), 1e-6, 1e-15);
+    worst = fmax(worst, fabs(fd1 - s) / fmax(s, 1e-12));
+    if (fabs(x) < ST_TRUNC_EXP_MAX - 0.01) {
+      double fd3 = (st_trunc_exp(x + h) - st_trunc_exp(x - h)) / (2 * h);
+      CHECK_CLOSE(fd3, st_trunc_exp(x), 1e-6, 0);
+    }
+    /* float versions agree with double */
+    CHECK_CLOSE(st_softplusf((float)x), st_softplus((float)x), 1e-6, 1e-30);
+    CHECK_CLOSE(st_sigmoidf((float)x), st_sigmoid((float)x), 1e-6, 1e-30);
+    CHECK_CLOSE(st_trunc_expf((float)x), st_trunc_exp((float)x), 1e-6, 0);
+  }
+  printf("  activation derivatives vs central differences: max rel err %.3g\n", worst);
+}
+
+static double now_s(void) {
+  struct timespec t;
+  clock_gettime(CLOCK_MONOTONIC, &t);
+  return t.tv_sec + 1e-9 * t.tv_nsec;
+}
+
+static double cpu_mhz(void) {
+  FILE *f = fopen("/proc/cpuinfo", "r");
+  double mhz = 0;
+  char line[256];
+  while (f && fgets(line, sizeof line, f))
+    if (!strncmp(line, "cpu MHz", 7)) {
+      char *c = strchr(line, ':');
+      if (c) mhz = atof(c + 1);
+      break;
+    }
+  if (f) fclose(f);
+  return mhz;
+}
+
+/* Not asserted: one-thread GFLOP/s of the 64x64 layer on 512-sample tiles. */
+ST_TEST(bench_layer_gflops) {
+  enum { O = 64, I = 64, NS = 512 };
+  static float W[O * I], b[O], in[I * NS], out[O * NS], dW[O * I], db[O];
+  st_rng r;
+  st_rng_seed(&r, 5, 1);
+  fill(&r, W, O * I, 0);
+  fill(&r, b, O, 0);
+  fill(&r, in, I * NS, 0);
+  double mhz = cpu_mhz();
+  printf("  CPU %s at %.0f MHz; FMA peak per core with 2 x 256-bit FMA pipes: %.1f GFLOP/s\n", st_cpu_model_name(),
+         mhz, mhz * 1e-3 * 32);
+  for (int lvl = 0; lvl <= (int)st_cpu_simd_hw(); lvl++) {
+    int reps = lvl == 0 ? 20 : 400;
+    double t0 = now_s();
+    for (int k = 0; k < reps; k++) st_layer_fwd((st_simd_level)lvl, O, I, W, b, in, NS, out, NS, NS);
+    double t1 = now_s();
+    for (int k = 0; k < reps; k++) st_layer_bwd_w((st_simd_level)lvl, O, I, out, NS, in, NS, NS, dW, db);
+    double t2 = now_s();
+    double flop = 2.0 * O * I * NS * reps;
+    printf("  %-6s 64x64 layer, 1 thread: forward %.1f GFLOP/s, weight grad %.1f GFLOP/s\n", st_simd_name(lvl),
+           flop / (t1 - t0) * 1e-9, flop / (t2 - t1) * 1e-9);
+  }
+  CHECK(isfinite(out[0]) && isfinite(dW[0]));
+}
