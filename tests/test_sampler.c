@@ -672,3 +672,77 @@ ST_TEST(march_throughput) {
   rays_free(&r);
   st_occ_free(o);
 }
+
+/* ---- with the real field (field/st_field.c) ---- */
+
+/* The marcher's contraction is the field's. */
+ST_TEST(contract_matches_field) {
+  st_rng g;
+  st_rng_seed(&g, 6, 6);
+  enum { N = 4096 };
+  static float x[N], y[N], z[N], gx[N], gy[N], gz[N];
+  for (int i = 0; i < N; i++) {
+    /* log-uniform radii from 0.01 to 1e4 */
+    double rad = pow(10.0, -2 + 6 * st_rng_f64(&g));
+    x[i] = (float)(rad * (2 * st_rng_f64(&g) - 1));
+    y[i] = (float)(rad * (2 * st_rng_f64(&g) - 1));
+    z[i] = (float)(rad * (2 * st_rng_f64(&g) - 1));
+  }
+  st_field_contract(N, x, y, z, gx, gy, gz);
+  double worst = 0;
+  for (int i = 0; i < N; i++) {
+    double q[3];
+    st_occ_contract(x[i], y[i], z[i], q);
+    worst = fmax(worst, fmax(fabs(q[0] - gx[i]), fmax(fabs(q[1] - gy[i]), fabs(q[2] - gz[i]))));
+  }
+  CHECK(worst < 1e-6);
+}
+
+/* st_occ_update on a real st_field: the first update samples every cell at
+ * the jittered point drawn in cell order, so the grid must hold exactly the
+ * field's density there. */
+ST_TEST(occ_update_real_field) {
+  st_field_config fc;
+  st_field_config_default(&fc);
+  fc.log2_table_size = 14;
+  fc.seed = 3;
+  st_field *f = NULL;
+  st_field_ws *ws = NULL;
+  CHECK_OK(st_field_create(&f, &fc));
+  if (!f) return;
+  /* smaller than the update batch: the update must cope */
+  CHECK_OK(st_field_ws_create(&ws, f, 20000, 16));
+  const int res = 32;
+  st_occupancy *o = NULL;
+  CHECK_OK(st_occ_create(&o, res));
+  st_rng g, g2;
+  st_rng_seed(&g, 11, 3);
+  g2 = g;
+  CHECK_OK(st_occ_update(o, f, ws, &g, 0.95f, 0.01f));
+  size_t n = st_occ_num_cells(o);
+  float *px = malloc(n * 4), *py = malloc(n * 4), *pz = malloc(n * 4), *sig = malloc(n * 4);
+  for (size_t i = 0; i < n; i++) {
+    int ix = (int)(i % res), iy = (int)((i / res) % res), iz = (int)(i / ((size_t)res * res));
+    float ux = st_rng_f32(&g2), uy = st_rng_f32(&g2), uz = st_rng_f32(&g2);
+    px[i] = ((float)ix + ux) * (1.0f / res);
+    py[i] = ((float)iy + uy) * (1.0f / res);
+    pz[i] = ((float)iz + uz) * (1.0f / res);
+  }
+  for (size_t a = 0; a < n; a += 20000) {
+    size_t m = n - a < 20000 ? n - a : 20000;
+    CHECK_OK(st_field_density(f, ws, m, px + a, py + a, pz + a, sig + a));
+  }
+  const float *den = st_occ_density(o);
+  size_t bad = 0, nocc = 0;
+  for (size_t i = 0; i < n; i++) {
+    if (fabsf(den[i] - fmaxf(sig[i], 0.f)) > 1e-6f * fmaxf(1.f, sig[i])) bad++;
+    nocc += (double)den[i] * st_occ_cell_step(o, i) > st_occ_last_threshold(o);
+  }
+  CHECK(bad == 0);
+  CHECK_NEAR(st_occ_fraction(o), (double)nocc / (double)n, 0.5 / (double)n);
+  CHECK(st_occ_update_count(o) == 1);
+  free(px), free(py), free(pz), free(sig);
+  st_occ_free(o);
+  st_field_ws_free(ws);
+  st_field_free(f);
+}
