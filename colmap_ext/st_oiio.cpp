@@ -42,6 +42,10 @@ std::unique_ptr<ImageInput> open_input(const char *path, std::string &err) {
   ImageSpec config;
   /* Linear output from libraw; harmless for every other format. */
   config.attribute("raw:ColorSpace", "sRGB-linear");
+  /* Keep alpha as stored: by default OpenImageIO premultiplies PNG colour
+   * by alpha on read, which would corrupt the colour of every
+   * semi-transparent pixel. */
+  config.attribute("oiio:UnassociatedAlpha", 1);
   auto in = ImageInput::open(path, &config);
   if (!in) err = one_line(OIIO::geterror());
   return in;
@@ -121,6 +125,8 @@ extern "C" int st_oiio_write(const char *path, int64_t w, int64_t h, int channel
     if (!out) return st_error_set(ST_ERR_IO, "%s: no image writer for this extension: %s", path, one_line(OIIO::geterror()).c_str());
     ImageSpec spec((int)w, (int)h, channels, to_typedesc(file_type));
     if (channels == 1) spec.channelnames.assign(1, "Y");
+    /* Our data is never premultiplied; without this PNG output divides colour by alpha. */
+    spec.attribute("oiio:UnassociatedAlpha", 1);
     if (std::strcmp(out->format_name(), "openexr") == 0) spec.attribute("compression", "zip");
     if (std::strcmp(out->format_name(), "tiff") == 0) spec.attribute("compression", "zip");
     if (!out->open(path, spec)) return st_error_set(ST_ERR_IO, "%s: cannot write image: %s", path, one_line(out->geterror()).c_str());
