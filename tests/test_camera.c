@@ -312,8 +312,8 @@ ST_TEST(unprojection_agrees_with_colmap) {
   uint64_t n = 0;
   CHECK(f && fread(&n, 8, 1, f) == 1 && n == ST_CAM_NUM_MODELS);
   for (uint64_t r = 0; f && r < n && r < ST_CAM_NUM_MODELS; r++) {
-    int32_t id, model;
-    uint64_t w, h;
+    int32_t id = 0, model = -1;
+    uint64_t w = 0, h = 0;
     double p[ST_CAMERA_MAX_PARAMS];
     CHECK(fread(&id, 4, 1, f) == 1 && fread(&model, 4, 1, f) == 1 && fread(&w, 8, 1, f) == 1 &&
           fread(&h, 8, 1, f) == 1);

@@ -251,8 +251,8 @@ ST_TEST(agrees_with_colmap_image_undistorter) {
   uint64_t n = 0;
   CHECK(f && fread(&n, 8, 1, f) == 1 && n == NCAM);
   for (uint64_t r = 0; f && r < n; r++) {
-    int32_t id, model;
-    uint64_t cw, ch;
+    int32_t id = 0, model = -1;
+    uint64_t cw = 0, ch = 0;
     double p[4];
     CHECK(fread(&id, 4, 1, f) == 1 && fread(&model, 4, 1, f) == 1 && fread(&cw, 8, 1, f) == 1 &&
           fread(&ch, 8, 1, f) == 1 && fread(p, 8, 4, f) == 4);
