@@ -1,0 +1,754 @@
+/* The object field and the medium network.
+ *
+ * Gradients are checked three ways: (1) a double-precision reference of the
+ * whole network, built from the library's double kernels (hash corners,
+ * layers, activations, SH), against double central differences to ~1e-6;
+ * (2) the production float forward/backward (every SIMD level) against that
+ * reference to float tolerance; (3) the production backward against float
+ * central differences of the production forward (~1e-2).  Plus Adam, clipping,
+ * NaN handling, checkpoints, determinism, contraction, and a printed
+ * samples/s figure at batch 65536. */
+#include <stdlib.h>
+#include <string.h>
+#include <time.h>
+#include <omp.h>
+
+#include "core/st_cpu.h"
+#include "core/st_error.h"
+#include "core/st_fs.h"
+#include "core/st_rng.h"
+#include "field/st_field.h"
+#include "field/st_field_priv.h"
+#include "field/st_mlp.h"
+#include "field/st_sh.h"
+#include "tests/st_test.h"
+
+static void small_config(st_field_config *c, int view_dependent) {
+  st_field_config_default(c);
+  c->n_levels = 4;
+  c->n_features = 2;
+  c->log2_table_size = 10; /* levels 4, 8 dense; 16, 32 hashed */
+  c->base_resolution = 4;
+  c->max_resolution = 32;
+  c->density_hidden = 16;
+  c->geo_features = 7;
+  c->color_hidden = 12;
+  c->color_layers = 2;
+  c->view_dependent = view_dependent;
+  c->medium_hidden = 10;
+  c->seed = 42;
+}
+
+/* Well-conditioned parameters for gradient checks: table entries O(1) (the
+ * 1e-4 init makes the table gradient's effect vanish), MLP weights as created. */
+static void condition_params(st_field *f, uint64_t seed) {
+  st_rng r;
+  st_rng_seed(&r, seed, 77);
+  float *t = st_field_params(f, 0);
+  for (size_t k = 0; k < st_field_param_count(f, 0); k++) t[k] = st_rng_f32(&r) - 0.5f;
+  for (int g = 1; g < 4; g++) {
+    float *p = st_field_params(f, g);
+    for (size_t k = 0; k < st_field_param_count(f, g); k++) p[k] += 0.1f * (st_rng_f32(&r) - 0.5f);
+  }
+}
+
+/* ---------------------------------------------------------------- double reference */
+
+typedef struct {
+  double *P[4], *G[4];
+} ref_params;
+
+static void ref_init(ref_params *R, st_field *f) {
+  for (int g = 0; g < 4; g++) {
+    size_t n = st_field_param_count(f, g);
+    R->P[g] = malloc(sizeof(double) * (n ? n : 1));
+    R->G[g] = calloc(n ? n : 1, sizeof(double));
+    for (size_t k = 0; k < n; k++) R->P[g][k] = st_field_params(f, g)[k];
+  }
+}
+static void ref_free(ref_params *R) {
+  for (int g = 0; g < 4; g++) {
+    free(R->P[g]);
+    free(R->G[g]);
+  }
+}
+
+#define MAXD 128
+
+/* One sample through the object field in double; if dsig/drgb are given,
+ * accumulates the parameter gradients into R->G. */
+static void ref_object(const st_field *f, ref_params *R, double x, double y, double z, double dx, double dy, double dz,
+                       double *sigma, double rgb[3], const double *dsig, const double *drgb) {
+  const st_field_config *c = st_field_get_config(f);
+  const st_hashgrid *hg = &f->hg;
+  const int F = c->n_features, E = f->enc_dim, H = c->density_hidden, D = f->dens_out, G = c->geo_features;
+  const int CH = c->color_hidden, CL = c->color_layers;
+  double enc[MAXD], h1[MAXD], dout[MAXD], cin[MAXD], hc[8][MAXD], raw[3];
+  uint32_t rows[32][8];
+  double w[32][8];
+  for (int l = 0; l < c->n_levels; l++) {
+    st_hashgrid_corners_f64(hg, l, x, y, z, rows[l], w[l]);
+    for (int q = 0; q < F; q++) {
+      double s = 0;
+      for (int k = 0; k < 8; k++) s += w[l][k] * R->P[0][(size_t)rows[l][k] * F + q];
+      enc[l * F + q] = s;
+    }
+  }
+  const st_layer_desc *L = f->layer;
+  st_layer_fwd_f64(H, E, R->P[1] + L[0].w, R->P[1] + L[0].b, enc, 1, h1, 1, 1);
+  for (int k = 0; k < H; k++) h1[k] = h1[k] > 0 ? h1[k] : 0;
+  st_layer_fwd_f64(D, H, R->P[1] + L[1].w, R->P[1] + L[1].b, h1, 1, dout, 1, 1);
+  *sigma = st_trunc_exp(dout[0]);
+  for (int k = 0; k < G; k++) cin[k] = dout[1 + k];
+  if (c->view_dependent) st_sh_eval_f64(c->dir_sh_degree, dx, dy, dz, cin + G);
+  const double *in = cin;
+  for (int k = 0; k < CL; k++) {
+    st_layer_fwd_f64(CH, L[2 + k].I, R->P[2] + L[2 + k].w, R->P[2] + L[2 + k].b, in, 1, hc[k], 1, 1);
+    for (int j = 0; j < CH; j++) hc[k][j] = hc[k][j] > 0 ? hc[k][j] : 0;
+    in = hc[k];
+  }
+  st_layer_fwd_f64(3, CH, R->P[2] + L[2 + CL].w, R->P[2] + L[2 + CL].b, in, 1, raw, 1, 1);
+  for (int k = 0; k < 3; k++) rgb[k] = st_sigmoid(raw[k]);
+  if (!dsig) return;
+  double da[MAXD], db[MAXD];
+  for (int k = 0; k < 3; k++) da[k] = drgb[k] * rgb[k] * (1 - rgb[k]);
+  for (int k = CL; k >= 0; k--) {
+    const st_layer_desc *Lk = &L[2 + k];
+    const double *inp = k > 0 ? hc[k - 1] : cin;
+    st_layer_bwd_f64(Lk->O, Lk->I, R->P[2] + Lk->w, da, 1, inp, 1, 1, R->G[2] + Lk->w, R->G[2] + Lk->b, db);
+    if (k > 0)
+      for (int j = 0; j < Lk->I; j++) db[j] = inp[j] > 0 ? db[j] : 0;
+    memcpy(da, db, sizeof(double) * Lk->I);
+  }
+  double dd[MAXD];
+  dd[0] = *dsig * st_trunc_exp(dout[0]);
+  for (int k = 0; k < G; k++) dd[1 + k] = da[k];
+  double dh[MAXD], de[MAXD];
+  st_layer_bwd_f64(D, H, R->P[1] + L[1].w, dd, 1, h1, 1, 1, R->G[1] + L[1].w, R->G[1] + L[1].b, dh);
+  for (int k = 0; k < H; k++) dh[k] = h1[k] > 0 ? dh[k] : 0;
+  st_layer_bwd_f64(H, E, R->P[1] + L[0].w, dh, 1, enc, 1, 1, R->G[1] + L[0].w, R->G[1] + L[0].b, de);
+  for (int l = 0; l < c->n_levels; l++)
+    for (int k = 0; k < 8; k++)
+      for (int q = 0; q < F; q++) R->G[0][(size_t)rows[l][k] * F + q] += w[l][k] * de[l * F + q];
+}
+
+/* Medium network for one ray in double, kind as configured. */
+static void ref_medium(const st_field *f, ref_params *R, double dx, double dy, double dz, double med[9],
+                       const double *dmed) {
+  const st_field_config *c = st_field_get_config(f);
+  const int S = f->sh_dim, M = c->medium_hidden, kind = c->medium_kind;
+  double sh[16], zz[MAXD], a[MAXD], raw[9];
+  st_sh_eval_f64(c->dir_sh_degree, dx, dy, dz, sh);
+  st_layer_fwd_f64(M, S, R->P[3] + f->med_hidden.w, R->P[3] + f->med_hidden.b, sh, 1, zz, 1, 1);
+  for (int k = 0; k < M; k++) a[k] = st_softplus(zz[k]);
+  st_layer_fwd_f64(9, M, R->P[3] + f->med_head.w, R->P[3] + f->med_head.b, a, 1, raw, 1, 1);
+  for (int ch = 0; ch < 3; ch++) {
+    med[ch] = st_sigmoid(raw[ch]);
+    int bi = kind == 1 ? 3 : 3 + ch, ai = kind == 6 ? 6 + ch : bi;
+    med[3 + ch] = st_softplus(raw[bi]);
+    med[6 + ch] = st_softplus(raw[ai]);
+  }
+  if (!dmed) return;
+  double dr[9] = {0}, da[MAXD];
+  for (int ch = 0; ch < 3; ch++) {
+    dr[ch] = dmed[ch] * med[ch] * (1 - med[ch]);
+    int bi = kind == 1 ? 3 : 3 + ch, ai = kind == 6 ? 6 + ch : bi;
+    dr[bi] += dmed[3 + ch] * st_sigmoid(raw[bi]);
+    dr[ai] += dmed[6 + ch] * st_sigmoid(raw[ai]);
+  }
+  st_layer_bwd_f64(9, M, R->P[3] + f->med_head.w, dr, 1, a, 1, 1, R->G[3] + f->med_head.w, R->G[3] + f->med_head.b, da);
+  for (int k = 0; k < M; k++) da[k] *= st_sigmoid(zz[k]);
+  st_layer_bwd_f64(M, S, R->P[3] + f->med_hidden.w, da, 1, sh, 1, 1, R->G[3] + f->med_hidden.w,
+                   R->G[3] + f->med_hidden.b, NULL);
+}
+
+/* ---------------------------------------------------------------- batch fixtures */
+
+enum { NB = 96, NR = 40 };
+typedef struct {
+  float x[NB], y[NB], z[NB], dx[NB], dy[NB], dz[NB];
+  float ws[NB], wr[NB], wg[NB], wb[NB]; /* loss weights: L = sum ws sigma + wr r + wg g + wb b */
+  float rdx[NR], rdy[NR], rdz[NR], wm[9 * NR];
+} batch;
+
+static void make_batch(batch *B, uint64_t seed) {
+  st_rng r;
+  st_rng_seed(&r, seed, 5);
+  for (int k = 0; k < NB; k++) {
+    B->x[k] = st_rng_f32(&r);
+    B->y[k] = st_rng_f32(&r);
+    B->z[k] = st_rng_f32(&r);
+    double v[3] = {st_rng_normal(&r), st_rng_normal(&r), st_rng_normal(&r)};
+    double n = sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2]);
+    B->dx[k] = (float)(v[0] / n);
+    B->dy[k] = (float)(v[1] / n);
+    B->dz[k] = (float)(v[2] / n);
+    B->ws[k] = 0.3f * (st_rng_f32(&r) - 0.5f);
+    B->wr[k] = st_rng_f32(&r) - 0.5f;
+    B->wg[k] = st_rng_f32(&r) - 0.5f;
+    B->wb[k] = st_rng_f32(&r) - 0.5f;
+  }
+  for (int k = 0; k < NR; k++) {
+    double v[3] = {st_rng_normal(&r), st_rng_normal(&r), st_rng_normal(&r)};
+    double n = sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2]);
+    B->rdx[k] = (float)(v[0] / n);
+    B->rdy[k] = (float)(v[1] / n);
+    B->rdz[k] = (float)(v[2] / n);
+  }
+  for (int k = 0; k < 9 * NR; k++) B->wm[k] = st_rng_f32(&r) - 0.5f;
+}
+
+static double ref_loss(const st_field *f, ref_params *R, const batch *B) {
+  double L = 0, s, rgb[3], med[9];
+  for (int k = 0; k < NB; k++) {
+    ref_object(f, R, B->x[k], B->y[k], B->z[k], B->dx[k], B->dy[k], B->dz[k], &s, rgb, NULL, NULL);
+    L += B->ws[k] * s + B->wr[k] * rgb[0] + B->wg[k] * rgb[1] + B->wb[k] * rgb[2];
+  }
+  if (st_field_get_config(f)->medium_kind)
+    for (int k = 0; k < NR; k++) {
+      ref_medium(f, R, B->rdx[k], B->rdy[k], B->rdz[k], med, NULL);
+      for (int c = 0; c < 9; c++) L += B->wm[c * NR + k] * med[c];
+    }
+  return L;
+}
+
+static void ref_grad(const st_field *f, ref_params *R, const batch *B) {
+  double s, rgb[3], med[9], dmed[9];
+  for (int k = 0; k < NB; k++) {
+    double ds = B->ws[k], dc[3] = {B->wr[k], B->wg[k], B->wb[k]};
+    ref_object(f, R, B->x[k], B->y[k], B->z[k], B->dx[k], B->dy[k], B->dz[k], &s, rgb, &ds, dc);
+  }
+  if (st_field_get_config(f)->medium_kind)
+    for (int k = 0; k < NR; k++) {
+      for (int c = 0; c < 9; c++) dmed[c] = B->wm[c * NR + k];
+      ref_medium(f, R, B->rdx[k], B->rdy[k], B->rdz[k], med, dmed);
+    }
+}
+
+/* Production forward loss (double sum of float outputs) and backward. */
+static double prod_loss(st_field *f, st_field_ws *ws, const batch *B, int backward) {
+  float sg[NB], r[NB], g[NB], b[NB], med[9 * NR];
+  CHECK_OK(st_field_forward(f, ws, NB, B->x, B->y, B->z, B->dx, B->dy, B->dz, sg, r, g, b));
+  CHECK_OK(st_medium_forward(f, ws, NR, B->rdx, B->rdy, B->rdz, med));
+  double L = 0;
+  for (int k = 0; k < NB; k++) L += (double)B->ws[k] * sg[k] + (double)B->wr[k] * r[k] + (double)B->wg[k] * g[k] + (double)B->wb[k] * b[k];
+  for (int k = 0; k < 9 * NR; k++) L += (double)B->wm[k] * med[k];
+  if (backward) {
+    CHECK_OK(st_field_backward(f, ws, NB, B->ws, B->wr, B->wg, B->wb));
+    CHECK_OK(st_medium_backward(f, ws, NR, B->wm));
+  }
+  return L;
+}
+
+/* (1) the double reference against double central differences */
+static void check_reference_fd(int view_dependent, int kind) {
+  st_field_config c;
+  small_config(&c, view_dependent);
+  c.medium_kind = kind;
+  st_field *f;
+  CHECK_OK(st_field_create(&f, &c));
+  condition_params(f, 3);
+  batch B;
+  make_batch(&B, 11);
+  ref_params R;
+  ref_init(&R, f);
+  ref_grad(f, &R, &B);
+  const double h = 1e-6;
+  double worst = 0;
+  int n = 0;
+  for (int g = 0; g < 4; g++) {
+    size_t cnt = st_field_param_count(f, g);
+    size_t stride = cnt / 40 + 1;
+    for (size_t k = (size_t)g; k < cnt; k += stride) {
+      if (g == 0 && R.G[0][k] == 0) continue; /* row no sample touches */
+      double keep = R.P[g][k];
+      R.P[g][k] = keep + h;
+      double lp = ref_loss(f, &R, &B);
+      R.P[g][k] = keep - h;
+      double lm = ref_loss(f, &R, &B);
+      R.P[g][k] = keep;
+      double fd = (lp - lm) / (2 * h);
+      double e = fabs(fd - R.G[g][k]) / (fabs(fd) + 1e-3);
+      worst = fmax(worst, e);
+      CHECK_MSG(fabs(fd - R.G[g][k]) <= 1e-6 * fabs(fd) + 1e-8, "vd %d kind %d group %d [%zu]: fd %.12g ref %.12g",
+                view_dependent, kind, g, k, fd, R.G[g][k]);
+      n++;
+    }
+  }
+  printf("  double reference (view dep %d, medium %d) vs double central differences: %d params, max rel err %.3g\n",
+         view_dependent, kind, n, worst);
+  CHECK(n > 100);
+  ref_free(&R);
+  st_field_free(f);
+}
+
+ST_TEST(reference_gradients_double_fd) {
+  check_reference_fd(0, 6);
+  check_reference_fd(1, 3);
+  check_reference_fd(0, 1);
+}
+
+/* (2) production float (every SIMD level) against the double reference */
+static void check_production_vs_reference(int view_dependent, int kind) {
+  st_field_config c;
+  small_config(&c, view_dependent);
+  c.medium_kind = kind;
+  st_field *f;
+  CHECK_OK(st_field_create(&f, &c));
+  condition_params(f, 4);
+  batch B;
+  make_batch(&B, 12);
+  ref_params R;
+  ref_init(&R, f);
+  ref_grad(f, &R, &B);
+  st_field_ws *ws;
+  CHECK_OK(st_field_ws_create(&ws, f, NB, NR));
+  for (int lvl = 0; lvl <= (int)st_cpu_simd_hw(); lvl++) {
+    f->simd = (st_simd_level)lvl;
+    st_field_zero_grad(f);
+    float sg[NB], r[NB], g[NB], b[NB], med[9 * NR];
+    CHECK_OK(st_field_forward(f, ws, NB, B.x, B.y, B.z, B.dx, B.dy, B.dz, sg, r, g, b));
+    CHECK_OK(st_medium_forward(f, ws, NR, B.rdx, B.rdy, B.rdz, med));
+    double fw = 0;
+    for (int k = 0; k < NB; k++) {
+      double s, rgb[3];
+      ref_object(f, &R, B.x[k], B.y[k], B.z[k], B.dx[k], B.dy[k], B.dz[k], &s, rgb, NULL, NULL);
+      fw = fmax(fw, fabs(sg[k] - s) / s);
+      fw = fmax(fw, fmax(fabs(r[k] - rgb[0]), fmax(fabs(g[k] - rgb[1]), fabs(b[k] - rgb[2]))));
+    }
+    for (int k = 0; k < NR; k++) {
+      double m[9];
+      ref_medium(f, &R, B.rdx[k], B.rdy[k], B.rdz[k], m, NULL);
+      for (int ch = 0; ch < 9; ch++) fw = fmax(fw, fabs(med[ch * NR + k] - m[ch]) / fmax(1.0, fabs(m[ch])));
+    }
+    CHECK_OK(st_field_backward(f, ws, NB, B.ws, B.wr, B.wg, B.wb));
+    CHECK_OK(st_medium_backward(f, ws, NR, B.wm));
+    double bw = 0;
+    for (int gr = 0; gr < 4; gr++) {
+      double gmax = 0;
+      size_t cnt = st_field_param_count(f, gr);
+      for (size_t k = 0; k < cnt; k++) gmax = fmax(gmax, fabs(R.G[gr][k]));
+      for (size_t k = 0; k < cnt; k++) {
+        double e = fabs(st_field_grads(f, gr)[k] - R.G[gr][k]) / (fabs(R.G[gr][k]) + 1e-3 * gmax + 1e-30);
+        bw = fmax(bw, e);
+        CHECK_MSG(e < 1e-3, "%s vd %d kind %d group %d [%zu]: prod %.8g ref %.8g", st_simd_name(lvl), view_dependent,
+                  kind, gr, k, st_field_grads(f, gr)[k], R.G[gr][k]);
+      }
+    }
+    printf("  production %s (view dep %d, medium %d) vs double reference: forward max rel %.3g, gradient max rel %.3g\n",
+           st_simd_name(lvl), view_dependent, kind, fw, bw);
+    CHECK(fw < 1e-5);
+  }
+  st_field_ws_free(ws);
+  ref_free(&R);
+  st_field_free(f);
+}
+
+ST_TEST(production_matches_double_reference) {
+  check_production_vs_reference(0, 6);
+  check_production_vs_reference(1, 6);
+  check_production_vs_reference(0, 3);
+  check_production_vs_reference(1, 1);
+}
+
+/* (3) production backward against float central differences of the production forward */
+ST_TEST(production_gradients_float_fd) {
+  st_field_config c;
+  small_config(&c, 1);
+  st_field *f;
+  CHECK_OK(st_field_create(&f, &c));
+  condition_params(f, 5);
+  batch B;
+  make_batch(&B, 13);
+  st_field_ws *ws;
+  CHECK_OK(st_field_ws_create(&ws, f, NB, NR));
+  prod_loss(f, ws, &B, 1);
+  int n = 0, bad = 0;
+  double worst = 0;
+  for (int g = 0; g < 4; g++) {
+    size_t cnt = st_field_param_count(f, g);
+    size_t stride = cnt / 25 + 1;
+    for (size_t k = 1; k < cnt; k += stride) {
+      float *p = st_field_params(f, g), keep = p[k], an = st_field_grads(f, g)[k];
+      if (g == 0 && an == 0) continue;
+      const float h = 1e-3f;
+      p[k] = keep + h;
+      double lp = prod_loss(f, ws, &B, 0);
+      p[k] = keep - h;
+      double lm = prod_loss(f, ws, &B, 0);
+      p[k] = keep;
+      double fd = (lp - lm) / (2 * h);
+      double e = fabs(fd - an) / (fabs(fd) + 1e-2);
+      worst = fmax(worst, e);
+      if (!(fabs(fd - an) <= 1e-2 * fabs(fd) + 3e-3)) {
+        bad++;
+        printf("  outside: group %d [%zu] fd %.6g analytic %.6g\n", g, k, fd, an);
+      }
+      n++;
+    }
+  }
+  printf("  production float backward vs float central differences: %d params, max rel err %.3g, %d outside 1e-2\n", n,
+         worst, bad);
+  /* h is small enough that no ReLU kink of these fixed inputs falls inside [p-h, p+h] */
+  CHECK(n > 60 && bad == 0);
+  st_field_ws_free(ws);
+  st_field_free(f);
+}
+
+ST_TEST(parameter_counts_and_init) {
+  st_field_config c;
+  st_field_config_default(&c);
+  st_field *f;
+  CHECK_OK(st_field_create(&f, &c));
+  CHECK(st_field_param_count(f, 1) == (size_t)(64 * 32 + 64 + 16 * 64 + 16));
+  CHECK(st_field_param_count(f, 2) == (size_t)(64 * 15 + 64 + 64 * 64 + 64 + 3 * 64 + 3));
+  CHECK(st_field_param_count(f, 3) == (size_t)(128 * 16 + 128 + 9 * 128 + 9));
+  size_t rows = 0;
+  for (int l = 0; l < 16; l++) rows += f->hg.rows[l];
+  CHECK(st_field_param_count(f, 0) == rows * 2);
+  CHECK(st_field_num_params(f) == rows * 2 + 3152 + 5379 + 3337);
+  const float *t = st_field_params(f, 0);
+  double mn = 1, mx = -1;
+  for (size_t k = 0; k < st_field_param_count(f, 0); k++) {
+    mn = fmin(mn, t[k]);
+    mx = fmax(mx, t[k]);
+  }
+  CHECK(mn >= -1e-4 && mx <= 1e-4 && mx - mn > 1.9e-4);
+  /* initial medium outputs are near the requested values */
+  st_field_ws *ws;
+  CHECK_OK(st_field_ws_create(&ws, f, 16, 64));
+  batch B;
+  make_batch(&B, 1);
+  float med[9 * 64];
+  CHECK_OK(st_medium_forward(f, ws, NR, B.rdx, B.rdy, B.rdz, med));
+  for (int k = 0; k < NR; k++) {
+    for (int ch = 0; ch < 3; ch++) CHECK_CLOSE(med[ch * NR + k], c.medium_cmed_init, 0.03, 0);
+    for (int ch = 3; ch < 9; ch++) CHECK_CLOSE(med[ch * NR + k], c.medium_sigma_init, 0.03, 0);
+  }
+  /* same seed, same parameters; another seed differs */
+  st_field *f2, *f3;
+  CHECK_OK(st_field_create(&f2, &c));
+  c.seed = 1;
+  CHECK_OK(st_field_create(&f3, &c));
+  for (int g = 0; g < 4; g++) {
+    size_t b = st_field_param_count(f, g) * sizeof(float);
+    CHECK(!memcmp(st_field_params(f, g), st_field_params(f2, g), b));
+    CHECK(memcmp(st_field_params(f, g), st_field_params(f3, g), b));
+  }
+  c.medium_kind = 2;
+  st_field *bad;
+  CHECK(st_field_create(&bad, &c) == ST_ERR_ARG && bad == NULL);
+  CHECK(st_field_set_medium_kind(f, 4) == ST_ERR_ARG);
+  st_field_ws_free(ws);
+  st_field_free(f);
+  st_field_free(f2);
+  st_field_free(f3);
+}
+
+ST_TEST(medium_variants_tie_channels) {
+  st_field_config c;
+  small_config(&c, 0);
+  st_field *f;
+  CHECK_OK(st_field_create(&f, &c));
+  condition_params(f, 6);
+  st_field_ws *ws;
+  CHECK_OK(st_field_ws_create(&ws, f, NB, NR));
+  batch B;
+  make_batch(&B, 2);
+  float med[9 * NR];
+  CHECK_OK(st_field_set_medium_kind(f, 3));
+  CHECK_OK(st_medium_forward(f, ws, NR, B.rdx, B.rdy, B.rdz, med));
+  for (int k = 0; k < NR; k++)
+    for (int ch = 0; ch < 3; ch++) CHECK(med[(3 + ch) * NR + k] == med[(6 + ch) * NR + k]);
+  CHECK(med[3 * NR] != med[4 * NR]);
+  CHECK_OK(st_field_set_medium_kind(f, 1));
+  CHECK_OK(st_medium_forward(f, ws, NR, B.rdx, B.rdy, B.rdz, med));
+  for (int k = 0; k < NR; k++)
+    for (int ch = 4; ch < 9; ch++) CHECK(med[ch * NR + k] == med[3 * NR + k]);
+  CHECK_OK(st_field_set_medium_kind(f, 6));
+  CHECK_OK(st_medium_forward(f, ws, NR, B.rdx, B.rdy, B.rdz, med));
+  CHECK(med[3 * NR] != med[6 * NR]);
+  /* NONE: zeros, and backward adds nothing */
+  CHECK_OK(st_field_set_medium_kind(f, 0));
+  for (int k = 0; k < 9 * NR; k++) med[k] = 7;
+  CHECK_OK(st_medium_forward(f, ws, NR, B.rdx, B.rdy, B.rdz, med));
+  for (int k = 0; k < 9 * NR; k++) CHECK(med[k] == 0);
+  st_field_zero_grad(f);
+  CHECK_OK(st_medium_backward(f, ws, NR, B.wm));
+  CHECK(st_field_grad_norm(f) == 0);
+  CHECK(st_medium_backward(f, ws, NR - 1, B.wm) == ST_ERR_STATE);
+  st_field_ws_free(ws);
+  st_field_free(f);
+}
+
+ST_TEST(trunc_exp_bound_and_density) {
+  st_field_config c;
+  small_config(&c, 0);
+  st_field *f;
+  CHECK_OK(st_field_create(&f, &c));
+  st_field_ws *ws;
+  CHECK_OK(st_field_ws_create(&ws, f, NB, NR));
+  batch B;
+  make_batch(&B, 3);
+  float sg[NB], sd[NB], r[NB], g[NB], b[NB];
+  CHECK_OK(st_field_forward(f, ws, NB, B.x, B.y, B.z, NULL, NULL, NULL, sg, r, g, b));
+  CHECK_OK(st_field_density(f, ws, NB, B.x, B.y, B.z, sd));
+  for (int k = 0; k < NB; k++) CHECK(sg[k] == sd[k]);
+  /* a huge density bias saturates at exp(15), still with a finite gradient */
+  f->p[1][f->layer[1].b] = 1e6f;
+  CHECK_OK(st_field_forward(f, ws, NB, B.x, B.y, B.z, NULL, NULL, NULL, sg, r, g, b));
+  for (int k = 0; k < NB; k++) CHECK(sg[k] == expf(ST_TRUNC_EXP_MAX));
+  CHECK_OK(st_field_backward(f, ws, NB, B.ws, B.wr, B.wg, B.wb));
+  CHECK(isfinite(st_field_grad_norm(f)) && st_field_grad_norm(f) > 0);
+  CHECK(st_field_backward(f, ws, NB - 1, B.ws, B.wr, B.wg, B.wb) == ST_ERR_STATE);
+  CHECK(st_field_forward(f, ws, NB + 1, B.x, B.y, B.z, NULL, NULL, NULL, sg, r, g, b) == ST_ERR_ARG);
+  st_field_ws_free(ws);
+  st_field_free(f);
+}
+
+ST_TEST(adam_step_sparse_clip_and_nan) {
+  st_field_config c;
+  small_config(&c, 0);
+  st_field *f;
+  CHECK_OK(st_field_create(&f, &c));
+  st_field_ws *ws;
+  CHECK_OK(st_field_ws_create(&ws, f, NB, NR));
+  batch B;
+  make_batch(&B, 4);
+  size_t n0 = st_field_param_count(f, 0);
+  float *before[4];
+  for (int g = 0; g < 4; g++) {
+    before[g] = malloc(sizeof(float) * st_field_param_count(f, g));
+    memcpy(before[g], st_field_params(f, g), sizeof(float) * st_field_param_count(f, g));
+  }
+  /* only a few samples: most table rows stay untouched */
+  float sg[8], r[8], g[8], b[8], med[9 * 8];
+  CHECK_OK(st_field_forward(f, ws, 8, B.x, B.y, B.z, NULL, NULL, NULL, sg, r, g, b));
+  CHECK_OK(st_field_backward(f, ws, 8, B.ws, B.wr, B.wg, B.wb));
+  CHECK_OK(st_medium_forward(f, ws, 8, B.rdx, B.rdy, B.rdz, med));
+  CHECK_OK(st_medium_backward(f, ws, 8, B.wm));
+  float *grads[4];
+  for (int gr = 0; gr < 4; gr++) {
+    grads[gr] = malloc(sizeof(float) * st_field_param_count(f, gr));
+    memcpy(grads[gr], st_field_grads(f, gr), sizeof(float) * st_field_param_count(f, gr));
+  }
+  /* NaN in one gradient: ST_ERR_NUMERIC, nothing changes, grads cleared */
+  float keep = f->g[2][3];
+  f->g[2][3] = NAN;
+  st_adam_config ac;
+  st_adam_config_default(&ac);
+  CHECK(ac.lr == 1e-2f && ac.beta1 == 0.9f && ac.beta2 == 0.99f && ac.eps == 1e-15f && ac.clip_norm == 0);
+  CHECK(st_field_adam_step(f, &ac) == ST_ERR_NUMERIC);
+  for (int gr = 0; gr < 4; gr++)
+    CHECK(!memcmp(before[gr], st_field_params(f, gr), sizeof(float) * st_field_param_count(f, gr)));
+  CHECK(st_field_grad_norm(f) == 0 && f->step == 0);
+  /* restore the gradients (the touched rows came back through backward) */
+  CHECK_OK(st_field_forward(f, ws, 8, B.x, B.y, B.z, NULL, NULL, NULL, sg, r, g, b));
+  CHECK_OK(st_field_backward(f, ws, 8, B.ws, B.wr, B.wg, B.wb));
+  CHECK_OK(st_medium_forward(f, ws, 8, B.rdx, B.rdy, B.rdz, med));
+  CHECK_OK(st_medium_backward(f, ws, 8, B.wm));
+  CHECK(f->g[2][3] == keep);
+  double norm = st_field_grad_norm(f), sq = 0;
+  for (int gr = 0; gr < 4; gr++)
+    for (size_t k = 0; k < st_field_param_count(f, gr); k++) sq += (double)grads[gr][k] * grads[gr][k];
+  CHECK_CLOSE(norm, sqrt(sq), 1e-9, 0);
+  /* first Adam step: m = (1-b1) g s, v = (1-b2) (g s)^2, update = -lr sign(g) exactly */
+  ac.clip_norm = (float)(norm * 0.5);
+  float scale = (float)(ac.clip_norm / norm);
+  CHECK_OK(st_field_adam_step(f, &ac));
+  CHECK(f->step == 1);
+  size_t untouched = 0, moved = 0;
+  for (int gr = 0; gr < 4; gr++)
+    for (size_t k = 0; k < st_field_param_count(f, gr); k++) {
+      float gk = grads[gr][k], d = st_field_params(f, gr)[k] - before[gr][k];
+      if (gk == 0) {
+        CHECK(d == 0);
+        untouched += gr == 0;
+        continue;
+      }
+      moved++;
+      CHECK_CLOSE(d, -ac.lr * (gk > 0 ? 1 : -1), 1e-4, 1e-7);
+      CHECK_CLOSE(f->m[gr][k], 0.1f * gk * scale, 1e-5, 1e-20);
+      CHECK_CLOSE(f->v[gr][k], 0.01f * gk * scale * gk * scale, 1e-4, 1e-30);
+    }
+  CHECK(untouched > n0 / 2 && moved > 100);
+  CHECK(st_field_grad_norm(f) == 0);
+  for (size_t k = 0; k < f->hg.row_offset[f->hg.n_levels]; k++) CHECK(f->touched[k] == 0);
+  for (int gr = 0; gr < 4; gr++) {
+    free(before[gr]);
+    free(grads[gr]);
+  }
+  st_field_ws_free(ws);
+  st_field_free(f);
+}
+
+/* Two runs with the same seed and thread count are bitwise equal (gradients
+ * after several forward/backward calls and Adam steps). */
+ST_TEST(deterministic) {
+  st_field_config c;
+  st_field_config_default(&c);
+  c.log2_table_size = 14;
+  enum { N = 5000 };
+  float *x = malloc(sizeof(float) * N * 7), *y = x + N, *z = y + N, *dsg = z + N, *dr = dsg + N, *dg = dr + N,
+        *db = dg + N;
+  float *out = malloc(sizeof(float) * N * 4);
+  st_rng r;
+  st_rng_seed(&r, 5, 5);
+  for (int k = 0; k < N * 7; k++) x[k] = st_rng_f32(&r);
+  for (int k = 3 * N; k < 7 * N; k++) x[k] -= 0.5f;
+  st_field *f[2];
+  for (int run = 0; run < 2; run++) {
+    CHECK_OK(st_field_create(&f[run], &c));
+    st_field_ws *ws;
+    CHECK_OK(st_field_ws_create(&ws, f[run], N, 8));
+    st_adam_config ac;
+    st_adam_config_default(&ac);
+    for (int it = 0; it < 3; it++) {
+      CHECK_OK(st_field_forward(f[run], ws, N, x, y, z, NULL, NULL, NULL, out, out + N, out + 2 * N, out + 3 * N));
+      CHECK_OK(st_field_backward(f[run], ws, N, dsg, dr, dg, db));
+      if (it < 2) CHECK_OK(st_field_adam_step(f[run], &ac));
+    }
+    st_field_ws_free(ws);
+  }
+  for (int g = 0; g < 4; g++) {
+    size_t b = st_field_param_count(f[0], g) * sizeof(float);
+    CHECK(!memcmp(st_field_params(f[0], g), st_field_params(f[1], g), b));
+    CHECK(!memcmp(st_field_grads(f[0], g), st_field_grads(f[1], g), b));
+  }
+  CHECK(st_field_grad_norm(f[0]) > 0);
+  st_field_free(f[0]);
+  st_field_free(f[1]);
+  free(x);
+  free(out);
+}
+
+ST_TEST(checkpoint_round_trip) {
+  st_field_config c;
+  small_config(&c, 1);
+  c.medium_kind = 3;
+  st_field *f;
+  CHECK_OK(st_field_create(&f, &c));
+  st_field_ws *ws;
+  CHECK_OK(st_field_ws_create(&ws, f, NB, NR));
+  batch B;
+  make_batch(&B, 8);
+  prod_loss(f, ws, &B, 1);
+  st_adam_config ac;
+  st_adam_config_default(&ac);
+  CHECK_OK(st_field_adam_step(f, &ac));
+  const char *dir = st_test_tmpdir("field_ckpt");
+  char path[512];
+  snprintf(path, sizeof path, "%s/field.ckpt", dir);
+  const char blob[] = "trainer state 123";
+  CHECK_OK(st_field_save(f, path, blob, sizeof blob));
+  st_field *g;
+  void *extra;
+  size_t es;
+  CHECK_OK(st_field_load(&g, path, &extra, &es));
+  CHECK(es == sizeof blob && !memcmp(extra, blob, es));
+  free(extra);
+  CHECK(!memcmp(st_field_get_config(f), st_field_get_config(g), sizeof c));
+  CHECK(g->step == 1);
+  for (int gr = 0; gr < 4; gr++) {
+    size_t b = st_field_param_count(f, gr) * sizeof(float);
+    CHECK(!memcmp(f->p[gr], g->p[gr], b) && !memcmp(f->m[gr], g->m[gr], b) && !memcmp(f->v[gr], g->v[gr], b));
+  }
+  /* truncated and corrupted files are rejected with the path in the message */
+  uint8_t *data;
+  size_t size;
+  CHECK_OK(st_read_file(path, &data, &size));
+  char bad[512];
+  snprintf(bad, sizeof bad, "%s/trunc.ckpt", dir);
+  CHECK_OK(st_write_file_atomic(bad, data, size - 100));
+  st_field *h = NULL;
+  CHECK(st_field_load(&h, bad, NULL, NULL) == ST_ERR_FORMAT && h == NULL);
+  CHECK(strstr(st_error_message(), "trunc.ckpt") != NULL);
+  CHECK_OK(st_write_file_atomic(bad, data, 10));
+  CHECK(st_field_load(&h, bad, NULL, NULL) == ST_ERR_FORMAT);
+  data[size / 2] ^= 1;
+  CHECK_OK(st_write_file_atomic(bad, data, size));
+  CHECK(st_field_load(&h, bad, NULL, NULL) == ST_ERR_FORMAT);
+  CHECK(st_field_load(&h, "/nonexistent/x.ckpt", NULL, NULL) != ST_OK);
+  free(data);
+  st_field_free(g);
+  st_field_ws_free(ws);
+  st_field_free(f);
+}
+
+ST_TEST(contraction) {
+  float x[] = {0.5f, 4.0f, -1.0f, 0.0f, INFINITY, 2.0f};
+  float y[] = {0.0f, 1.0f, 0.0f, 0.0f, 3.0f, -2.0f};
+  float z[] = {-0.25f, -2.0f, 1.0f, 0.0f, 0.0f, 0.0f};
+  float gx[6], gy[6], gz[6];
+  st_field_contract(6, x, y, z, gx, gy, gz);
+  /* inside the unit box: (x + 2)/4 */
+  CHECK_NEAR(gx[0], 0.625, 1e-7);
+  CHECK_NEAR(gy[0], 0.5, 1e-7);
+  CHECK_NEAR(gz[0], 0.4375, 1e-7);
+  /* |x|_inf = 4: factor (2 - 1/4)/4 = 0.4375 */
+  CHECK_NEAR(gx[1], (4 * 0.4375 + 2) / 4, 1e-7);
+  CHECK_NEAR(gy[1], (1 * 0.4375 + 2) / 4, 1e-7);
+  CHECK_NEAR(gz[1], (-2 * 0.4375 + 2) / 4, 1e-7);
+  CHECK_NEAR(gx[2], 0.25, 1e-7);
+  CHECK_NEAR(gz[2], 0.75, 1e-7);
+  CHECK_NEAR(gx[3], 0.5, 1e-7);
+  CHECK(gx[4] == 1.0f && gy[4] == 0.5f && gz[4] == 0.5f);
+  /* |x|_inf = 2: factor 0.75 */
+  CHECK_NEAR(gx[5], (1.5 + 2) / 4, 1e-7);
+  CHECK_NEAR(gy[5], (-1.5 + 2) / 4, 1e-7);
+  /* in place */
+  st_field_contract(6, x, y, z, x, y, z);
+  CHECK(x[1] == gx[1] && y[1] == gy[1] && z[1] == gz[1]);
+}
+
+static double now_s(void) {
+  struct timespec t;
+  clock_gettime(CLOCK_MONOTONIC, &t);
+  return t.tv_sec + 1e-9 * t.tv_nsec;
+}
+
+/* Not asserted: samples/s of the default object field at batch 65536. */
+ST_TEST(bench_field_65536) {
+  st_field_config c;
+  st_field_config_default(&c);
+  st_field *f;
+  CHECK_OK(st_field_create(&f, &c));
+  enum { N = 65536 };
+  st_field_ws *ws;
+  CHECK_OK(st_field_ws_create(&ws, f, N, 4096));
+  float *buf = malloc(sizeof(float) * N * 12);
+  st_rng r;
+  st_rng_seed(&r, 1, 9);
+  for (int k = 0; k < N * 12; k++) buf[k] = st_rng_f32(&r);
+  float *x = buf, *y = x + N, *z = y + N, *s = z + N, *cr = s + N, *cg = cr + N, *cb = cg + N, *ds = cb + N;
+  float *dr = ds + N, *dg = dr + N, *db = dg + N;
+  st_adam_config ac;
+  st_adam_config_default(&ac);
+  CHECK_OK(st_field_forward(f, ws, N, x, y, z, NULL, NULL, NULL, s, cr, cg, cb));
+  double tf = 0, tb = 0, td = 0, ta = 0;
+  const int reps = 3;
+  for (int k = 0; k < reps; k++) {
+    double t0 = now_s();
+    CHECK_OK(st_field_forward(f, ws, N, x, y, z, NULL, NULL, NULL, s, cr, cg, cb));
+    double t1 = now_s();
+    CHECK_OK(st_field_backward(f, ws, N, ds, dr, dg, db));
+    double t2 = now_s();
+    CHECK_OK(st_field_adam_step(f, &ac));
+    double t3 = now_s();
+    CHECK_OK(st_field_density(f, ws, N, x, y, z, s));
+    double t4 = now_s();
+    tf += t1 - t0;
+    tb += t2 - t1;
+    ta += t3 - t2;
+    td += t4 - t3;
+  }
+  printf("  CPU %s, %d threads, SIMD %s, default field (%zu params)\n", st_cpu_model_name(), omp_get_max_threads(),
+         st_simd_name(f->simd), st_field_num_params(f));
+  printf("  batch %d: forward %.0f samples/s, backward %.0f samples/s, forward+backward %.0f samples/s\n", N,
+         N * reps / tf, N * reps / tb, N * reps / (tf + tb));
+  printf("  density only %.0f samples/s; Adam step %.1f ms\n", N * reps / td, 1e3 * ta / reps);
+  CHECK(isfinite(s[0]));
+  free(buf);
+  st_field_ws_free(ws);
+  st_field_free(f);
+}
