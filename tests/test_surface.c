@@ -96,3 +96,42 @@ ST_TEST(rejects_tiny_grid) {
   double lo[3] = {0, 0, 0};
   CHECK(st_surface_nets(v, 1, 2, 2, lo, 1.0, 0.0f, &m) == ST_ERR_ARG);
 }
+
+#include "mesh/st_mesh_ops.h"
+
+ST_TEST(decimation_keeps_shape_and_manifold) {
+  const int64_t n = 64;
+  const double lo = -1.2, step = 2.4 / (double)(n - 1);
+  float *v = sample(n, lo, step, sphere);
+  st_mesh m;
+  double lo3[3] = {lo, lo, lo};
+  CHECK_OK(st_surface_nets(v, n, n, n, lo3, step, 0.0f, &m));
+  free(v);
+  size_t be, nmv;
+  CHECK_OK(st_mesh_manifold_stats(&m, &be, &nmv));
+  CHECK_MSG(be == 0 && nmv == 0, "surface nets sphere: %zu boundary edges, %zu non-manifold vertices", be, nmv);
+  m.colors = malloc(m.num_vertices * 3 * sizeof(float));
+  for (size_t i = 0; i < m.num_vertices; i++)
+    for (int k = 0; k < 3; k++) m.colors[3 * i + k] = m.positions[3 * i + 2] > 0 ? 1.0f : 0.0f;
+  size_t before = m.num_triangles;
+  CHECK_OK(st_mesh_decimate(&m, 2000));
+  CHECK(m.num_triangles <= 2000 && m.num_triangles > 1500 && before > 8000);
+  double max_dev = 0;
+  for (size_t i = 0; i < m.num_vertices; i++) {
+    const float *p = m.positions + 3 * i;
+    max_dev = fmax(max_dev, fabs(sqrt(p[0] * p[0] + p[1] * p[1] + p[2] * p[2]) - 0.8));
+    /* colours follow their vertices: the top half stays white */
+    if (p[2] > 0.1f) CHECK(m.colors[3 * i] == 1.0f);
+    if (p[2] < -0.1f) CHECK(m.colors[3 * i] == 0.0f);
+  }
+  CHECK_MSG(max_dev < 0.02, "decimated sphere deviates by %g", max_dev);
+  CHECK_OK(st_mesh_manifold_stats(&m, &be, &nmv));
+  CHECK_MSG(be == 0 && nmv == 0, "decimated: %zu boundary edges, %zu non-manifold vertices", be, nmv);
+  CHECK_OK(st_mesh_compute_normals(&m));
+  for (size_t i = 0; i < m.num_vertices; i++) {
+    const float *p = m.positions + 3 * i, *nn = m.normals + 3 * i;
+    double r = sqrt(p[0] * p[0] + p[1] * p[1] + p[2] * p[2]);
+    CHECK((p[0] * nn[0] + p[1] * nn[1] + p[2] * nn[2]) / r > 0.95); /* outward */
+  }
+  st_mesh_free(&m);
+}
