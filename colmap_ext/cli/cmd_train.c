@@ -1,0 +1,186 @@
+/* `seathru train`: SeaThru-NeRF on a COLMAP workspace (docs/cli.md, docs/training.md). */
+#include "colmap_ext/cli/cli_util.h"
+#include "colmap_ext/st_dataset.h"
+#include "core/st_error.h"
+#include "core/st_fs.h"
+#include "core/st_json.h"
+#include "field/st_medium_json.h"
+#include "field/st_trainer.h"
+
+#include <math.h>
+#include <omp.h>
+#include <stdio.h>
+#include <stdlib.h>
+#include <string.h>
+
+const char st_cmd_train_help[] = "train a SeaThru-NeRF field on a COLMAP workspace";
+
+static int write_normalization(const char *path, const st_scene_norm *n) {
+  st_json_writer w;
+  st_jw_init(&w, 1);
+  st_jw_begin_object(&w);
+  st_jw_kv_string(&w, "convention", "x_norm = scale * R * (x_colmap - center); x_colmap = R^T * x_norm / scale + center");
+  st_jw_kv_number(&w, "scale", n->scale);
+  st_jw_kv_numbers(&w, "center", n->center, 3);
+  st_jw_kv_numbers(&w, "R", n->R, 9);
+  st_jw_kv_string(&w, "units", "distances in the field are scale * COLMAP units; coefficients per COLMAP unit = scale * per normalised unit");
+  st_jw_end_object(&w);
+  int rc = st_jw_write_file(&w, path);
+  st_jw_free(&w);
+  return rc;
+}
+
+int st_cmd_train(int argc, char **argv) {
+  const char *cmd = "train";
+  const char *workspace = NULL, *output = NULL, *image_path = NULL, *linear_path = NULL, *input_path = NULL;
+  const char *test_list = NULL, *medium = "auto", *encoding = "auto", *loss = "auto";
+  double max_time = 0, lr_init = -1, lr_final = -1, prior_weight = -1;
+  int64_t max_iter = -1, num_threads = 0, seed = 0, batch = -1, ckpt_every = -1, log_every = -1, stop_at = 0;
+  int64_t occ_res = -1;
+  int resume = 0, quiet = 0, view_dep = 0;
+  st_option opts[] = {
+      {"workspace_path", ST_OPT_STRING, &workspace, 0, "COLMAP workspace W (images/, sparse/0)", 0},
+      {"output_path", ST_OPT_STRING, &output, 1, "model directory M to write", 0},
+      {"image_path", ST_OPT_STRING, &image_path, 0, "images (default W/images)", 0},
+      {"linear_image_path", ST_OPT_STRING, &linear_path, 0, "linear images with the same stems (train on these)", 0},
+      {"input_path", ST_OPT_STRING, &input_path, 0, "sparse model (default W/sparse/0)", 0},
+      {"test_image_list_path", ST_OPT_STRING, &test_list, 0, "image names (one a line) never trained on", 0},
+      {"max_time_s", ST_OPT_DOUBLE, &max_time, 0, "stop after this many seconds (0 = no limit)", 0},
+      {"max_iterations", ST_OPT_INT, &max_iter, 0, "iterations (20000); the lr schedule spans them", 0},
+      {"medium", ST_OPT_STRING, &medium, 0, "auto | none | 1 | 3 | 6 (auto)", 0},
+      {"loss", ST_OPT_STRING, &loss, 0, "auto | rawnerf | mse | mse_srgb (auto)", 0},
+      {"num_threads", ST_OPT_INT, &num_threads, 0, "OpenMP threads (0 = all cores)", 0},
+      {"seed", ST_OPT_INT, &seed, 0, "random seed (0)", 0},
+      {"resume", ST_OPT_BOOL, &resume, 0, "continue from M/field.ckpt (0)", 0},
+      {"image_encoding", ST_OPT_STRING, &encoding, 0, "auto | srgb | linear: how to decode the images (auto)", 0},
+      {"batch_rays", ST_OPT_INT, &batch, 0, "rays per iteration (4096)", 0},
+      {"lr_init", ST_OPT_DOUBLE, &lr_init, 0, "initial learning rate (1e-2)", 0},
+      {"lr_final", ST_OPT_DOUBLE, &lr_final, 0, "final learning rate (1e-4)", 0},
+      {"prior_weight", ST_OPT_DOUBLE, &prior_weight, 0, "transmittance prior weight (1e-4)", 0},
+      {"occupancy_resolution", ST_OPT_INT, &occ_res, 0, "occupancy grid cells per axis (64)", 0},
+      {"view_dependent", ST_OPT_BOOL, &view_dep, 0, "object colour depends on the view direction (0)", 0},
+      {"checkpoint_every", ST_OPT_INT, &ckpt_every, 0, "checkpoint period in iterations (1000)", 0},
+      {"log_every", ST_OPT_INT, &log_every, 0, "log/CSV period in iterations (100)", 0},
+      {"stop_at_iteration", ST_OPT_INT, &stop_at, 0, "stop (checkpointed) at this iteration as if killed (testing)", 0},
+      {"quiet", ST_OPT_BOOL, &quiet, 0, "no progress output (0)", 0},
+  };
+  int prc = st_cli_parse(argc, argv, opts, sizeof opts / sizeof opts[0], cmd,
+                         "Trains SeaThru-NeRF (object field + medium) on a COLMAP model; writes M/field.ckpt, "
+                         "M/medium.json, M/normalization.json, M/sparse/, M/train_log.csv.");
+  if (prc >= 0) return prc;
+
+  st_train_config tc;
+  st_train_config_default(&tc);
+  tc.medium = st_medium_kind_from_name(medium);
+  if (tc.medium == -2) {
+    st_error_set(ST_ERR_ARG, "--medium: '%s' is not auto|none|1|3|6", medium);
+    return st_cli_fail(cmd) + 1;
+  }
+  tc.loss = st_loss_kind_from_name(loss);
+  if (tc.loss < 0) {
+    st_error_set(ST_ERR_ARG, "--loss: '%s' is not auto|rawnerf|mse|mse_srgb", loss);
+    return st_cli_fail(cmd) + 1;
+  }
+  st_encoding enc;
+  if (st_encoding_parse(encoding, &enc)) {
+    st_error_set(ST_ERR_ARG, "--image_encoding: '%s' is not auto|srgb|linear", encoding);
+    return st_cli_fail(cmd) + 1;
+  }
+  if (max_iter == 0 || max_iter < -1 || batch == 0 || batch < -1 || max_time < 0 || num_threads < 0) {
+    st_error_set(ST_ERR_ARG, "--max_iterations, --batch_rays must be positive; --max_time_s, --num_threads >= 0");
+    return st_cli_fail(cmd) + 1;
+  }
+  if (!workspace && (!image_path && !linear_path)) {
+    st_error_set(ST_ERR_ARG, "need --workspace_path (or --image_path/--linear_image_path and --input_path)");
+    return st_cli_fail(cmd) + 1;
+  }
+  if (max_iter > 0) tc.max_iterations = max_iter;
+  if (batch > 0) tc.batch_rays = (int)batch;
+  if (lr_init > 0) tc.lr_init = lr_init;
+  if (lr_final > 0) tc.lr_final = lr_final;
+  if (prior_weight >= 0) tc.prior_weight = prior_weight;
+  if (ckpt_every >= 0) tc.checkpoint_every = ckpt_every;
+  if (log_every > 0) tc.log_every = log_every;
+  if (occ_res > 0) tc.occ_resolution = (int)occ_res;
+  tc.field.view_dependent = view_dep;
+  tc.max_time_s = max_time;
+  tc.stop_at_iteration = stop_at;
+  tc.seed = (uint64_t)seed;
+  tc.progress = !quiet;
+  if (num_threads > 0) omp_set_num_threads((int)num_threads);
+
+  st_dataset_config dc;
+  st_dataset_config_default(&dc);
+  dc.workspace_path = workspace;
+  dc.image_path = image_path;
+  dc.linear_image_path = linear_path;
+  dc.input_path = input_path;
+  dc.test_image_list_path = test_list;
+  dc.image_encoding = enc;
+  st_dataset *ds = NULL;
+  st_trainer *tr = NULL;
+  FILE *csv = NULL;
+  int created = 0, rc;
+  char ckpt[4096], path[4096];
+  if ((rc = st_dataset_load(&ds, &dc))) return st_cli_fail(cmd);
+  if (!quiet)
+    fprintf(stderr, "seathru train: %zu training views, %zu test views, %llu pixels (%s, %zu bytes/pixel), scale %.6g\n",
+            st_dataset_num_train(ds), st_dataset_num_test(ds), (unsigned long long)st_dataset_num_train_pixels(ds),
+            st_encoding_name((st_encoding)st_dataset_encoding(ds)), st_dataset_bytes_per_pixel(ds),
+            st_dataset_get_norm(ds)->scale);
+  if ((rc = st_trainer_create(&tr, ds, &tc))) goto fail;
+  if ((rc = st_path_join(ckpt, sizeof ckpt, output, "field.ckpt"))) goto fail;
+  int resumed = 0;
+  if (resume && st_path_exists(ckpt)) {
+    if ((rc = st_trainer_resume(tr, ckpt))) goto fail;
+    resumed = 1;
+    if (!quiet)
+      fprintf(stderr, "seathru train: resuming %s at iteration %lld\n", ckpt, (long long)st_trainer_iteration(tr));
+  } else if (resume && !quiet) {
+    fprintf(stderr, "seathru train: --resume 1 but no %s: starting fresh\n", ckpt);
+  }
+  if (!st_is_dir(output)) {
+    if ((rc = st_mkdirs(output))) goto fail;
+    created = 1;
+  }
+  if ((rc = st_path_join(path, sizeof path, output, "train_log.csv"))) goto fail;
+  csv = fopen(path, resumed ? "a" : "w");
+  if (!csv) {
+    rc = st_error_set(ST_ERR_IO, "%s: cannot open for writing", path);
+    goto fail;
+  }
+  if (!resumed) fprintf(csv, "iteration,time_s,loss,psnr,lr,rays,samples,occupancy,medium\n");
+  st_train_stats st;
+  if ((rc = st_trainer_run(tr, ckpt, csv, &st))) goto fail;
+  fclose(csv);
+  csv = NULL;
+
+  st_medium_summary ms;
+  if ((rc = st_trainer_medium_summary(tr, &ms))) goto fail;
+  const st_scene_norm *nm = st_dataset_get_norm(ds);
+  if ((rc = st_path_join(path, sizeof path, output, "medium.json")) || (rc = st_medium_json_write(path, &ms, nm->scale)))
+    goto fail;
+  if ((rc = st_path_join(path, sizeof path, output, "normalization.json")) || (rc = write_normalization(path, nm)))
+    goto fail;
+  if ((rc = st_path_join(path, sizeof path, output, "sparse")) ||
+      (rc = st_model_write(st_dataset_model(ds), path, ST_MODEL_BIN)))
+    goto fail;
+  printf("trained %lld iterations in %.1f s: loss %.6g, train PSNR %.2f dB, medium %s\n",
+         (long long)st_trainer_iteration(tr), st.elapsed_s, st.loss, st.psnr,
+         st_medium_kind_name(st_trainer_medium_kind(tr)));
+  printf("medium (1/COLMAP unit): beta_D %.4g %.4g %.4g  beta_B %.4g %.4g %.4g  B_inf %.4g %.4g %.4g\n",
+         ms.beta_D[0] * nm->scale, ms.beta_D[1] * nm->scale, ms.beta_D[2] * nm->scale, ms.beta_B[0] * nm->scale,
+         ms.beta_B[1] * nm->scale, ms.beta_B[2] * nm->scale, ms.B_inf[0], ms.B_inf[1], ms.B_inf[2]);
+  st_trainer_free(tr);
+  st_dataset_free(ds);
+  return 0;
+fail:
+  st_cli_fail(cmd);
+  if (csv) fclose(csv);
+  st_trainer_free(tr);
+  st_dataset_free(ds);
+  /* no partial model: a directory this run created goes away again (a
+   * resumed run's directory keeps its last good checkpoint) */
+  if (created) st_remove_tree(output);
+  return 1;
+}

@@ -1,0 +1,533 @@
+#include "colmap_ext/st_dataset.h"
+
+#include "core/st_error.h"
+#include "core/st_fs.h"
+
+#include <ctype.h>
+#include <math.h>
+#include <stdio.h>
+#include <stdlib.h>
+#include <string.h>
+
+#include "colmap_ext/st_pixels.h"
+
+struct st_dataset {
+  st_model model;
+  st_dataset_norm norm;
+  int encoding;
+  size_t n_train, n_test;
+  size_t *train_idx, *test_idx; /* model image indices */
+  uint8_t *is_test;             /* per model image */
+  uint64_t *pix_offset;         /* n_train + 1 cumulative pixel counts of the training views */
+  st_pixels *pixels;            /* the loaded images */
+  size_t *store_idx;            /* per model image: index in pixels, SIZE_MAX when not loaded */
+  float *near, *far;            /* per model image */
+  uint64_t signature;
+};
+
+void st_dataset_config_default(st_dataset_config *c) {
+  memset(c, 0, sizeof *c);
+  c->image_encoding = ST_ENC_AUTO;
+  c->load_train = 1;
+}
+
+/* ---- name lists ---- */
+
+void st_free_name_list(char **names, size_t n) {
+  if (!names) return;
+  for (size_t i = 0; i < n; i++) free(names[i]);
+  free(names);
+}
+
+int st_read_name_list(const char *path, char ***names, size_t *n) {
+  *names = NULL;
+  *n = 0;
+  uint8_t *buf;
+  size_t len;
+  int rc = st_read_file(path, &buf, &len);
+  if (rc) return rc;
+  char **out = NULL;
+  size_t cnt = 0, cap = 0;
+  char *p = (char *)buf, *end = (char *)buf + len;
+  while (p < end) {
+    char *nl = memchr(p, '\n', (size_t)(end - p));
+    char *le = nl ? nl : end;
+    char *a = p, *b = le;
+    while (a < b && isspace((unsigned char)*a)) a++;
+    while (b > a && isspace((unsigned char)b[-1])) b--;
+    if (b > a && *a != '#') {
+      if (cnt == cap) {
+        cap = cap ? 2 * cap : 16;
+        char **nn = realloc(out, cap * sizeof *nn);
+        if (!nn) goto nomem;
+        out = nn;
+      }
+      out[cnt] = malloc((size_t)(b - a) + 1);
+      if (!out[cnt]) goto nomem;
+      memcpy(out[cnt], a, (size_t)(b - a));
+      out[cnt][b - a] = 0;
+      cnt++;
+    }
+    p = nl ? nl + 1 : end;
+  }
+  free(buf);
+  *names = out;
+  *n = cnt;
+  return ST_OK;
+nomem:
+  st_free_name_list(out, cnt);
+  free(buf);
+  return st_error_set(ST_ERR_NOMEM, "%s: out of memory", path);
+}
+
+/* ---- batches ---- */
+
+void st_ray_batch_init(st_ray_batch *b) { memset(b, 0, sizeof *b); }
+
+void st_ray_batch_free(st_ray_batch *b) {
+  free(b->ox), free(b->oy), free(b->oz), free(b->dx), free(b->dy), free(b->dz);
+  free(b->near), free(b->far), free(b->rgb), free(b->cam_z), free(b->image), free(b->pixel);
+  memset(b, 0, sizeof *b);
+}
+
+int st_ray_batch_reserve(st_ray_batch *b, size_t n) {
+  if (n <= b->cap) return ST_OK;
+  st_ray_batch nb;
+  memset(&nb, 0, sizeof nb);
+  float **fs[] = {&nb.ox, &nb.oy, &nb.oz, &nb.dx, &nb.dy, &nb.dz, &nb.near, &nb.far, &nb.cam_z};
+  int ok = 1;
+  for (size_t i = 0; i < sizeof fs / sizeof fs[0]; i++) ok &= (*fs[i] = malloc(n * sizeof(float))) != NULL;
+  ok &= (nb.rgb = malloc(3 * n * sizeof(float))) != NULL;
+  ok &= (nb.image = malloc(n * sizeof(uint32_t))) != NULL;
+  ok &= (nb.pixel = malloc(n * sizeof(uint32_t))) != NULL;
+  if (!ok) {
+    st_ray_batch_free(&nb);
+    return st_error_set(ST_ERR_NOMEM, "ray batch of %zu rays: out of memory", n);
+  }
+  st_ray_batch_free(b);
+  *b = nb;
+  b->cap = n;
+  return ST_OK;
+}
+
+/* ---- rays ---- */
+
+/* Fills rays [k0, k0+n) of `out` for pixels (pix[i] row-major) of one view. */
+static void view_rays(const st_camera *cam, const st_image_rec *im, const st_dataset_norm *norm, size_t n,
+                      const uint32_t *pix, uint64_t pix0, float near, float far, st_ray_batch *out, size_t k0) {
+  double R[9], C[3];
+  st_quat_to_rotmat(im->qvec, R);
+  st_image_center(im, C);
+  double on[3];
+  st_norm_apply_point(norm, C, on);
+  float o[3] = {(float)on[0], (float)on[1], (float)on[2]};
+  uint64_t w = cam->width;
+  float *u = out->dx + k0, *v = out->dy + k0; /* reuse as scratch, overwritten below */
+  for (size_t i = 0; i < n; i++) {
+    uint64_t p = pix ? pix[i] : pix0 + i;
+    u[i] = (float)(p % w) + 0.5f;
+    v[i] = (float)(p / w) + 0.5f;
+  }
+  float *cx = out->ox + k0, *cy = out->oy + k0, *cz = out->cam_z + k0;
+  st_camera_unproject_batch(cam, n, u, v, cx, cy, cz);
+  for (size_t i = 0; i < n; i++) {
+    double dc[3] = {cx[i], cy[i], cz[i]};
+    double nn = sqrt(dc[0] * dc[0] + dc[1] * dc[1] + dc[2] * dc[2]);
+    double dw[3] = {0, 0, 0};
+    if (isfinite(nn) && nn > 0) {
+      for (int k = 0; k < 3; k++) dc[k] /= nn;
+      /* camera -> world: d_w = R^T d_c, then into the normalised axes */
+      double dwc[3];
+      for (int k = 0; k < 3; k++) dwc[k] = R[0 * 3 + k] * dc[0] + R[1 * 3 + k] * dc[1] + R[2 * 3 + k] * dc[2];
+      st_norm_apply_dir(norm, dwc, dw);
+    } else {
+      dc[2] = 0;
+    }
+    out->dx[k0 + i] = (float)dw[0];
+    out->dy[k0 + i] = (float)dw[1];
+    out->dz[k0 + i] = (float)dw[2];
+    out->cam_z[k0 + i] = (float)dc[2];
+    out->ox[k0 + i] = o[0];
+    out->oy[k0 + i] = o[1];
+    out->oz[k0 + i] = o[2];
+    out->near[k0 + i] = near;
+    out->far[k0 + i] = far;
+    out->pixel[k0 + i] = (uint32_t)(pix ? pix[i] : pix0 + i);
+  }
+}
+
+int st_rays_for_view(const st_camera *cam, const st_image_rec *im, const st_dataset_norm *norm, uint64_t pix0,
+                     size_t n, float near, float far, st_ray_batch *out) {
+  if (pix0 + n > cam->width * cam->height)
+    return st_error_set(ST_ERR_ARG, "image %s: pixels [%llu, %llu) outside %llux%llu", im->name,
+                        (unsigned long long)pix0, (unsigned long long)(pix0 + n), (unsigned long long)cam->width,
+                        (unsigned long long)cam->height);
+  int rc = st_ray_batch_reserve(out, n);
+  if (rc) return rc;
+  view_rays(cam, im, norm, n, NULL, pix0, near, far, out, 0);
+  for (size_t i = 0; i < n; i++) out->image[i] = 0;
+  out->n = n;
+  return ST_OK;
+}
+
+int st_dataset_sample_batch(const st_dataset *d, st_rng *rng, size_t n, st_ray_batch *out) {
+  if (d->n_train == 0 || !d->pix_offset[d->n_train])
+    return st_error_set(ST_ERR_STATE, "dataset: no training pixels");
+  int rc = st_ray_batch_reserve(out, n);
+  if (rc) return rc;
+  uint64_t total = d->pix_offset[d->n_train];
+  /* Draw pixel ids in the global training-pixel index space (uniform over
+   * pixels, so a larger image gets proportionally more rays), then sort them
+   * by image so rays of one view are generated together. */
+  uint64_t *ids = malloc(n * sizeof *ids);
+  uint32_t *pix = malloc(n * sizeof *pix);
+  if (!ids || !pix) {
+    free(ids), free(pix);
+    return st_error_set(ST_ERR_NOMEM, "ray batch: out of memory");
+  }
+  for (size_t i = 0; i < n; i++) {
+    uint64_t r = ((uint64_t)st_rng_u32(rng) << 32) | st_rng_u32(rng);
+    /* multiply-shift on 64 bits: (r * total) >> 64, bias < total / 2^64 */
+    ids[i] = (uint64_t)(((unsigned __int128)r * total) >> 64);
+  }
+  /* counting by view keeps the draw order within a view (deterministic) */
+  size_t k = 0;
+  for (size_t v = 0; v < d->n_train; v++) {
+    uint64_t lo = d->pix_offset[v], hi = d->pix_offset[v + 1];
+    size_t k0 = k;
+    for (size_t i = 0; i < n; i++)
+      if (ids[i] >= lo && ids[i] < hi) pix[k++] = (uint32_t)(ids[i] - lo);
+    if (k == k0) continue;
+    size_t mi = d->train_idx[v];
+    const st_image_rec *im = &d->model.images[mi];
+    const st_camera *cam = st_model_find_camera(&d->model, im->camera_id);
+    view_rays(cam, im, &d->norm, k - k0, pix + k0, 0, d->near[mi], d->far[mi], out, k0);
+    for (size_t i = k0; i < k; i++) {
+      out->image[i] = (uint32_t)mi;
+      float rgb[3];
+      int64_t w = (int64_t)cam->width;
+      st_pixels_get(d->pixels, d->store_idx[mi], pix[i] % w, pix[i] / w, rgb);
+      for (int c = 0; c < 3; c++) out->rgb[(size_t)c * out->cap + i] = rgb[c];
+    }
+  }
+  free(ids);
+  free(pix);
+  out->n = n;
+  return ST_OK;
+}
+
+/* ---- loading ---- */
+
+static uint64_t fnv(uint64_t h, const void *p, size_t n) {
+  const uint8_t *b = p;
+  for (size_t i = 0; i < n; i++) h = (h ^ b[i]) * 1099511628211ULL;
+  return h;
+}
+
+void st_dataset_free(st_dataset *d) {
+  if (!d) return;
+  st_pixels_free(d->pixels);
+  free(d->store_idx);
+  free(d->train_idx), free(d->test_idx), free(d->is_test), free(d->pix_offset), free(d->near), free(d->far);
+  st_model_free(&d->model);
+  free(d);
+}
+
+static int cmp_name(const void *a, const void *b) {
+  return strcmp(*(const char *const *)a, *(const char *const *)b);
+}
+
+static int load_pixels(st_dataset *d, const st_dataset_config *cfg, const char *image_path) {
+  const st_model *m = &d->model;
+  size_t ni = m->num_images, nl = 0;
+  int64_t *ws = malloc(ni * sizeof *ws), *hs = malloc(ni * sizeof *hs);
+  if (!ws || !hs) {
+    free(ws), free(hs);
+    return st_error_set(ST_ERR_NOMEM, "dataset: out of memory");
+  }
+  for (size_t i = 0; i < ni; i++) {
+    d->store_idx[i] = SIZE_MAX;
+    int want = d->is_test[i] ? cfg->load_test : cfg->load_train;
+    if (!want) continue;
+    const st_camera *cam = st_model_find_camera(m, m->images[i].camera_id);
+    ws[nl] = (int64_t)cam->width;
+    hs[nl] = (int64_t)cam->height;
+    d->store_idx[i] = nl++;
+  }
+  int rc = ST_OK;
+  d->encoding = cfg->image_encoding;
+  if (nl) rc = st_pixels_create(&d->pixels, nl, ws, hs);
+  free(ws), free(hs);
+  if (rc) return rc;
+  /* files are checked before any is decoded, so a wrong size or a missing
+   * image is reported at once, not after minutes of loading */
+  char path[4096];
+  for (int pass = 0; pass < 2 && !rc; pass++) {
+    for (size_t i = 0; i < ni && !rc; i++) {
+      if (d->store_idx[i] == SIZE_MAX) continue;
+      const st_image_rec *im = &m->images[i];
+      const st_camera *cam = st_model_find_camera(m, im->camera_id);
+      if (cfg->linear_image_path)
+        rc = st_image_resolve_linear(cfg->linear_image_path, im->name, path, sizeof path);
+      else
+        rc = st_path_join(path, sizeof path, image_path, im->name);
+      if (rc) break;
+      if (pass == 0) {
+        st_image_info info;
+        if (!st_path_exists(path)) {
+          rc = st_error_set(ST_ERR_IO, "%s: image file missing (image %u '%s' of the model)", path, im->image_id,
+                            im->name);
+          break;
+        }
+        if ((rc = st_image_probe(path, &info))) break;
+        rc = st_image_check_size(path, info.width, info.height, cam);
+        continue;
+      }
+      st_image img;
+      st_image_info info;
+      memset(&img, 0, sizeof img);
+      if ((rc = st_image_load(path, (st_encoding)cfg->image_encoding, 3, &img, &info))) break;
+      if ((rc = st_image_check_size(path, img.width, img.height, cam))) {
+        st_image_free(&img);
+        break;
+      }
+      rc = st_pixels_set_image(d->pixels, d->store_idx[i], &img);
+      st_image_free(&img);
+      if (rc) {
+        rc = st_error_wrap(rc, "%s", path);
+        break;
+      }
+      if (d->encoding == ST_ENC_AUTO) d->encoding = info.decoded_as;
+    }
+  }
+  if (d->encoding == ST_ENC_AUTO) d->encoding = cfg->linear_image_path ? ST_ENC_LINEAR : ST_ENC_SRGB;
+  return rc;
+}
+
+static int compute_bounds(st_dataset *d, const char *input_path) {
+  const st_model *m = &d->model;
+  size_t ni = m->num_images;
+  int rc = st_norm_from_model(m, NULL, &d->norm, NULL, NULL);
+  if (rc) {
+    /* no usable points (e.g. an empty points3D file): the camera centres'
+     * box alone, at least one unit wide */
+    double lo[3] = {INFINITY, INFINITY, INFINITY}, hi[3] = {-INFINITY, -INFINITY, -INFINITY};
+    for (size_t i = 0; i < ni; i++) {
+      double c[3];
+      st_image_center(&m->images[i], c);
+      for (int k = 0; k < 3; k++) lo[k] = fmin(lo[k], c[k]), hi[k] = fmax(hi[k], c[k]);
+    }
+    st_norm_identity(&d->norm);
+    double ext = 0;
+    for (int k = 0; k < 3; k++) d->norm.center[k] = 0.5 * (lo[k] + hi[k]), ext = fmax(ext, 0.5 * (hi[k] - lo[k]));
+    d->norm.scale = 1.0 / fmax(ext, 0.5);
+    st_error_clear();
+  }
+  if ((rc = st_norm_validate(&d->norm, input_path))) return rc;
+  st_image_bounds *b = malloc(ni * sizeof *b);
+  if (!b) return st_error_set(ST_ERR_NOMEM, "dataset: out of memory");
+  int have = st_bounds_images(m, NULL, b) == ST_OK;
+  if (have) st_bounds_normalize(&d->norm, b, ni);
+  else st_error_clear();
+  for (size_t i = 0; i < ni; i++) {
+    /* near is a z-depth (<= the distance along any ray of the view), so it is
+     * a safe start for the march; the medium integral runs to infinity so an
+     * open-water pixel renders B_inf exactly (st_render.h) */
+    double nr = have && isfinite(b[i].near_norm) && b[i].near_norm > 0 ? b[i].near_norm : 0.01;
+    d->near[i] = (float)fmin(nr, 0.5);
+    d->far[i] = INFINITY;
+  }
+  free(b);
+  return ST_OK;
+}
+
+int st_dataset_load(st_dataset **out, const st_dataset_config *cfg) {
+  *out = NULL;
+  char image_path[4096], input_path[4096];
+  if (cfg->image_path)
+    snprintf(image_path, sizeof image_path, "%s", cfg->image_path);
+  else if (!cfg->workspace_path || st_path_join(image_path, sizeof image_path, cfg->workspace_path, "images"))
+    return st_error_set(ST_ERR_ARG, "dataset: need --workspace_path or --image_path");
+  if (cfg->input_path)
+    snprintf(input_path, sizeof input_path, "%s", cfg->input_path);
+  else if (!cfg->workspace_path || st_path_join(input_path, sizeof input_path, cfg->workspace_path, "sparse/0"))
+    return st_error_set(ST_ERR_ARG, "dataset: need --workspace_path or --input_path");
+
+  st_dataset *d = calloc(1, sizeof *d);
+  if (!d) return st_error_set(ST_ERR_NOMEM, "dataset: out of memory");
+  int rc = st_model_read(&d->model, input_path, ST_MODEL_AUTO);
+  if (rc) {
+    free(d);
+    return st_error_wrap(rc, "reading model %s", input_path);
+  }
+  const st_model *m = &d->model;
+  size_t ni = m->num_images;
+  if (ni == 0) {
+    rc = st_error_set(ST_ERR_FORMAT, "%s: model has no images", input_path);
+    goto fail;
+  }
+  for (size_t i = 0; i < ni; i++) {
+    const st_image_rec *im = &m->images[i];
+    int bad = 0;
+    for (int k = 0; k < 4; k++) bad |= !isfinite(im->qvec[k]);
+    for (int k = 0; k < 3; k++) bad |= !isfinite(im->tvec[k]);
+    if (bad) {
+      rc = st_error_set(ST_ERR_RANGE, "%s: image %u (%s): pose is not finite", input_path, im->image_id, im->name);
+      goto fail;
+    }
+    const st_camera *cam = st_model_find_camera(m, im->camera_id);
+    if (!cam) {
+      rc = st_error_set(ST_ERR_FORMAT, "%s: image %u (%s): camera %u not in the model", input_path, im->image_id,
+                        im->name, im->camera_id);
+      goto fail;
+    }
+    if ((rc = st_camera_validate(cam, input_path))) goto fail;
+    if (cam->width * cam->height > UINT32_MAX) {
+      rc = st_error_set(ST_ERR_RANGE, "%s: camera %u: %llux%llu pixels is too large", input_path, cam->camera_id,
+                        (unsigned long long)cam->width, (unsigned long long)cam->height);
+      goto fail;
+    }
+  }
+  d->is_test = calloc(ni, 1);
+  d->store_idx = malloc(ni * sizeof *d->store_idx);
+  d->near = malloc(ni * sizeof *d->near);
+  d->far = malloc(ni * sizeof *d->far);
+  d->train_idx = malloc(ni * sizeof *d->train_idx);
+  d->test_idx = malloc(ni * sizeof *d->test_idx);
+  d->pix_offset = calloc(ni + 1, sizeof *d->pix_offset);
+  if (!d->is_test || !d->store_idx || !d->near || !d->far || !d->train_idx || !d->test_idx || !d->pix_offset) {
+    rc = st_error_set(ST_ERR_NOMEM, "dataset: out of memory");
+    goto fail;
+  }
+  if (cfg->test_image_list_path) {
+    char **names;
+    size_t nn;
+    if ((rc = st_read_name_list(cfg->test_image_list_path, &names, &nn))) goto fail;
+    for (size_t k = 0; k < nn; k++) {
+      int64_t idx = st_model_find_image_by_name(m, names[k]);
+      if (idx < 0) {
+        /* also accept a bare stem or a name without the model's subfolder */
+        for (size_t i = 0; i < ni && idx < 0; i++) {
+          char stem[1024], stem2[1024];
+          st_path_stem(stem, sizeof stem, m->images[i].name);
+          st_path_stem(stem2, sizeof stem2, names[k]);
+          if (!strcmp(stem, stem2)) idx = (int64_t)i;
+        }
+      }
+      if (idx < 0) {
+        rc = st_error_set(ST_ERR_FORMAT, "%s: line %zu: '%s' is not an image of the model %s",
+                          cfg->test_image_list_path, k + 1, names[k], input_path);
+        st_free_name_list(names, nn);
+        goto fail;
+      }
+      d->is_test[idx] = 1;
+    }
+    st_free_name_list(names, nn);
+  }
+  /* Views ordered by name so the pixel index space does not depend on the
+   * model's record order. */
+  {
+    const char **order = malloc(ni * sizeof *order);
+    if (!order) {
+      rc = st_error_set(ST_ERR_NOMEM, "dataset: out of memory");
+      goto fail;
+    }
+    for (size_t i = 0; i < ni; i++) order[i] = m->images[i].name;
+    qsort(order, ni, sizeof *order, cmp_name);
+    for (size_t k = 0; k < ni; k++) {
+      size_t i = (size_t)st_model_find_image_by_name(m, order[k]);
+      if (d->is_test[i])
+        d->test_idx[d->n_test++] = i;
+      else
+        d->train_idx[d->n_train++] = i;
+    }
+    free(order);
+  }
+  if (d->n_train == 0) {
+    rc = st_error_set(ST_ERR_ARG, "%s: every image is a test view; nothing to train on", input_path);
+    goto fail;
+  }
+
+  if ((rc = load_pixels(d, cfg, image_path))) goto fail;
+  for (size_t v = 0; v < d->n_train; v++) {
+    const st_camera *cam = st_model_find_camera(m, m->images[d->train_idx[v]].camera_id);
+    d->pix_offset[v + 1] = d->pix_offset[v] + cam->width * cam->height;
+  }
+  if ((rc = compute_bounds(d, input_path))) goto fail;
+
+  uint64_t h = 1469598103934665603ULL;
+  for (size_t v = 0; v < ni; v++) {
+    size_t i = v < d->n_train ? d->train_idx[v] : d->test_idx[v - d->n_train];
+    const st_image_rec *im = &m->images[i];
+    const st_camera *cam = st_model_find_camera(m, im->camera_id);
+    h = fnv(h, im->name, strlen(im->name) + 1);
+    h = fnv(h, im->qvec, sizeof im->qvec);
+    h = fnv(h, im->tvec, sizeof im->tvec);
+    h = fnv(h, &cam->model_id, sizeof cam->model_id);
+    h = fnv(h, &cam->width, sizeof cam->width);
+    h = fnv(h, &cam->height, sizeof cam->height);
+    h = fnv(h, cam->params, sizeof cam->params);
+    uint8_t t = d->is_test[i];
+    h = fnv(h, &t, 1);
+  }
+  h = fnv(h, &d->encoding, sizeof d->encoding);
+  d->signature = h;
+  *out = d;
+  return ST_OK;
+fail:
+  st_dataset_free(d);
+  return rc;
+}
+
+const st_model *st_dataset_model(const st_dataset *d) { return &d->model; }
+const st_dataset_norm *st_dataset_get_norm(const st_dataset *d) { return &d->norm; }
+void st_dataset_set_norm(st_dataset *d, const st_dataset_norm *n) {
+  /* near/far were computed in the old frame; they scale with it */
+  double f = n->scale / d->norm.scale;
+  for (size_t i = 0; i < d->model.num_images; i++) {
+    d->near[i] = (float)(d->near[i] * f);
+    d->far[i] = (float)(d->far[i] * f);
+  }
+  d->norm = *n;
+}
+int st_dataset_encoding(const st_dataset *d) { return d->encoding; }
+size_t st_dataset_num_train(const st_dataset *d) { return d->n_train; }
+size_t st_dataset_num_test(const st_dataset *d) { return d->n_test; }
+size_t st_dataset_train_image(const st_dataset *d, size_t i) { return d->train_idx[i]; }
+size_t st_dataset_test_image(const st_dataset *d, size_t i) { return d->test_idx[i]; }
+int st_dataset_is_test(const st_dataset *d, size_t i) { return i < d->model.num_images && d->is_test[i]; }
+uint64_t st_dataset_num_train_pixels(const st_dataset *d) { return d->pix_offset[d->n_train]; }
+void st_dataset_near_far(const st_dataset *d, size_t i, float *near, float *far) {
+  *near = d->near[i];
+  *far = d->far[i];
+}
+uint64_t st_dataset_signature(const st_dataset *d) { return d->signature; }
+size_t st_dataset_bytes_per_pixel(const st_dataset *d) {
+  int64_t tot = d->pixels ? st_pixels_total(d->pixels) : 0;
+  return tot > 0 ? st_pixels_bytes(d->pixels) / (size_t)tot : 0;
+}
+
+int st_dataset_image_pixels(const st_dataset *d, size_t i, float **out, int *w, int *h) {
+  *out = NULL;
+  if (i >= d->model.num_images || d->store_idx[i] == SIZE_MAX)
+    return st_error_set(ST_ERR_STATE, "dataset: pixels of image %zu not loaded", i);
+  const st_camera *cam = st_model_find_camera(&d->model, d->model.images[i].camera_id);
+  size_t n = cam->width * cam->height;
+  float *p = malloc(3 * n * sizeof *p);
+  if (!p) return st_error_set(ST_ERR_NOMEM, "dataset: out of memory");
+  st_image img;
+  memset(&img, 0, sizeof img);
+  int rc = st_pixels_get_image(d->pixels, d->store_idx[i], &img);
+  if (rc) {
+    free(p);
+    return rc;
+  }
+  for (size_t k = 0; k < n; k++)
+    for (int c = 0; c < 3; c++) p[c * n + k] = img.pixels[3 * k + c];
+  st_image_free(&img);
+  *out = p;
+  *w = (int)cam->width;
+  *h = (int)cam->height;
+  return ST_OK;
+}
+

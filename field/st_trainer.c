@@ -1,0 +1,806 @@
+#include "field/st_trainer.h"
+
+#include "core/st_error.h"
+#include "core/st_fs.h"
+#include "field/st_loss.h"
+#include "field/st_render.h"
+
+#include <math.h>
+#include <stdlib.h>
+#include <string.h>
+#include <time.h>
+#include <unistd.h>
+
+/* ---- names ---- */
+
+int st_medium_kind_from_name(const char *s) {
+  if (!s || !strcmp(s, "auto")) return ST_MEDIUM_AUTO;
+  if (!strcmp(s, "none") || !strcmp(s, "0")) return ST_MEDIUM_NONE;
+  if (!strcmp(s, "1")) return ST_MEDIUM_1;
+  if (!strcmp(s, "3")) return ST_MEDIUM_3;
+  if (!strcmp(s, "6")) return ST_MEDIUM_6;
+  return -2;
+}
+
+const char *st_medium_kind_name(int k) {
+  switch (k) {
+  case ST_MEDIUM_AUTO: return "auto";
+  case ST_MEDIUM_NONE: return "none";
+  case ST_MEDIUM_1: return "1";
+  case ST_MEDIUM_3: return "3";
+  case ST_MEDIUM_6: return "6";
+  }
+  return "?";
+}
+
+int st_loss_kind_from_name(const char *s) {
+  if (!s || !strcmp(s, "auto")) return ST_LOSS_AUTO;
+  if (!strcmp(s, "rawnerf")) return ST_LOSS_RAWNERF;
+  if (!strcmp(s, "mse")) return ST_LOSS_MSE;
+  if (!strcmp(s, "mse_srgb")) return ST_LOSS_MSE_SRGB;
+  return -1;
+}
+
+const char *st_loss_kind_name(int k) {
+  switch (k) {
+  case ST_LOSS_AUTO: return "auto";
+  case ST_LOSS_RAWNERF: return "rawnerf";
+  case ST_LOSS_MSE: return "mse";
+  case ST_LOSS_MSE_SRGB: return "mse_srgb";
+  }
+  return "?";
+}
+
+void st_train_config_default(st_train_config *c) {
+  memset(c, 0, sizeof *c);
+  c->max_iterations = 20000;
+  c->batch_rays = 4096;
+  c->medium = ST_MEDIUM_AUTO;
+  c->loss = ST_LOSS_AUTO;
+  c->lr_init = 1e-2;
+  c->lr_final = 1e-4;
+  c->lr_warmup = 512;
+  c->prior_weight = 1e-4;
+  c->grad_clip = 0;
+  c->occ_resolution = 64;
+  c->occ_update_every = 16;
+  c->occ_warmup = 256;
+  c->occ_decay = 0.95f;
+  c->occ_threshold = 0.01f;
+  c->checkpoint_every = 1000;
+  c->log_every = 100;
+  c->progress = 1;
+  st_field_config_default(&c->field);
+}
+
+double st_train_lr(const st_train_config *c, int64_t step) {
+  double T = c->max_iterations > 0 ? (double)c->max_iterations : 1.0;
+  double p = fmin(fmax((double)step / T, 0.0), 1.0);
+  double lr = exp(log(c->lr_init) * (1.0 - p) + log(c->lr_final) * p);
+  if (c->lr_warmup > 0 && step < c->lr_warmup) {
+    /* multinerf's delayed start: from 1% of the rate up to it along a
+     * quarter sine, so the early hash-grid updates cannot overshoot */
+    double w = (double)step / (double)c->lr_warmup;
+    lr *= 0.01 + 0.99 * sin(0.5 * M_PI * w);
+  }
+  return lr;
+}
+
+/* ---- sRGB transfer for PSNR in the input encoding ---- */
+static inline float srgb_encode(float x) {
+  x = fminf(fmaxf(x, 0.0f), 1.0f);
+  return x <= 0.0031308f ? 12.92f * x : 1.055f * powf(x, 1.0f / 2.4f) - 0.055f;
+}
+
+/* ---- trainer ---- */
+
+enum { RNG_BATCH = 0, RNG_MARCH = 1, RNG_OCC = 2, NRNG = 3 };
+
+struct st_trainer {
+  const st_dataset *ds;
+  st_train_config cfg;
+  int loss_kind;
+  st_field *field;
+  st_field_ws *ws;
+  st_occupancy *occ;
+  st_march_config mcfg;
+  st_rng rng[NRNG];
+  int64_t iteration;
+  int medium_kind;
+  int auto_pending; /* medium auto: decision not made yet */
+  int occ_started;  /* first grid update done (bits are density-derived) */
+  st_ray_batch batch;
+  st_samples samples;
+  size_t sample_cap;
+  /* per-iteration buffers */
+  float *sdx, *sdy, *sdz;               /* per-sample directions (view-dependent colour) */
+  float *sigma, *r, *g, *b;             /* per sample */
+  float *d_sigma, *d_r, *d_g, *d_b;     /* per sample */
+  float *med, *d_med;                   /* [NCH][batch] */
+  float *pred, *target, *d_pred;        /* [3][batch] */
+  double t_start, elapsed_before;
+  uint8_t *visible;
+};
+
+static double now_s(void) {
+  struct timespec ts;
+  clock_gettime(CLOCK_MONOTONIC, &ts);
+  return (double)ts.tv_sec + 1e-9 * (double)ts.tv_nsec;
+}
+
+static int alloc_f(float **p, size_t n) {
+  free(*p);
+  *p = malloc((n ? n : 1) * sizeof **p);
+  return *p ? ST_OK : st_error_set(ST_ERR_NOMEM, "trainer: out of memory (%zu floats)", n);
+}
+
+void st_trainer_free(st_trainer *t) {
+  if (!t) return;
+  st_field_ws_free(t->ws);
+  st_field_free(t->field);
+  st_occ_free(t->occ);
+  st_ray_batch_free(&t->batch);
+  st_samples_free(&t->samples);
+  float *bufs[] = {t->sdx, t->sdy, t->sdz, t->sigma, t->r, t->g, t->b, t->d_sigma, t->d_r, t->d_g, t->d_b,
+                   t->med, t->d_med, t->pred, t->target, t->d_pred};
+  for (size_t i = 0; i < sizeof bufs / sizeof bufs[0]; i++) free(bufs[i]);
+  free(t->visible);
+  free(t);
+}
+
+/* Inverse of st_field_contract for a grid point: grid [0,1] -> y in [-2,2],
+ * x = y where |y|_inf <= 1, else y / |y|_inf * 1 / (2 - |y|_inf). */
+static void uncontract(const double g[3], double x[3]) {
+  double y[3], m = 0;
+  for (int k = 0; k < 3; k++) y[k] = 4.0 * g[k] - 2.0, m = fmax(m, fabs(y[k]));
+  if (m <= 1) {
+    for (int k = 0; k < 3; k++) x[k] = y[k];
+    return;
+  }
+  double r = 1.0 / fmax(2.0 - m, 1e-6);
+  for (int k = 0; k < 3; k++) x[k] = y[k] / m * r;
+}
+
+/* A cell is visible if its centre projects inside some training image in
+ * front of the camera: the field stays empty where no camera could have
+ * constrained it (floaters behind the cameras cost samples and nothing else). */
+static int compute_visibility(st_trainer *t) {
+  int res = st_occ_resolution(t->occ);
+  size_t nc = (size_t)res * res * res;
+  t->visible = calloc(nc, 1);
+  if (!t->visible) return st_error_set(ST_ERR_NOMEM, "trainer: out of memory");
+  const st_model *m = st_dataset_model(t->ds);
+  const st_dataset_norm *nm = st_dataset_get_norm(t->ds);
+  size_t ntr = st_dataset_num_train(t->ds);
+#pragma omp parallel for schedule(static)
+  for (int64_t c = 0; c < (int64_t)nc; c++) {
+    int ix = (int)(c % res), iy = (int)((c / res) % res), iz = (int)(c / ((int64_t)res * res));
+    double g[3] = {(ix + 0.5) / res, (iy + 0.5) / res, (iz + 0.5) / res}, xn[3], xw[3];
+    uncontract(g, xn);
+    st_norm_invert_point(nm, xn, xw);
+    for (size_t v = 0; v < ntr && !t->visible[c]; v++) {
+      const st_image_rec *im = &m->images[st_dataset_train_image(t->ds, v)];
+      const st_camera *cam = st_model_find_camera(m, im->camera_id);
+      double xc[3], uv[2];
+      st_image_world_to_cam(im, xw, xc);
+      if (!st_camera_model_is_fisheye(cam->model_id) && xc[2] <= 0) continue;
+      if (st_camera_project(cam, xc, uv)) continue;
+      /* a cell spans several pixels far away: accept a margin of 10% */
+      double mw = 0.1 * (double)cam->width, mh = 0.1 * (double)cam->height;
+      if (uv[0] >= -mw && uv[0] <= (double)cam->width + mw && uv[1] >= -mh && uv[1] <= (double)cam->height + mh)
+        t->visible[c] = 1;
+    }
+  }
+  st_occ_mark_visible(t->occ, t->visible);
+  return ST_OK;
+}
+
+static int ensure_sample_cap(st_trainer *t, size_t ns) {
+  if (ns <= t->sample_cap) return ST_OK;
+  size_t cap = ns + ns / 4;
+  float **ps[] = {&t->sigma, &t->r, &t->g, &t->b, &t->d_sigma, &t->d_r, &t->d_g, &t->d_b, &t->sdx, &t->sdy, &t->sdz};
+  for (size_t i = 0; i < sizeof ps / sizeof ps[0]; i++) {
+    int rc = alloc_f(ps[i], cap);
+    if (rc) return rc;
+  }
+  t->sample_cap = cap;
+  return ST_OK;
+}
+
+int st_trainer_create(st_trainer **out, const st_dataset *ds, const st_train_config *cfg) {
+  *out = NULL;
+  if (cfg->batch_rays <= 0 || cfg->batch_rays > (1 << 24))
+    return st_error_set(ST_ERR_ARG, "trainer: batch_rays %d out of range [1, 2^24]", cfg->batch_rays);
+  if (cfg->max_iterations <= 0) return st_error_set(ST_ERR_ARG, "trainer: max_iterations must be positive");
+  if (!(cfg->lr_init > 0) || !(cfg->lr_final > 0))
+    return st_error_set(ST_ERR_ARG, "trainer: learning rates must be positive");
+  st_trainer *t = calloc(1, sizeof *t);
+  if (!t) return st_error_set(ST_ERR_NOMEM, "trainer: out of memory");
+  t->ds = ds;
+  t->cfg = *cfg;
+  if (t->cfg.sample_budget <= 0) t->cfg.sample_budget = 64 * (int64_t)cfg->batch_rays;
+  if (t->cfg.occ_update_every <= 0) t->cfg.occ_update_every = 16;
+  t->medium_kind = cfg->medium == ST_MEDIUM_AUTO ? ST_MEDIUM_6 : cfg->medium;
+  t->auto_pending = cfg->medium == ST_MEDIUM_AUTO;
+  t->loss_kind = cfg->loss;
+  if (t->loss_kind == ST_LOSS_AUTO)
+    t->loss_kind = st_dataset_encoding(ds) == ST_ENC_SRGB && cfg->medium == ST_MEDIUM_NONE ? ST_LOSS_MSE_SRGB
+                                                                                         : ST_LOSS_RAWNERF;
+  st_field_config fc = cfg->field;
+  fc.medium_kind = t->medium_kind;
+  fc.seed = cfg->seed;
+  int rc;
+  size_t B = (size_t)cfg->batch_rays;
+  if ((rc = st_field_create(&t->field, &fc))) goto fail;
+  if ((rc = st_field_ws_create(&t->ws, t->field, (size_t)t->cfg.sample_budget, B))) goto fail;
+  if ((rc = st_occ_create(&t->occ, cfg->occ_resolution))) goto fail;
+  st_march_config_default(&t->mcfg);
+  t->mcfg.jitter = 1;
+  for (int i = 0; i < NRNG; i++) st_rng_seed(&t->rng[i], cfg->seed, (uint64_t)i + 1);
+  st_ray_batch_init(&t->batch);
+  st_samples_init(&t->samples);
+  if ((rc = st_ray_batch_reserve(&t->batch, B))) goto fail;
+  if ((rc = alloc_f(&t->med, ST_MED_NCH * B)) || (rc = alloc_f(&t->d_med, ST_MED_NCH * B)) ||
+      (rc = alloc_f(&t->pred, 3 * B)) || (rc = alloc_f(&t->target, 3 * B)) || (rc = alloc_f(&t->d_pred, 3 * B)))
+    goto fail;
+  if ((rc = ensure_sample_cap(t, (size_t)t->cfg.sample_budget))) goto fail;
+  if ((rc = compute_visibility(t))) goto fail;
+  t->t_start = now_s();
+  *out = t;
+  return ST_OK;
+fail:
+  st_trainer_free(t);
+  return rc;
+}
+
+int64_t st_trainer_iteration(const st_trainer *t) { return t->iteration; }
+st_field *st_trainer_field(st_trainer *t) { return t->field; }
+const st_occupancy *st_trainer_occupancy(const st_trainer *t) { return t->occ; }
+int st_trainer_medium_kind(const st_trainer *t) { return t->medium_kind; }
+
+static int check_finite(const float *v, size_t n) {
+  for (size_t i = 0; i < n; i++)
+    if (!isfinite(v[i])) return 0;
+  return 1;
+}
+
+int st_trainer_step(st_trainer *t, st_train_stats *st) {
+  const size_t B = (size_t)t->cfg.batch_rays;
+  int rc;
+  st_ray_batch *rb = &t->batch;
+  if ((rc = st_dataset_sample_batch(t->ds, &t->rng[RNG_BATCH], B, rb))) return rc;
+  if ((rc = st_march_rays(t->occ, &t->mcfg, B, rb->ox, rb->oy, rb->oz, rb->dx, rb->dy, rb->dz, rb->near, rb->far,
+                          &t->rng[RNG_MARCH], &t->samples)))
+    return st_error_wrap(rc, "iteration %lld: ray marching", (long long)t->iteration + 1);
+  st_samples *s = &t->samples;
+  /* fixed sample budget: keep the longest prefix of rays that fits (rays are
+   * in random order, so this drops a random subset) */
+  size_t nr = s->nrays;
+  while (nr > 0 && (size_t)s->ray_start[nr] > (size_t)t->cfg.sample_budget) nr--;
+  if (nr == 0) nr = 0;
+  size_t ns = (size_t)s->ray_start[nr];
+  s->nrays = nr;
+  s->nsamples = ns;
+  if (nr == 0) return st_error_set(ST_ERR_STATE, "iteration %lld: no ray fits the sample budget %lld",
+                                   (long long)t->iteration + 1, (long long)t->cfg.sample_budget);
+  if ((rc = ensure_sample_cap(t, ns))) return rc;
+
+  const int view_dep = st_field_get_config(t->field)->view_dependent;
+  if (view_dep)
+    for (size_t i = 0; i < ns; i++) {
+      uint32_t ri = s->ray_index[i];
+      t->sdx[i] = rb->dx[ri], t->sdy[i] = rb->dy[ri], t->sdz[i] = rb->dz[ri];
+    }
+  const int has_med = t->medium_kind != ST_MEDIUM_NONE;
+  if (has_med && (rc = st_medium_forward(t->field, t->ws, nr, rb->dx, rb->dy, rb->dz, t->med))) return rc;
+  if (ns && (rc = st_field_forward(t->field, t->ws, ns, s->gx, s->gy, s->gz, view_dep ? t->sdx : NULL,
+                                   view_dep ? t->sdy : NULL, view_dep ? t->sdz : NULL, t->sigma, t->r, t->g, t->b)))
+    return rc;
+  st_render_input in = {.nrays = nr,
+                        .ray_start = s->ray_start,
+                        .t0 = s->t0,
+                        .t1 = s->t1,
+                        .sigma = t->sigma,
+                        .r = t->r,
+                        .g = t->g,
+                        .b = t->b,
+                        .med = has_med ? t->med : NULL,
+                        .far = rb->far};
+  /* the medium arrays are [NCH][nr] with stride nr (st_medium_forward wrote
+   * them for nr rays), the colour planes [3][nr] */
+  st_render_output ro = {.rgb = t->pred};
+  if ((rc = st_render_forward(&in, &ro))) return rc;
+  for (int c = 0; c < 3; c++)
+    for (size_t i = 0; i < nr; i++) t->target[c * nr + i] = rb->rgb[(size_t)c * rb->cap + i];
+  double loss;
+  switch (t->loss_kind) {
+  case ST_LOSS_MSE: loss = st_loss_mse(nr, t->pred, t->target, t->d_pred); break;
+  case ST_LOSS_MSE_SRGB: loss = st_loss_mse_srgb(nr, t->pred, t->target, t->d_pred); break;
+  default: loss = st_loss_rawnerf(nr, t->pred, t->target, 1e-3f, 1.0f, t->d_pred); break;
+  }
+  if (!isfinite(loss) || !check_finite(t->pred, 3 * nr))
+    return st_error_set(ST_ERR_NUMERIC,
+                        "iteration %lld: the loss is %g (NaN/Inf in the rendered colours); training stopped, the "
+                        "last checkpoint is the last good state (try a lower --lr_init)",
+                        (long long)t->iteration + 1, loss);
+  st_render_grads gr = {.d_sigma = t->d_sigma, .d_r = t->d_r, .d_g = t->d_g, .d_b = t->d_b,
+                        .d_med = has_med ? t->d_med : NULL};
+  double prior = 0;
+  if ((rc = st_render_backward(&in, t->d_pred, (float)t->cfg.prior_weight, &gr, &prior))) return rc;
+  if (ns && (rc = st_field_backward(t->field, t->ws, ns, t->d_sigma, t->d_r, t->d_g, t->d_b))) return rc;
+  if (has_med && (rc = st_medium_backward(t->field, t->ws, nr, t->d_med))) return rc;
+  st_adam_config ac;
+  st_adam_config_default(&ac);
+  double lr = st_train_lr(&t->cfg, t->iteration);
+  ac.lr = (float)lr;
+  ac.clip_norm = (float)t->cfg.grad_clip;
+  rc = st_field_adam_step(t->field, &ac);
+  if (rc == ST_ERR_NUMERIC)
+    return st_error_wrap(rc, "iteration %lld: NaN/Inf gradient; training stopped, parameters not updated",
+                         (long long)t->iteration + 1);
+  if (rc) return rc;
+  t->iteration++;
+
+  if (t->iteration >= t->cfg.occ_warmup && t->iteration % t->cfg.occ_update_every == 0) {
+    if ((rc = st_occ_update(t->occ, t->field, t->ws, &t->rng[RNG_OCC], t->cfg.occ_decay, t->cfg.occ_threshold)))
+      return rc;
+    t->occ_started = 1;
+  }
+
+  if (t->auto_pending) {
+    int64_t at = t->cfg.auto_decide_iteration > 0 ? t->cfg.auto_decide_iteration : t->cfg.max_iterations / 4;
+    double el = t->elapsed_before + now_s() - t->t_start;
+    int due = t->iteration >= at || (t->cfg.max_time_s > 0 && el >= 0.25 * t->cfg.max_time_s);
+    if (due) {
+      st_medium_summary sm;
+      if ((rc = st_trainer_medium_summary(t, &sm))) return rc;
+      int k = st_medium_choose(&sm);
+      if (k != t->medium_kind) {
+        if ((rc = st_field_set_medium_kind(t->field, k))) return rc;
+        t->medium_kind = k;
+      }
+      t->auto_pending = 0;
+      if (t->cfg.progress)
+        fprintf(stderr, "seathru train: iteration %lld: medium auto -> %s (beta_D %.3g %.3g %.3g, beta_B %.3g %.3g %.3g"
+                        " per normalised unit)\n",
+                (long long)t->iteration, st_medium_kind_name(k), sm.beta_D[0], sm.beta_D[1], sm.beta_D[2],
+                sm.beta_B[0], sm.beta_B[1], sm.beta_B[2]);
+    }
+  }
+
+  if (st) {
+    double mse = 0;
+    int srgb = st_dataset_encoding(t->ds) == ST_ENC_SRGB;
+    for (size_t i = 0; i < 3 * nr; i++) {
+      float p = fminf(fmaxf(t->pred[i], 0.0f), 1.0f), y = fminf(fmaxf(t->target[i], 0.0f), 1.0f);
+      if (srgb) p = srgb_encode(p), y = srgb_encode(y);
+      mse += (double)(p - y) * (p - y);
+    }
+    mse /= (double)(3 * nr);
+    st->iteration = t->iteration;
+    st->loss = loss;
+    st->psnr = mse > 0 ? -10.0 * log10(mse) : 99.0;
+    st->lr = lr;
+    st->elapsed_s = t->elapsed_before + now_s() - t->t_start;
+    st->rays = nr;
+    st->samples = ns;
+    st->occ_fraction = st_occ_fraction(t->occ);
+    st->medium_kind = t->medium_kind;
+  }
+  return ST_OK;
+}
+
+/* ---- medium summary and the auto rule ---- */
+
+int st_trainer_medium_summary(st_trainer *t, st_medium_summary *s) {
+  memset(s, 0, sizeof *s);
+  s->kind = t->medium_kind;
+  if (t->medium_kind == ST_MEDIUM_NONE) return ST_OK;
+  /* own stream: the summary must not shift the training draws */
+  st_rng rng;
+  st_rng_seed(&rng, t->cfg.seed ^ 0x5eed5eedULL, 77);
+  size_t n = (size_t)t->cfg.batch_rays;
+  st_ray_batch rb;
+  st_ray_batch_init(&rb);
+  int rc = st_dataset_sample_batch(t->ds, &rng, n, &rb);
+  float *med = NULL;
+  if (!rc) {
+    med = malloc(ST_MED_NCH * n * sizeof *med);
+    if (!med) rc = st_error_set(ST_ERR_NOMEM, "medium summary: out of memory");
+  }
+  if (!rc) rc = st_medium_forward(t->field, t->ws, n, rb.dx, rb.dy, rb.dz, med);
+  if (!rc) {
+    double mean[ST_MED_NCH] = {0}, sq[ST_MED_NCH] = {0};
+    for (int c = 0; c < ST_MED_NCH; c++) {
+      for (size_t i = 0; i < n; i++) mean[c] += med[c * n + i];
+      mean[c] /= (double)n;
+      for (size_t i = 0; i < n; i++) sq[c] += (med[c * n + i] - mean[c]) * (med[c * n + i] - mean[c]);
+      sq[c] = sqrt(sq[c] / (double)n);
+    }
+    for (int k = 0; k < 3; k++) {
+      s->B_inf[k] = mean[ST_MED_CMED_R + k], s->B_inf_std[k] = sq[ST_MED_CMED_R + k];
+      s->beta_B[k] = mean[ST_MED_BS_R + k], s->beta_B_std[k] = sq[ST_MED_BS_R + k];
+      s->beta_D[k] = mean[ST_MED_ATTN_R + k], s->beta_D_std[k] = sq[ST_MED_ATTN_R + k];
+    }
+    s->num_directions = n;
+  }
+  free(med);
+  st_ray_batch_free(&rb);
+  return rc;
+}
+
+/* Rule (docs/training.md): with the scene in [-1,1]^3, a coefficient below
+ * 0.02 per normalised unit attenuates by < 4% over the scene: negligible.
+ * Channels "agree" within 15% of the larger value (plus 0.01 absolute). */
+int st_medium_choose(const st_medium_summary *s) {
+  const double neg = 0.02, rel = 0.15, abs_tol = 0.01;
+  double mx = 0;
+  for (int k = 0; k < 3; k++) mx = fmax(mx, fmax(s->beta_D[k], s->beta_B[k]));
+  if (mx < neg) return ST_MEDIUM_NONE;
+#define ST_CLOSE(a, b) (fabs((a) - (b)) <= rel * fmax(fabs(a), fabs(b)) + abs_tol)
+  int tied = 1;
+  for (int k = 0; k < 3; k++) tied &= ST_CLOSE(s->beta_D[k], s->beta_B[k]);
+  if (!tied) return ST_MEDIUM_6;
+  int gray = 1;
+  for (int k = 1; k < 3; k++) gray &= ST_CLOSE(s->beta_D[k], s->beta_D[0]) && ST_CLOSE(s->beta_B[k], s->beta_B[0]);
+#undef ST_CLOSE
+  return gray ? ST_MEDIUM_1 : ST_MEDIUM_3;
+}
+
+/* ---- checkpoints ---- */
+
+#define ST_TRAINER_MAGIC 0x52545453u /* "STTR" */
+#define ST_TRAINER_VERSION 1u
+
+typedef struct {
+  uint32_t magic, version;
+  int64_t iteration;
+  uint64_t rng[2 * NRNG];
+  int32_t medium_kind, auto_pending, occ_started, encoding;
+  int32_t loss_kind, occ_resolution;
+  double center[3], scale, R[9];
+  uint64_t signature;
+  double elapsed_s;
+  uint64_t occ_cells;
+} st_trainer_blob;
+
+int st_trainer_save(const st_trainer *t, const char *path) {
+  size_t nc = st_occ_num_cells(t->occ);
+  size_t sz = sizeof(st_trainer_blob) + nc * sizeof(float);
+  uint8_t *buf = calloc(1, sz);
+  if (!buf) return st_error_set(ST_ERR_NOMEM, "checkpoint: out of memory");
+  st_trainer_blob h;
+  memset(&h, 0, sizeof h);
+  h.magic = ST_TRAINER_MAGIC;
+  h.version = ST_TRAINER_VERSION;
+  h.iteration = t->iteration;
+  for (int i = 0; i < NRNG; i++) h.rng[2 * i] = t->rng[i].state, h.rng[2 * i + 1] = t->rng[i].inc;
+  h.medium_kind = t->medium_kind;
+  h.auto_pending = t->auto_pending;
+  h.occ_started = t->occ_started;
+  h.encoding = st_dataset_encoding(t->ds);
+  h.loss_kind = t->loss_kind;
+  h.occ_resolution = st_occ_resolution(t->occ);
+  const st_dataset_norm *nm = st_dataset_get_norm(t->ds);
+  memcpy(h.center, nm->center, sizeof h.center);
+  memcpy(h.R, nm->R, sizeof h.R);
+  h.scale = nm->scale;
+  h.signature = st_dataset_signature(t->ds);
+  h.elapsed_s = t->elapsed_before + now_s() - t->t_start;
+  h.occ_cells = nc;
+  memcpy(buf, &h, sizeof h);
+  memcpy(buf + sizeof h, st_occ_density((st_occupancy *)t->occ), nc * sizeof(float));
+  int rc = st_field_save(t->field, path, buf, sz);
+  free(buf);
+  return rc;
+}
+
+static int parse_blob(const void *extra, size_t size, const char *path, st_trainer_blob *h, const float **dens) {
+  if (!extra || size < sizeof *h) return st_error_set(ST_ERR_FORMAT, "%s: no trainer state in the checkpoint", path);
+  memcpy(h, extra, sizeof *h);
+  if (h->magic != ST_TRAINER_MAGIC || h->version != ST_TRAINER_VERSION)
+    return st_error_set(ST_ERR_FORMAT, "%s: unknown trainer state (magic %08x version %u)", path, h->magic,
+                        h->version);
+  if (h->occ_resolution <= 0 || h->occ_resolution > 1024 ||
+      h->occ_cells != (uint64_t)h->occ_resolution * h->occ_resolution * h->occ_resolution ||
+      size != sizeof *h + h->occ_cells * sizeof(float))
+    return st_error_set(ST_ERR_FORMAT, "%s: trainer state has a bad occupancy grid", path);
+  if (!(h->scale > 0) || !isfinite(h->scale))
+    return st_error_set(ST_ERR_FORMAT, "%s: trainer state has a bad normalisation scale", path);
+  *dens = (const float *)((const uint8_t *)extra + sizeof *h);
+  return ST_OK;
+}
+
+int st_trainer_resume(st_trainer *t, const char *path) {
+  st_field *f = NULL;
+  void *extra = NULL;
+  size_t esz = 0;
+  int rc = st_field_load(&f, path, &extra, &esz);
+  if (rc) return rc;
+  st_trainer_blob h;
+  const float *dens;
+  if ((rc = parse_blob(extra, esz, path, &h, &dens))) goto done;
+  if (h.signature != st_dataset_signature(t->ds)) {
+    rc = st_error_set(ST_ERR_STATE,
+                      "%s: the checkpoint was trained on other data (images, cameras, poses, test list or "
+                      "encoding differ); cannot resume",
+                      path);
+    goto done;
+  }
+  if ((size_t)h.occ_resolution != (size_t)st_occ_resolution(t->occ)) {
+    rc = st_error_set(ST_ERR_STATE, "%s: occupancy resolution %d differs from %d", path, h.occ_resolution,
+                      st_occ_resolution(t->occ));
+    goto done;
+  }
+  st_field_ws *ws = NULL;
+  if ((rc = st_field_ws_create(&ws, f, (size_t)t->cfg.sample_budget, (size_t)t->cfg.batch_rays))) goto done;
+  st_field_ws_free(t->ws);
+  st_field_free(t->field);
+  t->field = f;
+  t->ws = ws;
+  f = NULL;
+  t->iteration = h.iteration;
+  for (int i = 0; i < NRNG; i++) t->rng[i].state = h.rng[2 * i], t->rng[i].inc = h.rng[2 * i + 1];
+  t->medium_kind = h.medium_kind;
+  t->auto_pending = h.auto_pending;
+  t->occ_started = h.occ_started;
+  t->loss_kind = h.loss_kind;
+  t->elapsed_before = h.elapsed_s;
+  t->t_start = now_s();
+  memcpy(st_occ_density(t->occ), dens, h.occ_cells * sizeof(float));
+  if (t->occ_started) st_occ_rebuild_bits(t->occ, t->cfg.occ_threshold);
+done:
+  st_field_free(f);
+  free(extra);
+  return rc;
+}
+
+int st_trained_load(const char *path, st_field **field, st_occupancy **occ, st_model_state *state) {
+  *field = NULL;
+  *occ = NULL;
+  void *extra = NULL;
+  size_t esz = 0;
+  st_field *f = NULL;
+  int rc = st_field_load(&f, path, &extra, &esz);
+  if (rc) return rc;
+  st_trainer_blob h;
+  const float *dens;
+  st_occupancy *o = NULL;
+  if ((rc = parse_blob(extra, esz, path, &h, &dens))) goto fail;
+  if ((rc = st_occ_create(&o, h.occ_resolution))) goto fail;
+  if (h.occ_started) {
+    memcpy(st_occ_density(o), dens, h.occ_cells * sizeof(float));
+    st_occ_rebuild_bits(o, 0.01f);
+  }
+  state->signature = h.signature;
+  state->iteration = h.iteration;
+  state->medium_kind = h.medium_kind;
+  state->encoding = h.encoding;
+  memcpy(state->norm.center, h.center, sizeof h.center);
+  memcpy(state->norm.R, h.R, sizeof h.R);
+  state->norm.scale = h.scale;
+  free(extra);
+  *field = f;
+  *occ = o;
+  return ST_OK;
+fail:
+  st_occ_free(o);
+  st_field_free(f);
+  free(extra);
+  return rc;
+}
+
+/* ---- the loop with progress ---- */
+
+static void fmt_eta(char *buf, size_t cap, double s) {
+  if (!(s >= 0) || s > 1e7) {
+    snprintf(buf, cap, "--");
+    return;
+  }
+  int t = (int)(s + 0.5);
+  if (t >= 3600)
+    snprintf(buf, cap, "%dh%02dm", t / 3600, (t / 60) % 60);
+  else
+    snprintf(buf, cap, "%dm%02ds", t / 60, t % 60);
+}
+
+int st_trainer_run(st_trainer *t, const char *ckpt_path, FILE *csv, st_train_stats *out) {
+  const st_train_config *c = &t->cfg;
+  int tty = c->progress && isatty(fileno(stderr));
+  st_train_stats st;
+  memset(&st, 0, sizeof st);
+  int rc = ST_OK;
+  double last_print = 0, rays_window = 0, t_window = now_s();
+  double rate = 0;
+  int64_t end = c->max_iterations;
+  if (c->stop_at_iteration > 0 && c->stop_at_iteration < end) end = c->stop_at_iteration;
+  while (t->iteration < end) {
+    double el = t->elapsed_before + now_s() - t->t_start;
+    if (c->max_time_s > 0 && el >= c->max_time_s) break;
+    if ((rc = st_trainer_step(t, &st))) break;
+    rays_window += (double)st.rays;
+    double now = now_s();
+    if (now - t_window >= 1.0) {
+      rate = rays_window / (now - t_window);
+      rays_window = 0;
+      t_window = now;
+    }
+    int log_it = c->log_every > 0 && (t->iteration % c->log_every == 0 || t->iteration == end);
+    if (csv && log_it) {
+      fprintf(csv, "%lld,%.3f,%.8g,%.4f,%.6g,%zu,%zu,%.5f,%s\n", (long long)st.iteration, st.elapsed_s, st.loss,
+              st.psnr, st.lr, st.rays, st.samples, st.occ_fraction, st_medium_kind_name(st.medium_kind));
+      fflush(csv);
+    }
+    if (c->progress) {
+      double r = rate > 0 ? rate : (st.elapsed_s > 0 ? (double)st.rays * (double)st.iteration / st.elapsed_s : 0);
+      double per_it = st.elapsed_s / (double)(st.iteration > 0 ? st.iteration : 1);
+      double eta = per_it * (double)(end - t->iteration);
+      if (c->max_time_s > 0) eta = fmin(eta, c->max_time_s - st.elapsed_s);
+      char e[32];
+      fmt_eta(e, sizeof e, eta);
+      if (tty && (now - last_print >= 0.2 || t->iteration == end)) {
+        fprintf(stderr, "\r\033[Kiter %lld/%lld  %.1fk rays/s  loss %.5f  psnr %.2f dB  ETA %s", (long long)st.iteration,
+                (long long)end, r / 1000.0, st.loss, st.psnr, e);
+        fflush(stderr);
+        last_print = now;
+      } else if (!tty && log_it) {
+        fprintf(stderr, "seathru train: iter %lld/%lld  %.1fk rays/s  loss %.6f  psnr %.2f dB  lr %.3g  occ %.3f  "
+                        "ETA %s\n",
+                (long long)st.iteration, (long long)end, r / 1000.0, st.loss, st.psnr, st.lr, st.occ_fraction, e);
+      }
+    }
+    if (ckpt_path && c->checkpoint_every > 0 && t->iteration % c->checkpoint_every == 0 && t->iteration < end) {
+      if ((rc = st_trainer_save(t, ckpt_path))) break;
+    }
+  }
+  if (tty) fputc('\n', stderr);
+  if (!rc && ckpt_path) rc = st_trainer_save(t, ckpt_path);
+  if (out) *out = st;
+  return rc;
+}
+
+/* ---- whole views ---- */
+
+void st_view_config_default(st_view_config *c) {
+  memset(c, 0, sizeof *c);
+  c->medium_kind = ST_MEDIUM_6;
+  c->opacity_threshold = 0.5f;
+  c->t_min = 1e-4f;
+  c->tile_rays = 4096;
+}
+
+void st_view_image_free(st_view_image *v) {
+  free(v->rgb), free(v->clean), free(v->direct), free(v->backscatter), free(v->depth), free(v->opacity);
+  memset(v, 0, sizeof *v);
+}
+
+int st_render_view(const st_field *f, const st_occupancy *occ, const st_dataset_norm *norm, const st_camera *cam,
+                   const st_image_rec *im, float near, float far, const st_view_config *vc, st_view_image *out) {
+  memset(out, 0, sizeof *out);
+  size_t npx = (size_t)(cam->width * cam->height);
+  out->width = (int)cam->width;
+  out->height = (int)cam->height;
+  out->rgb = malloc(3 * npx * sizeof(float));
+  out->clean = malloc(3 * npx * sizeof(float));
+  out->direct = malloc(3 * npx * sizeof(float));
+  out->backscatter = malloc(3 * npx * sizeof(float));
+  out->depth = malloc(npx * sizeof(float));
+  out->opacity = malloc(npx * sizeof(float));
+  size_t tile = vc->tile_rays ? vc->tile_rays : 4096;
+  st_march_config mc;
+  st_march_config_default(&mc);
+  mc.jitter = 0;
+  size_t cap_samples = tile * 256;
+  st_field_ws *ws = NULL;
+  st_ray_batch rb;
+  st_ray_batch_init(&rb);
+  st_samples s;
+  st_samples_init(&s);
+  float *buf = NULL, *sd = NULL;
+  int rc = ST_OK;
+  if (!out->rgb || !out->clean || !out->direct || !out->backscatter || !out->depth || !out->opacity) {
+    rc = st_error_set(ST_ERR_NOMEM, "render %s: out of memory", im->name);
+    goto done;
+  }
+  if ((rc = st_field_ws_create(&ws, f, cap_samples, tile))) goto done;
+  /* per-tile scratch: sigma r g b (cap_samples each), med [NCH][tile], outputs */
+  size_t nbuf = 4 * cap_samples + ST_MED_NCH * tile + 4 * 3 * tile + 3 * tile;
+  buf = malloc(nbuf * sizeof(float));
+  if (!buf) {
+    rc = st_error_set(ST_ERR_NOMEM, "render %s: out of memory", im->name);
+    goto done;
+  }
+  float *sig = buf, *cr = sig + cap_samples, *cg = cr + cap_samples, *cb = cg + cap_samples;
+  float *med = cb + cap_samples, *o_rgb = med + ST_MED_NCH * tile, *o_clean = o_rgb + 3 * tile;
+  float *o_dir = o_clean + 3 * tile, *o_bs = o_dir + 3 * tile, *o_dm = o_bs + 3 * tile, *o_op = o_dm + tile;
+  float *o_tr = o_op + tile;
+  st_rng rng;
+  st_rng_seed(&rng, 0, 99);
+  const int has_med = vc->medium_kind != ST_MEDIUM_NONE;
+  const int view_dep = st_field_get_config(f)->view_dependent;
+  size_t pix = 0;
+  size_t n = tile;
+  int last_pct = -1;
+  while (pix < npx) {
+    if (n > npx - pix) n = npx - pix;
+    if ((rc = st_rays_for_view(cam, im, norm, pix, n, near, far, &rb))) goto done;
+    if ((rc = st_march_rays(occ, &mc, n, rb.ox, rb.oy, rb.oz, rb.dx, rb.dy, rb.dz, rb.near, rb.far, &rng, &s)))
+      goto done;
+    if (s.nsamples > cap_samples) {
+      if (n == 1) {
+        rc = st_error_set(ST_ERR_STATE, "render %s: one ray has %zu samples (> %zu)", im->name, s.nsamples,
+                          cap_samples);
+        goto done;
+      }
+      n /= 2;
+      continue;
+    }
+    /* a ray whose distortion cannot be inverted has d = 0: no samples */
+    size_t ns = s.nsamples;
+    if (ns) {
+      if ((rc = st_field_density(f, ws, ns, s.gx, s.gy, s.gz, sig))) goto done;
+      /* early ray termination: nothing behind T < t_min is evaluated again */
+      st_samples_truncate(&s, sig, vc->t_min);
+      ns = s.nsamples;
+    }
+    if (ns && view_dep) {
+      float *nsd = realloc(sd, 3 * ns * sizeof(float));
+      if (!nsd) {
+        rc = st_error_set(ST_ERR_NOMEM, "render: out of memory");
+        goto done;
+      }
+      sd = nsd;
+      for (size_t i = 0; i < ns; i++) {
+        uint32_t ri = s.ray_index[i];
+        sd[i] = rb.dx[ri], sd[ns + i] = rb.dy[ri], sd[2 * ns + i] = rb.dz[ri];
+      }
+    }
+    if (ns && (rc = st_field_forward(f, ws, ns, s.gx, s.gy, s.gz, view_dep ? sd : NULL, view_dep ? sd + ns : NULL,
+                                     view_dep ? sd + 2 * ns : NULL, sig, cr, cg, cb)))
+      goto done;
+    if (has_med) {
+      if (vc->medium_const)
+        for (int c = 0; c < ST_MED_NCH; c++)
+          for (size_t i = 0; i < n; i++) med[c * n + i] = vc->medium_const[c];
+      else if ((rc = st_medium_forward(f, ws, n, rb.dx, rb.dy, rb.dz, med)))
+        goto done;
+    }
+    st_render_input in = {.nrays = n, .ray_start = s.ray_start, .t0 = s.t0, .t1 = s.t1, .sigma = sig,
+                          .r = cr, .g = cg, .b = cb, .med = has_med ? med : NULL, .far = rb.far};
+    st_render_output ro = {.rgb = o_rgb, .clean = o_clean, .direct = o_dir, .backscatter = o_bs,
+                           .trans = o_tr, .depth_median = o_dm, .opacity = o_op};
+    if ((rc = st_render_forward(&in, &ro))) goto done;
+    for (size_t i = 0; i < n; i++) {
+      size_t p = pix + i;
+      for (int c = 0; c < 3; c++) {
+        out->rgb[c * npx + p] = o_rgb[c * n + i];
+        out->clean[c * npx + p] = o_clean[c * n + i];
+        out->direct[c * npx + p] = o_dir[c * n + i];
+        out->backscatter[c * npx + p] = o_bs[c * n + i];
+      }
+      out->opacity[p] = o_op[i];
+      out->depth[p] = o_op[i] >= vc->opacity_threshold && o_dm[i] > 0
+                          ? (float)((double)o_dm[i] * rb.cam_z[i] / norm->scale)
+                          : 0.0f;
+    }
+    pix += n;
+    n = tile;
+    if (vc->progress) {
+      int pct = (int)(100.0 * (double)pix / (double)npx);
+      if (pct != last_pct && isatty(fileno(stderr))) {
+        fprintf(stderr, "\r\033[K  %s: %d%%", im->name, pct);
+        fflush(stderr);
+      }
+      last_pct = pct;
+    }
+  }
+  if (vc->progress && isatty(fileno(stderr))) fprintf(stderr, "\r\033[K");
+done:
+  free(sd);
+  free(buf);
+  st_samples_free(&s);
+  st_ray_batch_free(&rb);
+  st_field_ws_free(ws);
+  if (rc) st_view_image_free(out);
+  return rc;
+}

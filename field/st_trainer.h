@@ -1,0 +1,152 @@
+/* SeaThru-NeRF training loop on a st_dataset: per iteration
+ *   sample B rays -> march through the occupancy grid -> medium network once
+ *   per ray -> field on all samples -> render (eq. 22) -> loss -> backward
+ *   (renderer with the transmittance prior, field, medium) -> Adam with the
+ *   warm-up + log-linear learning-rate schedule; occupancy-grid updates every
+ *   16 iterations; periodic atomic checkpoints with the full trainer state so
+ *   `resume` continues bit for bit.
+ *
+ * Determinism: every random draw comes from the trainer's st_rng streams and
+ * the field's reductions run in a fixed order, so a run depends only on the
+ * seed, the data and the thread count (and on max_time_s, which stops it at a
+ * wall-clock dependent iteration). */
+#ifndef ST_TRAINER_H
+#define ST_TRAINER_H
+
+#include <stddef.h>
+#include <stdint.h>
+#include <stdio.h>
+
+#include "colmap_ext/st_dataset.h"
+#include "field/st_field.h"
+#include "field/st_sampler.h"
+
+#ifdef __cplusplus
+extern "C" {
+#endif
+
+typedef enum { ST_LOSS_AUTO = 0, ST_LOSS_RAWNERF = 1, ST_LOSS_MSE = 2, ST_LOSS_MSE_SRGB = 3 } st_loss_kind;
+#define ST_MEDIUM_AUTO (-1)
+
+/* Parses "auto|none|1|3|6" -> ST_MEDIUM_AUTO or st_medium_kind; -2 if unknown. */
+int st_medium_kind_from_name(const char *s);
+const char *st_medium_kind_name(int kind);
+/* "auto|rawnerf|mse|mse_srgb"; -1 if unknown. */
+int st_loss_kind_from_name(const char *s);
+const char *st_loss_kind_name(int kind);
+
+typedef struct {
+  int64_t max_iterations;   /* 20000 */
+  double max_time_s;        /* 0: no limit */
+  int64_t stop_at_iteration;/* 0: off; stop (checkpointed) at this iteration as if killed, for resume tests */
+  int batch_rays;           /* 4096 */
+  int64_t sample_budget;    /* samples per iteration (rays beyond it are dropped), 0: 64 * batch_rays */
+  uint64_t seed;            /* 0 */
+  int medium;               /* ST_MEDIUM_AUTO or st_medium_kind (default auto) */
+  int loss;                 /* st_loss_kind (auto: rawnerf, mse_srgb for sRGB inputs with medium none) */
+  double lr_init, lr_final; /* 1e-2 -> 1e-4 */
+  int64_t lr_warmup;        /* 512 */
+  double prior_weight;      /* 1e-4 (eq. 24 lambda) */
+  double grad_clip;         /* global-norm clip, 0: off */
+  int occ_resolution;       /* 64 */
+  int occ_update_every;     /* 16 */
+  int64_t occ_warmup;       /* 256: no grid updates before (all cells occupied) */
+  float occ_decay, occ_threshold; /* 0.95, 0.01 */
+  int64_t auto_decide_iteration; /* medium auto: decision point, 0: max_iterations / 4 (or a quarter of max_time_s) */
+  int64_t checkpoint_every; /* 1000 (and at the end) */
+  int64_t log_every;        /* 100 (plain log lines when stderr is not a terminal) */
+  int progress;             /* 1: progress on stderr, 0: silent */
+  st_field_config field;    /* st_field_config_default */
+} st_train_config;
+
+void st_train_config_default(st_train_config *c);
+
+typedef struct {
+  int64_t iteration;   /* completed iterations */
+  double loss, psnr;   /* of the last batch (psnr in the input encoding) */
+  double lr;
+  double elapsed_s;
+  size_t rays, samples;
+  double occ_fraction;
+  int medium_kind;
+} st_train_stats;
+
+typedef struct st_trainer st_trainer;
+
+/* The trainer keeps a pointer to the dataset (must outlive it). */
+int st_trainer_create(st_trainer **out, const st_dataset *ds, const st_train_config *cfg);
+void st_trainer_free(st_trainer *t);
+/* One iteration; ST_ERR_NUMERIC with a clear message on NaN/Inf (parameters
+ * stay those of the last good step). */
+int st_trainer_step(st_trainer *t, st_train_stats *stats);
+/* Trains until max_iterations / max_time_s / stop_at_iteration; writes a
+ * checkpoint to ckpt_path (if not NULL) every checkpoint_every iterations and
+ * at the end; one CSV row per log_every iterations to csv (may be NULL). */
+int st_trainer_run(st_trainer *t, const char *ckpt_path, FILE *csv, st_train_stats *stats);
+/* Atomic checkpoint: field + trainer state (iteration, rng, occupancy grid,
+ * normalisation, medium kind, dataset signature). */
+int st_trainer_save(const st_trainer *t, const char *path);
+/* Restores a checkpoint written by st_trainer_save for the same dataset
+ * (signature checked) and continues from its iteration. */
+int st_trainer_resume(st_trainer *t, const char *path);
+
+int64_t st_trainer_iteration(const st_trainer *t);
+st_field *st_trainer_field(st_trainer *t);
+const st_occupancy *st_trainer_occupancy(const st_trainer *t);
+int st_trainer_medium_kind(const st_trainer *t);
+/* Learning rate at a step: linear warm-up over lr_warmup steps then
+ * log-linear decay lr_init -> lr_final at max_iterations. */
+double st_train_lr(const st_train_config *c, int64_t step);
+
+/* Medium coefficients over the training directions (normalised units, per
+ * channel): mean and standard deviation of beta_D, beta_B, B_inf. */
+typedef struct {
+  int kind;
+  double beta_D[3], beta_B[3], B_inf[3];
+  double beta_D_std[3], beta_B_std[3], B_inf_std[3];
+  size_t num_directions;
+} st_medium_summary;
+int st_trainer_medium_summary(st_trainer *t, st_medium_summary *s);
+/* The auto rule on a summary (see docs/training.md); returns a st_medium_kind. */
+int st_medium_choose(const st_medium_summary *s);
+
+/* ---- a trained model on disk (render / eval) ---- */
+typedef struct {
+  uint64_t signature;
+  int64_t iteration;
+  int medium_kind;
+  int encoding;
+  st_dataset_norm norm;
+} st_model_state;
+
+/* Loads M/field.ckpt: the field, the occupancy grid and the state. */
+int st_trained_load(const char *ckpt_path, st_field **field, st_occupancy **occ, st_model_state *state);
+
+/* ---- rendering whole views with a trained field (render, eval) ---- */
+typedef struct {
+  int width, height;
+  /* [3][w*h] linear planes; depth and opacity [w*h] */
+  float *rgb, *clean, *direct, *backscatter;
+  float *depth;   /* z-depth along the optical axis, COLMAP units, 0 = no surface */
+  float *opacity; /* 1 - object transmittance */
+} st_view_image;
+
+void st_view_image_free(st_view_image *v);
+
+typedef struct {
+  const float *medium_const; /* NULL: the medium network; else [ST_MED_NCH] constants (normalised units) */
+  int medium_kind;           /* of the field (NONE renders no medium) */
+  float opacity_threshold;   /* 0.5: below it the depth is 0 ("no surface") */
+  float t_min;               /* early ray termination: 1e-4 */
+  size_t tile_rays;          /* 4096 */
+  int progress;              /* print a progress line on stderr */
+} st_view_config;
+void st_view_config_default(st_view_config *c);
+
+int st_render_view(const st_field *f, const st_occupancy *occ, const st_dataset_norm *norm, const st_camera *cam,
+                   const st_image_rec *im, float near, float far, const st_view_config *vc, st_view_image *out);
+
+#ifdef __cplusplus
+}
+#endif
+#endif
