@@ -106,6 +106,25 @@ static int check_readable(const char *path) {
   return ST_OK;
 }
 
+/* A PNG must end with the IEND chunk.  Checking this up front reports a
+ * truncated PNG without entering OpenImageIO 2.4's PNG reader, whose read
+ * callback longjmps past a live std::string on a short read (a leak under
+ * ASan, once per bad file). */
+static int check_png_complete(const char *path) {
+  static const unsigned char sig[8] = {0x89, 'P', 'N', 'G', '\r', '\n', 0x1a, '\n'};
+  static const unsigned char iend[12] = {0, 0, 0, 0, 'I', 'E', 'N', 'D', 0xAE, 0x42, 0x60, 0x82};
+  FILE *f = fopen(path, "rb");
+  if (!f) return ST_OK; /* the reader reports it */
+  unsigned char head[8], tail[12];
+  int rc = ST_OK;
+  if (fread(head, 1, 8, f) == 8 && !memcmp(head, sig, 8)) {
+    if (fseek(f, -12, SEEK_END) != 0 || fread(tail, 1, 12, f) != 12 || memcmp(tail, iend, 12) != 0)
+      rc = st_error_set(ST_ERR_FORMAT, "%s: corrupt or truncated PNG (no IEND chunk at the end)", path);
+  }
+  fclose(f);
+  return rc;
+}
+
 static void info_from_spec(st_image_info *info, const st_oiio_spec *s) {
   memset(info, 0, sizeof *info);
   info->width = s->width;
@@ -133,6 +152,7 @@ int st_image_load(const char *path, st_encoding enc, int want_channels, st_image
   if (rc) return rc;
   st_oiio_spec s;
   void *data = NULL;
+  if ((rc = check_png_complete(path))) return rc;
   if ((rc = st_oiio_read(path, &s, &data))) return rc;
   const int sc = s.channels;
   /* Output channel k reads source channel map[k]; -1 means constant 1 (alpha). */
