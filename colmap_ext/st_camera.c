@@ -283,9 +283,15 @@ int st_camera_project(const st_camera *cam, const double xc[3], double uv[2]) {
   return ST_OK;
 }
 
-static void normalize3(double x, double y, double z, double d[3]) {
+/* Unit vector along (x, y, z); scaled by the largest component first so that
+ * far-off-axis pixels (|x| > 1e154) do not overflow the squares. */
+static int normalize3(double x, double y, double z, double d[3]) {
+  const double m = fmax(fabs(x), fmax(fabs(y), fabs(z)));
+  if (!(m > 0) || !isfinite(m)) return ST_ERR_RANGE;
+  x /= m, y /= m, z /= m;
   const double n = sqrt(x * x + y * y + z * z);
   d[0] = x / n, d[1] = y / n, d[2] = z / n;
+  return ST_OK;
 }
 
 /* Unprojection with normalised-coordinate tolerance tol; no message. */
@@ -338,8 +344,7 @@ static int unproject_tol(const st_camera *cam, const double uv[2], double dir[3]
   } else {
     p[0] = t[0], p[1] = t[1];
   }
-  normalize3(p[0], p[1], 1, dir);
-  return ST_OK;
+  return normalize3(p[0], p[1], 1, dir);
 }
 
 int st_camera_unproject(const st_camera *cam, const double uv[2], double dir[3]) {

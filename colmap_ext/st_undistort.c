@@ -31,7 +31,7 @@ int st_undistort_camera(const st_camera *cam, const st_undistort_opts *opts, st_
   st_undistort_opts def;
   if (!opts) st_undistort_opts_default(&def), opts = &def;
   if (!(opts->blank_pixels >= 0 && opts->blank_pixels <= 1) || !(opts->min_scale > 0) ||
-      !(opts->max_scale >= opts->min_scale))
+      !(opts->max_scale >= opts->min_scale) || !isfinite(opts->max_scale))
     return st_error_set(ST_ERR_ARG, "undistort: options blank_pixels %g (0..1), scale range [%g, %g] invalid",
                         opts->blank_pixels, opts->min_scale, opts->max_scale);
   double fx, fy, cx, cy;
@@ -89,6 +89,9 @@ int st_undistort_camera(const st_camera *cam, const st_undistort_opts *opts, st_
   if (!isfinite(scale_y) || !(scale_y > 0)) scale_y = opts->max_scale;
   scale_x = fmin(fmax(scale_x, opts->min_scale), opts->max_scale);
   scale_y = fmin(fmax(scale_y, opts->min_scale), opts->max_scale);
+  if (!(scale_x * w <= 1e6 && scale_y * h <= 1e6))
+    return st_error_set(ST_ERR_RANGE, "undistort: camera %u: undistorted size %gx%g exceeds 1000000", cam->camera_id,
+                        scale_x * w, scale_y * h);
   st_camera o = {0};
   o.camera_id = cam->camera_id;
   o.model_id = ST_CAM_PINHOLE;
