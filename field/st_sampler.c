@@ -30,16 +30,18 @@
 #include "core/st_error.h"
 
 #define BLOCK 4              /* cells per coarse block edge (empty-space skipping) */
+#define BLOCK2 16            /* cells per edge of the second, coarser level */
 #define SHELL_STEP_CELLS 0.5 /* smallest shell step, in contracted cells */
 #define T_MAX 1e4            /* hard end of a ray, normalised units */
 
 struct st_occupancy {
-  int res, cres;        /* cells per edge, coarse blocks per edge */
-  size_t ncells, ncoarse;
+  int res, cres, cres2; /* cells per edge, coarse blocks per edge (both levels) */
+  size_t ncells, ncoarse, ncoarse2;
   float *density;       /* EMA of sigma per cell */
   uint64_t *bits;       /* occupied */
   uint64_t *hidden;     /* 1 = never seen by a camera: permanently empty */
-  uint8_t *coarse;      /* 1 = some cell of the block is occupied */
+  uint8_t *coarse;      /* 1 = some cell of the 4^3 block is occupied */
+  uint8_t *coarse2;     /* same for 16^3 blocks */
   float dt_min;
   float last_threshold;
   size_t batch;
@@ -59,12 +61,15 @@ int st_occ_create(st_occupancy **out, int resolution) {
   o->cres = (resolution + BLOCK - 1) / BLOCK;
   o->ncells = (size_t)resolution * resolution * resolution;
   o->ncoarse = (size_t)o->cres * o->cres * o->cres;
+  o->cres2 = (resolution + BLOCK2 - 1) / BLOCK2;
+  o->ncoarse2 = (size_t)o->cres2 * o->cres2 * o->cres2;
   size_t nwords = (o->ncells + 63) / 64;
   o->density = calloc(o->ncells, sizeof *o->density);
   o->bits = malloc(nwords * sizeof *o->bits);
   o->hidden = calloc(nwords, sizeof *o->hidden);
   o->coarse = malloc(o->ncoarse);
-  if (!o->density || !o->bits || !o->hidden || !o->coarse) {
+  o->coarse2 = malloc(o->ncoarse2);
+  if (!o->density || !o->bits || !o->hidden || !o->coarse || !o->coarse2) {
     st_occ_free(o);
     return st_error_set(ST_ERR_NOMEM, "occupancy grid: out of memory for %d^3 cells", resolution);
   }
@@ -73,6 +78,7 @@ int st_occ_create(st_occupancy **out, int resolution) {
   memset(o->bits, 0xff, nwords * sizeof *o->bits);
   if (o->ncells & 63) o->bits[nwords - 1] = ((uint64_t)1 << (o->ncells & 63)) - 1;
   memset(o->coarse, 1, o->ncoarse);
+  memset(o->coarse2, 1, o->ncoarse2);
   st_march_config c;
   st_march_config_default(&c);
   o->dt_min = c.dt_min;
@@ -88,6 +94,7 @@ void st_occ_free(st_occupancy *o) {
   free(o->bits);
   free(o->hidden);
   free(o->coarse);
+  free(o->coarse2);
   free(o);
 }
 
@@ -104,6 +111,25 @@ int st_occ_update_count(const st_occupancy *o) { return o->nupdates; }
 
 static inline size_t cell_index(int res, int ix, int iy, int iz) {
   return ((size_t)iz * (size_t)res + (size_t)iy) * (size_t)res + (size_t)ix;
+}
+
+/* Both coarse levels from the cell bits. */
+static void rebuild_coarse(st_occupancy *o) {
+  memset(o->coarse, 0, o->ncoarse);
+  memset(o->coarse2, 0, o->ncoarse2);
+  int res = o->res;
+  size_t nwords = (o->ncells + 63) / 64;
+  for (size_t w = 0; w < nwords; w++) {
+    uint64_t b = o->bits[w];
+    while (b) {
+      size_t i = w * 64 + (size_t)__builtin_ctzll(b);
+      b &= b - 1;
+      int ix = (int)(i % (size_t)res), iy = (int)((i / (size_t)res) % (size_t)res);
+      int iz = (int)(i / ((size_t)res * (size_t)res));
+      o->coarse[cell_index(o->cres, ix / BLOCK, iy / BLOCK, iz / BLOCK)] = 1;
+      o->coarse2[cell_index(o->cres2, ix / BLOCK2, iy / BLOCK2, iz / BLOCK2)] = 1;
+    }
+  }
 }
 
 float st_occ_cell_step(const st_occupancy *o, size_t cell) {
@@ -137,17 +163,11 @@ void st_occ_rebuild_bits(st_occupancy *o, float threshold) {
   double th = fmin((double)threshold, mean);
   o->last_threshold = (float)th;
   memset(o->bits, 0, nwords * sizeof *o->bits);
-  memset(o->coarse, 0, o->ncoarse);
-  int res = o->res, cres = o->cres;
   for (size_t i = 0; i < n; i++) {
     if (bit_get(o->hidden, i)) continue;
-    if ((double)o->density[i] * (double)st_occ_cell_step(o, i) > th) {
-      bit_set(o->bits, i);
-      int ix = (int)(i % (size_t)res), iy = (int)((i / (size_t)res) % (size_t)res);
-      int iz = (int)(i / ((size_t)res * (size_t)res));
-      o->coarse[cell_index(cres, ix / BLOCK, iy / BLOCK, iz / BLOCK)] = 1;
-    }
+    if ((double)o->density[i] * (double)st_occ_cell_step(o, i) > th) bit_set(o->bits, i);
   }
+  rebuild_coarse(o);
 }
 
 void st_occ_mark_visible(st_occupancy *o, const uint8_t *visible) {
@@ -161,15 +181,7 @@ void st_occ_mark_visible(st_occupancy *o, const uint8_t *visible) {
         o->bits[i >> 6] &= ~((uint64_t)1 << (i & 63));
       }
   }
-  /* recompute the coarse blocks from the remaining bits */
-  memset(o->coarse, 0, o->ncoarse);
-  int res = o->res, cres = o->cres;
-  for (size_t i = 0; i < o->ncells; i++)
-    if (bit_get(o->bits, i)) {
-      int ix = (int)(i % (size_t)res), iy = (int)((i / (size_t)res) % (size_t)res);
-      int iz = (int)(i / ((size_t)res * (size_t)res));
-      o->coarse[cell_index(cres, ix / BLOCK, iy / BLOCK, iz / BLOCK)] = 1;
-    }
+  rebuild_coarse(o);
 }
 
 int st_occ_cell_occupied(const st_occupancy *o, int ix, int iy, int iz) {
@@ -470,6 +482,9 @@ static inline int occupied_at(const st_occupancy *o, const loc_t *L) {
 static inline int block_occupied(const st_occupancy *o, const loc_t *L) {
   return o->coarse[cell_index(o->cres, L->c[0] / BLOCK, L->c[1] / BLOCK, L->c[2] / BLOCK)];
 }
+static inline int block2_occupied(const st_occupancy *o, const loc_t *L) {
+  return o->coarse2[cell_index(o->cres2, L->c[0] / BLOCK2, L->c[1] / BLOCK2, L->c[2] / BLOCK2)];
+}
 
 typedef struct {
   float *t0, *t1, *gx, *gy, *gz;
@@ -503,7 +518,7 @@ static int64_t march_one(const st_occupancy *o, const st_march_config *c, const 
     if (outer && L.dm >= 0) break;
     if (outer || !occupied_at(o, &L)) {
       in_run = 0;
-      int S = (!outer && block_occupied(o, &L)) ? 1 : BLOCK;
+      int S = outer ? BLOCK : !block2_occupied(o, &L) ? BLOCK2 : !block_occupied(o, &L) ? BLOCK : 1;
       double dt = exit_dist(r, &L, res, S);
       /* an exit that is only a segment end (axis switch, box entry) lands
        * in the same cell again: fine, the nudge guarantees progress */

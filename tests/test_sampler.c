@@ -214,6 +214,23 @@ ST_TEST(march_two_boxes_gap_and_far) {
     expect++;
   }
   CHECK(n1 == expect || n1 == expect + 1);
+  /* from far away (origin deep in the shell, even in the outermost layer)
+   * looking in: the first box is entered exactly */
+  const float oxs[3] = {-8.f, -30.f, -500.f};
+  for (int k = 0; k < 3; k++) {
+    ox = oxs[k], fr = INFINITY;
+    CHECK_OK(st_march_rays(o, &c, 1, &ox, &oy, &oz, &dx, &dy, &dz, &nr, &fr, &g, &s));
+    double l1 = 0, l2 = 0, lo1 = -0.75 - ox, hi1 = -0.375 - ox, lo2 = 0.25 - ox, hi2 = 0.625 - ox;
+    int nout = 0;
+    for (size_t j = 0; j < s.nsamples; j++) {
+      if (s.t0[j] >= lo1 - 1e-4 && s.t1[j] <= hi1 + 1e-4) l1 += (double)s.t1[j] - s.t0[j];
+      else if (s.t0[j] >= lo2 - 1e-4 && s.t1[j] <= hi2 + 1e-4) l2 += (double)s.t1[j] - s.t0[j];
+      else nout++;
+    }
+    CHECK(nout == 0);
+    CHECK_NEAR(l1, 0.375, 1e-4 * (1 - ox));
+    CHECK_NEAR(l2, 0.375, 1e-4 * (1 - ox));
+  }
   st_samples_free(&s);
   st_occ_free(o);
 }
@@ -443,7 +460,8 @@ ST_TEST(march_caps_samples_and_validates) {
   r.ox[3] = NAN;
   CHECK(march(o, &c, &r, 3, &s) == ST_ERR_RANGE);
   CHECK(strstr(st_error_message(), "ray 3") != NULL);
-  CHECK(st_occ_create(&o, 4) == ST_ERR_ARG);
+  st_occupancy *o2 = (st_occupancy *)&c;
+  CHECK(st_occ_create(&o2, 4) == ST_ERR_ARG && o2 == NULL);
   st_samples_free(&s);
   rays_free(&r);
   st_occ_free(o);
