@@ -655,17 +655,33 @@ void st_adam_config_default(st_adam_config *c) {
   c->weight_decay_mlp = 0.0f;
 }
 
+/* Visits the touched rows of level l.  When many rows of a level are touched
+ * (common for the fine hashed levels) a sequential scan of the flags beats
+ * the list, whose first-touch order is random in memory. */
+#define FOR_TOUCHED_ROWS(f, l, r, BODY)                                            \
+  do {                                                                             \
+    size_t lo_ = (f)->hg.row_offset[l], hi_ = (f)->hg.row_offset[(l) + 1];         \
+    if ((f)->list_count[l] * 8 > hi_ - lo_) {                                      \
+      for (size_t r = lo_; r < hi_; r++)                                           \
+        if ((f)->touched[r]) BODY                                                  \
+    } else {                                                                       \
+      const uint32_t *list_ = (f)->list + lo_;                                     \
+      for (size_t k_ = 0; k_ < (f)->list_count[l]; k_++) {                         \
+        size_t r = list_[k_];                                                      \
+        BODY                                                                       \
+      }                                                                            \
+    }                                                                              \
+  } while (0)
+
 void st_field_zero_grad(st_field *f) {
   for (int g = 1; g < ST_NGROUPS; g++) memset(f->g[g], 0, sizeof(float) * f->count[g]);
   const int F = f->hg.n_features;
 #pragma omp parallel for schedule(dynamic, 1)
   for (int l = 0; l < f->hg.n_levels; l++) {
-    const uint32_t *list = f->list + f->hg.row_offset[l];
-    for (size_t k = 0; k < f->list_count[l]; k++) {
-      uint32_t r = list[k];
-      memset(f->g[0] + (size_t)r * F, 0, sizeof(float) * F);
+    FOR_TOUCHED_ROWS(f, l, r, {
+      memset(f->g[0] + r * F, 0, sizeof(float) * F);
       f->touched[r] = 0;
-    }
+    });
     f->list_count[l] = 0;
   }
 }
@@ -677,12 +693,11 @@ static double grad_sq(const st_field *f, int *finite) {
   const int F = f->hg.n_features;
 #pragma omp parallel for schedule(dynamic, 1)
   for (int l = 0; l < f->hg.n_levels; l++) {
-    const uint32_t *list = f->list + f->hg.row_offset[l];
     double s = 0.0;
-    for (size_t k = 0; k < f->list_count[l]; k++) {
-      const float *g = f->g[0] + (size_t)list[k] * F;
+    FOR_TOUCHED_ROWS(f, l, r, {
+      const float *g = f->g[0] + r * F;
       for (int j = 0; j < F; j++) s += (double)g[j] * g[j];
-    }
+    });
     per_level[l] = s;
     bad[l] = !isfinite(s);
   }
@@ -735,13 +750,12 @@ int st_field_adam_step(st_field *f, const st_adam_config *c) {
   const int F = f->hg.n_features;
 #pragma omp parallel for schedule(dynamic, 1)
   for (int l = 0; l < f->hg.n_levels; l++) {
-    const uint32_t *list = f->list + f->hg.row_offset[l];
-    for (size_t k = 0; k < f->list_count[l]; k++) {
-      size_t base = (size_t)list[k] * F;
+    FOR_TOUCHED_ROWS(f, l, r, {
+      size_t base = r * F;
       for (int j = 0; j < F; j++)
         adam_update(f->p[0] + base + j, f->m[0] + base + j, f->v[0] + base + j, f->g[0][base + j] * scale, b1, b2, lr_t,
                     eps_t);
-    }
+    });
   }
   st_field_zero_grad(f);
   return ST_OK;

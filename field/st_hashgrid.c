@@ -65,6 +65,8 @@ static inline uint32_t corner_row(const st_hashgrid *g, int l, uint32_t x, uint3
            (bz ? fr[2] : (T)1 - fr[2]);                                        \
   }
 
+#define CORNERS_BODY_FAST CORNERS_BODY(float, floorf)
+
 void st_hashgrid_corners(const st_hashgrid *g, int level, float x, float y, float z, uint32_t row[8], float w[8]) {
   CORNERS_BODY(float, floorf)
 }
@@ -74,30 +76,49 @@ void st_hashgrid_corners_f64(const st_hashgrid *g, int level, double x, double y
   CORNERS_BODY(double, floor)
 }
 
+/* Samples go through a level in blocks: first the corner rows and weights of
+ * the whole block are computed and their table rows prefetched, then the
+ * features are gathered, so the (mostly cache-missing) loads of many samples
+ * are in flight at once.  Levels are the outer loop so one level's table
+ * (<= T rows) stays in cache while all samples visit it. */
+#define HG_BLOCK 32
+
+static inline void corners_fast(const st_hashgrid *g, int level, float x, float y, float z, uint32_t row[8],
+                                float w[8]) {
+  CORNERS_BODY_FAST
+}
+
 void st_hashgrid_encode(const st_hashgrid *g, const float *table, const float *x, const float *y, const float *z,
                         size_t n0, size_t n1, float *enc, size_t ld) {
   const int F = g->n_features, L = g->n_levels;
-  uint32_t row[8];
-  float w[8];
-  for (size_t n = n0; n < n1; n++) {
-    float px = x[n], py = y[n], pz = z[n];
-    for (int l = 0; l < L; l++) {
-      st_hashgrid_corners(g, l, px, py, pz, row, w);
+  uint32_t rows[HG_BLOCK][8];
+  float ws[HG_BLOCK][8];
+  for (int l = 0; l < L; l++) {
+    for (size_t b0 = n0; b0 < n1; b0 += HG_BLOCK) {
+      size_t nb = n1 - b0 < HG_BLOCK ? n1 - b0 : HG_BLOCK;
+      for (size_t k = 0; k < nb; k++) {
+        corners_fast(g, l, x[b0 + k], y[b0 + k], z[b0 + k], rows[k], ws[k]);
+        for (int c = 0; c < 8; c++) __builtin_prefetch(table + (size_t)rows[k][c] * F, 0, 0);
+      }
       if (F == 2) {
-        float a0 = 0, a1 = 0;
-        for (int c = 0; c < 8; c++) {
-          const float *t = table + (size_t)row[c] * 2;
-          a0 += w[c] * t[0];
-          a1 += w[c] * t[1];
+        float *e0 = enc + (size_t)(l * 2) * ld + b0, *e1 = e0 + ld;
+        for (size_t k = 0; k < nb; k++) {
+          float a0 = 0, a1 = 0;
+          for (int c = 0; c < 8; c++) {
+            const float *t = table + (size_t)rows[k][c] * 2;
+            a0 += ws[k][c] * t[0];
+            a1 += ws[k][c] * t[1];
+          }
+          e0[k] = a0;
+          e1[k] = a1;
         }
-        enc[(size_t)(l * 2) * ld + n] = a0;
-        enc[(size_t)(l * 2 + 1) * ld + n] = a1;
       } else {
-        for (int f = 0; f < F; f++) {
-          float a = 0;
-          for (int c = 0; c < 8; c++) a += w[c] * table[(size_t)row[c] * F + f];
-          enc[(size_t)(l * F + f) * ld + n] = a;
-        }
+        for (size_t k = 0; k < nb; k++)
+          for (int f = 0; f < F; f++) {
+            float a = 0;
+            for (int c = 0; c < 8; c++) a += ws[k][c] * table[(size_t)rows[k][c] * F + f];
+            enc[(size_t)(l * F + f) * ld + b0 + k] = a;
+          }
       }
     }
   }
@@ -107,27 +128,37 @@ void st_hashgrid_backward_level(const st_hashgrid *g, int l, const float *x, con
                                 const float *d_enc, size_t ld, float *grad, uint8_t *touched, uint32_t *list,
                                 size_t *count) {
   const int F = g->n_features;
-  uint32_t row[8];
-  float w[8];
+  uint32_t rows[HG_BLOCK][8];
+  float ws[HG_BLOCK][8], d[HG_BLOCK][ST_HG_MAX_FEATURES];
   size_t cnt = *count;
-  for (size_t s = 0; s < n; s++) {
-    float d[ST_HG_MAX_FEATURES];
-    int any = 0;
-    for (int f = 0; f < F; f++) {
-      d[f] = d_enc[(size_t)(l * F + f) * ld + s];
-      any |= d[f] != 0.0f;
-    }
-    if (!any) continue; /* samples with no gradient (e.g. masked) touch nothing */
-    st_hashgrid_corners(g, l, x[s], y[s], z[s], row, w);
-    for (int c = 0; c < 8; c++) {
-      uint32_t r = row[c];
-      float *gr = grad + (size_t)r * F;
-      for (int f = 0; f < F; f++) gr[f] += w[c] * d[f];
-      if (!touched[r]) {
-        touched[r] = 1;
-        list[cnt++] = r;
+  for (size_t b0 = 0; b0 < n; b0 += HG_BLOCK) {
+    size_t nb = n - b0 < HG_BLOCK ? n - b0 : HG_BLOCK, m = 0;
+    for (size_t k = 0; k < nb; k++) {
+      size_t s = b0 + k;
+      int any = 0;
+      for (int f = 0; f < F; f++) {
+        d[m][f] = d_enc[(size_t)(l * F + f) * ld + s];
+        any |= d[m][f] != 0.0f;
       }
+      if (!any) continue; /* samples with no gradient (e.g. masked) touch nothing */
+      corners_fast(g, l, x[s], y[s], z[s], rows[m], ws[m]);
+      for (int c = 0; c < 8; c++) {
+        __builtin_prefetch(grad + (size_t)rows[m][c] * F, 1, 0);
+        __builtin_prefetch(touched + rows[m][c], 1, 0);
+      }
+      m++;
     }
+    /* scatter in sample order, as the unblocked loop would */
+    for (size_t k = 0; k < m; k++)
+      for (int c = 0; c < 8; c++) {
+        uint32_t r = rows[k][c];
+        float *gr = grad + (size_t)r * F;
+        for (int f = 0; f < F; f++) gr[f] += ws[k][c] * d[k][f];
+        if (!touched[r]) {
+          touched[r] = 1;
+          list[cnt++] = r;
+        }
+      }
   }
   *count = cnt;
 }

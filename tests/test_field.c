@@ -706,9 +706,14 @@ static double now_s(void) {
   clock_gettime(CLOCK_MONOTONIC, &t);
   return t.tv_sec + 1e-9 * t.tv_nsec;
 }
+static double cpu_s(void) {
+  struct timespec t;
+  clock_gettime(CLOCK_PROCESS_CPUTIME_ID, &t);
+  return t.tv_sec + 1e-9 * t.tv_nsec;
+}
 
 /* Not asserted: samples/s of the default object field at batch 65536. */
-ST_TEST(bench_field_65536) {
+static void bench_field(int ray_ordered) {
   st_field_config c;
   st_field_config_default(&c);
   st_field *f;
@@ -724,15 +729,31 @@ ST_TEST(bench_field_65536) {
   float *dr = ds + N, *dg = dr + N, *db = dg + N;
   st_adam_config ac;
   st_adam_config_default(&ac);
+  /* samples along rays as the trainer makes them: 256 rays x 256 steps of 1/512 */
+  if (ray_ordered)
+    for (int ray = 0; ray < N / 256; ray++) {
+      float o[3] = {st_rng_f32(&r), st_rng_f32(&r), st_rng_f32(&r)};
+      double v[3] = {st_rng_normal(&r), st_rng_normal(&r), st_rng_normal(&r)};
+      double nv = sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2]);
+      for (int k = 0; k < 256; k++) {
+        float t = k / 512.0f;
+        x[ray * 256 + k] = fminf(fmaxf(o[0] + t * (float)(v[0] / nv), 0.f), 1.f);
+        y[ray * 256 + k] = fminf(fmaxf(o[1] + t * (float)(v[1] / nv), 0.f), 1.f);
+        z[ray * 256 + k] = fminf(fmaxf(o[2] + t * (float)(v[2] / nv), 0.f), 1.f);
+      }
+    }
+  /* warm-up: first touches of the workspace, gradient and moment pages */
   CHECK_OK(st_field_forward(f, ws, N, x, y, z, NULL, NULL, NULL, s, cr, cg, cb));
-  double tf = 0, tb = 0, td = 0, ta = 0;
-  const int reps = 3;
+  CHECK_OK(st_field_backward(f, ws, N, ds, dr, dg, db));
+  CHECK_OK(st_field_adam_step(f, &ac));
+  double tf = 0, tb = 0, td = 0, ta = 0, cf = 0, cb_ = 0;
+  const int reps = 2;
   for (int k = 0; k < reps; k++) {
-    double t0 = now_s();
+    double t0 = now_s(), c0 = cpu_s();
     CHECK_OK(st_field_forward(f, ws, N, x, y, z, NULL, NULL, NULL, s, cr, cg, cb));
-    double t1 = now_s();
+    double t1 = now_s(), c1 = cpu_s();
     CHECK_OK(st_field_backward(f, ws, N, ds, dr, dg, db));
-    double t2 = now_s();
+    double t2 = now_s(), c2 = cpu_s();
     CHECK_OK(st_field_adam_step(f, &ac));
     double t3 = now_s();
     CHECK_OK(st_field_density(f, ws, N, x, y, z, s));
@@ -741,14 +762,24 @@ ST_TEST(bench_field_65536) {
     tb += t2 - t1;
     ta += t3 - t2;
     td += t4 - t3;
+    cf += c1 - c0;
+    cb_ += c2 - c1;
   }
   printf("  CPU %s, %d threads, SIMD %s, default field (%zu params)\n", st_cpu_model_name(), omp_get_max_threads(),
          st_simd_name(f->simd), st_field_num_params(f));
+  printf("  %s:\n", ray_ordered ? "samples along rays (256 x 256, step 1/512)" : "uniform random points (worst case for the caches)");
   printf("  batch %d: forward %.0f samples/s, backward %.0f samples/s, forward+backward %.0f samples/s\n", N,
          N * reps / tf, N * reps / tb, N * reps / (tf + tb));
+  printf("  per CPU-second (the machine is shared; wall time includes waiting): forward %.0f, backward %.0f, "
+         "forward+backward %.0f samples/s/core\n", N * reps / cf, N * reps / cb_, N * reps / (cf + cb_));
   printf("  density only %.0f samples/s; Adam step %.1f ms\n", N * reps / td, 1e3 * ta / reps);
   CHECK(isfinite(s[0]));
   free(buf);
   st_field_ws_free(ws);
   st_field_free(f);
+}
+
+ST_TEST(bench_field_65536) {
+  bench_field(0);
+  bench_field(1);
 }
