@@ -6,6 +6,7 @@
 #include <math.h>
 #include <stdlib.h>
 #include <string.h>
+#include <sys/mman.h>
 
 #if defined(__x86_64__) || defined(__i386__)
 #include <immintrin.h>
@@ -19,6 +20,7 @@ struct st_pixels {
   int64_t *width, *height;
   int64_t *offset; /* first pixel of each image; offset[num_images] = total */
   uint16_t *data;  /* 3 halves a pixel + padding for 8-byte loads */
+  size_t map_bytes; /* data is an anonymous mapping of this size */
 };
 
 /* Padding so the SIMD gather may load 8 bytes (4 halves) at the last pixel. */
@@ -80,7 +82,7 @@ void st_pixels_free(st_pixels *p) {
   free(p->width);
   free(p->height);
   free(p->offset);
-  free(p->data);
+  if (p->data) munmap(p->data, p->map_bytes);
   free(p);
 }
 
@@ -117,7 +119,16 @@ int st_pixels_create(st_pixels **out, size_t num_images, const int64_t *widths, 
     st_pixels_free(p);
     return st_error_set(ST_ERR_NOMEM, "pixel store: %lld pixels do not fit in memory", (long long)total);
   }
-  p->data = calloc(halves, sizeof(uint16_t));
+  /* An anonymous mapping is zero-filled lazily, and transparent huge pages
+   * cut the TLB misses of random gathers over gigabytes of pixels. */
+  p->map_bytes = halves * sizeof(uint16_t);
+  void *m = mmap(NULL, p->map_bytes, PROT_READ | PROT_WRITE, MAP_PRIVATE | MAP_ANONYMOUS, -1, 0);
+  if (m != MAP_FAILED) {
+#ifdef MADV_HUGEPAGE
+    madvise(m, p->map_bytes, MADV_HUGEPAGE);
+#endif
+    p->data = m;
+  }
   if (!p->data) {
     st_pixels_free(p);
     return st_error_set(ST_ERR_NOMEM, "pixel store: cannot allocate %zu bytes for %lld pixels", halves * 2,
@@ -191,6 +202,16 @@ static inline int64_t gather_index(const st_pixels *p, uint32_t im, uint32_t x, 
   return (p->offset[im] + (int64_t)y * p->width[im] + x) * 3;
 }
 
+/* Random gathers are bound by DRAM latency; prefetching this many samples
+ * ahead keeps several misses in flight. */
+#define GATHER_PREFETCH 16
+static inline void gather_prefetch(const st_pixels *p, size_t k, size_t n, const uint32_t *ii, const uint32_t *x,
+                                   const uint32_t *y) {
+  if (k >= n) return;
+  int64_t o = gather_index(p, ii[k], x[k], y[k]);
+  if (o >= 0) __builtin_prefetch(p->data + o);
+}
+
 #if ST_HAVE_X86
 __attribute__((target("avx,f16c"))) static size_t gather_f16c(const st_pixels *p, size_t n, const uint32_t *ii,
                                                                const uint32_t *x, const uint32_t *y, float *r, float *g,
@@ -199,6 +220,7 @@ __attribute__((target("avx,f16c"))) static size_t gather_f16c(const st_pixels *p
   size_t k = 0;
   for (; k + 4 <= n; k += 4) {
     int64_t o[4];
+    for (int j = 0; j < 4; j++) gather_prefetch(p, k + GATHER_PREFETCH + (size_t)j, n, ii, x, y);
     for (int j = 0; j < 4; j++) {
       o[j] = gather_index(p, ii[k + j], x[k + j], y[k + j]);
       if (o[j] < 0) {
@@ -234,6 +256,7 @@ int st_pixels_gather_impl(const st_pixels *p, size_t n, const uint32_t *ii, cons
   }
 #endif
   for (; k < n; k++) {
+    gather_prefetch(p, k + GATHER_PREFETCH, n, ii, x, y);
     int64_t o = gather_index(p, ii[k], x[k], y[k]);
     if (o < 0) return gather_bad(p, k, ii, x, y);
     const uint16_t *h = p->data + o;
