@@ -584,6 +584,9 @@ int st_march_rays(const st_occupancy *o, const st_march_config *c, size_t nrays,
         !isfinite(dz[i]) || isnan(near[i]) || isnan(far[i]))
       return st_error_set(ST_ERR_RANGE, "march: ray %zu has a non-finite origin, direction or near/far", i);
   }
+  /* on any error below `out` holds no samples (its buffers stay owned) */
+  out->nrays = 0;
+  out->nsamples = 0;
   /* one draw from the caller's rng; every ray gets its own stream from it, so
    * the samples do not depend on the OpenMP schedule */
   uint64_t seed = ((uint64_t)st_rng_u32(rng) << 32) | st_rng_u32(rng);
