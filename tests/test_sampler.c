@@ -659,6 +659,22 @@ ST_TEST(occ_update_ball_visibility_and_subset) {
   double expect = (double)nocc + 0.5 * (double)(n / 2 - nocc);
   CHECK_NEAR((double)d.points, expect, 5 * sqrt(0.25 * (double)(n / 2)));
   CHECK(!d.hit_hidden);
+  /* checkpoint round trip: densities + visibility rebuild the same bits */
+  st_occupancy *o2 = NULL;
+  CHECK_OK(st_occ_create(&o2, res));
+  if (o2) {
+    st_occ_mark_visible(o2, vis);
+    memcpy(st_occ_density(o2), st_occ_density(o), n * sizeof(float));
+    st_occ_rebuild_bits(o2, 0.01f);
+    size_t diff = 0;
+    for (int z = 0; z < res; z++)
+      for (int y = 0; y < res; y++)
+        for (int x = 0; x < res; x++) diff += st_occ_cell_occupied(o, x, y, z) != st_occ_cell_occupied(o2, x, y, z);
+    CHECK(diff == 0);
+    CHECK(st_occ_fraction(o2) == st_occ_fraction(o));
+    CHECK(st_occ_last_threshold(o2) == st_occ_last_threshold(o));
+    st_occ_free(o2);
+  }
   free(vis);
   st_occ_free(o);
 }
