@@ -19,7 +19,8 @@ extern "C" {
 typedef struct st_occupancy st_occupancy;
 
 /* resolution^3 cells over the grid frame [0,1]^3 (which holds the whole
- * contracted space). */
+ * contracted space).  resolution in [8, 1024].  A fresh grid is fully
+ * occupied until the first update or st_occ_rebuild_bits. */
 int st_occ_create(st_occupancy **out, int resolution);
 void st_occ_free(st_occupancy *o);
 int st_occ_resolution(const st_occupancy *o);
@@ -94,6 +95,14 @@ void st_samples_free(st_samples *s);
 
 /* Marches nrays rays (normalised frame) from near[i] to far[i] (far may be
  * INFINITY: the march stops where contracted space ends). */
+/* Details (docs/sampling.md): in the unit box dt = clamp(t * cone_angle,
+ * dt_min, one cell); in the shell t * cone_angle is clamped to between half
+ * and one grid cell of contracted space.  The outermost cell layer is never
+ * sampled (it stands for infinity); t stops at 1e4.  Every interval lies in
+ * occupied cells, contiguous inside a run of occupied cells; with jitter the
+ * first interval of each run is u * dt, u in (0,1].  One draw from rng per
+ * call seeds a stream per ray: the result is independent of the thread
+ * count.  A non-finite ray gives ST_ERR_RANGE naming it. */
 int st_march_rays(const st_occupancy *o, const st_march_config *c, size_t nrays, const float *ox, const float *oy,
                   const float *oz, const float *dx, const float *dy, const float *dz, const float *near,
                   const float *far, st_rng *rng, st_samples *out);
