@@ -112,13 +112,18 @@ static int check_readable(const char *path) {
  * ASan, once per bad file). */
 static int check_png_complete(const char *path) {
   static const unsigned char sig[8] = {0x89, 'P', 'N', 'G', '\r', '\n', 0x1a, '\n'};
-  static const unsigned char iend[12] = {0, 0, 0, 0, 'I', 'E', 'N', 'D', 0xAE, 0x42, 0x60, 0x82};
+  static const unsigned char iend[8] = {'I', 'E', 'N', 'D', 0xAE, 0x42, 0x60, 0x82};
   FILE *f = fopen(path, "rb");
   if (!f) return ST_OK; /* the reader reports it */
-  unsigned char head[8], tail[12];
+  unsigned char head[8];
   int rc = ST_OK;
   if (fread(head, 1, 8, f) == 8 && !memcmp(head, sig, 8)) {
-    if (fseek(f, -12, SEEK_END) != 0 || fread(tail, 1, 12, f) != 12 || memcmp(tail, iend, 12) != 0)
+    /* Tolerate trailing bytes after IEND (some tools append data). */
+    unsigned char tail[4096];
+    long size = fseek(f, 0, SEEK_END) == 0 ? ftell(f) : -1;
+    long from = size > (long)sizeof tail ? size - (long)sizeof tail : 0;
+    size_t got = size > 0 && fseek(f, from, SEEK_SET) == 0 ? fread(tail, 1, sizeof tail, f) : 0;
+    if (!memmem(tail, got, iend, sizeof iend))
       rc = st_error_set(ST_ERR_FORMAT, "%s: corrupt or truncated PNG (no IEND chunk at the end)", path);
   }
   fclose(f);

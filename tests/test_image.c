@@ -328,6 +328,17 @@ ST_TEST(read_errors_name_the_file) {
     CHECK(strstr(st_error_message(), names[k]) != NULL);
     CHECK(img.pixels == NULL);
   }
+  /* Trailing bytes after a complete PNG are tolerated. */
+  {
+    const char *p = path_in(dir, "trail.png");
+    CHECK_OK(st_image_write_png8(p, &src));
+    FILE *f = fopen(p, "ab");
+    fputs("trailing junk after IEND", f);
+    fclose(f);
+    CHECK_OK(st_image_load(p, ST_ENC_AUTO, 0, &img, NULL));
+    CHECK(img.width == 128);
+    st_image_free(&img);
+  }
   /* Writing into a missing directory fails and leaves nothing behind. */
   CHECK(st_image_write_exr(path_in(dir, "nodir/x.exr"), &src, 0) == ST_ERR_IO);
   CHECK(strstr(st_error_message(), "x.exr") != NULL);
