@@ -718,7 +718,11 @@ static void bench_field(int ray_ordered) {
   st_field_config_default(&c);
   st_field *f;
   CHECK_OK(st_field_create(&f, &c));
+#if defined(__SANITIZE_ADDRESS__) || (defined(__has_feature) && __has_feature(address_sanitizer))
+  enum { N = 4096 }; /* sanitizer builds: exercise the code, the figure means nothing */
+#else
   enum { N = 65536 };
+#endif
   st_field_ws *ws;
   CHECK_OK(st_field_ws_create(&ws, f, N, 4096));
   float *buf = malloc(sizeof(float) * N * 12);
@@ -729,7 +733,7 @@ static void bench_field(int ray_ordered) {
   float *dr = ds + N, *dg = dr + N, *db = dg + N;
   st_adam_config ac;
   st_adam_config_default(&ac);
-  /* samples along rays as the trainer makes them: 256 rays x 256 steps of 1/512 */
+  /* samples along rays as the trainer makes them: N/256 rays x 256 steps of 1/512 */
   if (ray_ordered)
     for (int ray = 0; ray < N / 256; ray++) {
       float o[3] = {st_rng_f32(&r), st_rng_f32(&r), st_rng_f32(&r)};
@@ -767,7 +771,7 @@ static void bench_field(int ray_ordered) {
   }
   printf("  CPU %s, %d threads, SIMD %s, default field (%zu params)\n", st_cpu_model_name(), omp_get_max_threads(),
          st_simd_name(f->simd), st_field_num_params(f));
-  printf("  %s:\n", ray_ordered ? "samples along rays (256 x 256, step 1/512)" : "uniform random points (worst case for the caches)");
+  printf("  %s:\n", ray_ordered ? "samples along rays (256 per ray, step 1/512)" : "uniform random points (worst case for the caches)");
   printf("  batch %d: forward %.0f samples/s, backward %.0f samples/s, forward+backward %.0f samples/s\n", N,
          N * reps / tf, N * reps / tb, N * reps / (tf + tb));
   printf("  per CPU-second (the machine is shared; wall time includes waiting): forward %.0f, backward %.0f, "

@@ -278,15 +278,20 @@ ST_TEST(bench_layer_gflops) {
   printf("  CPU %s at %.0f MHz; FMA peak per core with 2 x 256-bit FMA pipes: %.1f GFLOP/s\n", st_cpu_model_name(),
          mhz, mhz * 1e-3 * 32);
   for (int lvl = 0; lvl <= (int)st_cpu_simd_hw(); lvl++) {
-    int reps = lvl == 0 ? 20 : 400;
-    double t0 = now_s();
-    for (int k = 0; k < reps; k++) st_layer_fwd((st_simd_level)lvl, O, I, W, b, in, NS, out, NS, NS);
-    double t1 = now_s();
-    for (int k = 0; k < reps; k++) st_layer_bwd_w((st_simd_level)lvl, O, I, out, NS, in, NS, NS, dW, db);
-    double t2 = now_s();
-    double flop = 2.0 * O * I * NS * reps;
+    /* about 0.1 s per figure, whatever the build (sanitizers are ~100x slower) */
+    int rf = 0, rb = 0;
+    double t0 = now_s(), t1, t2;
+    do {
+      st_layer_fwd((st_simd_level)lvl, O, I, W, b, in, NS, out, NS, NS);
+      rf++;
+    } while ((t1 = now_s()) - t0 < 0.1);
+    do {
+      st_layer_bwd_w((st_simd_level)lvl, O, I, out, NS, in, NS, NS, dW, db);
+      rb++;
+    } while ((t2 = now_s()) - t1 < 0.1);
+    double flop = 2.0 * O * I * NS;
     printf("  %-6s 64x64 layer, 1 thread: forward %.1f GFLOP/s, weight grad %.1f GFLOP/s\n", st_simd_name(lvl),
-           flop / (t1 - t0) * 1e-9, flop / (t2 - t1) * 1e-9);
+           flop * rf / (t1 - t0) * 1e-9, flop * rb / (t2 - t1) * 1e-9);
   }
   CHECK(isfinite(out[0]) && isfinite(dW[0]));
 }
