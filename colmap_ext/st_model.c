@@ -11,6 +11,10 @@
 #include <math.h>
 #include <stdlib.h>
 #include <string.h>
+#include <fcntl.h>
+#include <stddef.h>
+#include <sys/mman.h>
+#include <sys/stat.h>
 #include <unistd.h>
 
 /* ---------------------------------------------------------------- id map */
@@ -304,58 +308,84 @@ int st_model__check_point(const st_point3d *p, const char *what, size_t rec) {
   return ST_OK;
 }
 
-int st_model__dup_cameras(const st_camera *c, size_t n, const char *what) {
-  st_idmap map;
-  int rc = st_idmap_init(&map, n);
-  for (size_t i = 0; rc == ST_OK && i < n; i++) {
-    size_t prev = st_idmap_put(&map, c[i].camera_id, i);
-    if (prev != SIZE_MAX)
-      rc = st_error_set(ST_ERR_FORMAT, "%s: camera record %zu: duplicate camera_id %" PRIu32 " (also record %zu)", what,
-                        i, c[i].camera_id, prev);
+/* Duplicate ids.  COLMAP ids are small and nearly dense, so a bitmap over
+ * [min, max] (cache-resident for a million points) is tried first; sparse id
+ * sets fall back to the hash map.  On a hit the first occurrence is found by
+ * a rescan, which only happens on the error path. */
+static size_t find_dup(const void *base, size_t stride, size_t off, int width, size_t n, size_t *first) {
+  if (n < 2 || !base) return SIZE_MAX;
+  const char *b = (const char *)base + off;
+#define ID_AT(i) (width == 8 ? *(const uint64_t *)(const void *)(b + (i)*stride) : (uint64_t) * (const uint32_t *)(const void *)(b + (i)*stride))
+  uint64_t lo = UINT64_MAX, hi = 0;
+  for (size_t i = 0; i < n; i++) {
+    uint64_t v = ID_AT(i);
+    lo = v < lo ? v : lo, hi = v > hi ? v : hi;
   }
-  st_idmap_free(&map);
-  return rc;
+  size_t dup = SIZE_MAX;
+  uint64_t range = hi - lo;
+  uint64_t *bits = NULL;
+  if (range / 32 < n) bits = calloc((size_t)(range / 64 + 1), sizeof *bits);
+  if (bits) {
+    for (size_t i = 0; i < n && dup == SIZE_MAX; i++) {
+      uint64_t k = ID_AT(i) - lo;
+      if (bits[k >> 6] >> (k & 63) & 1) dup = i;
+      bits[k >> 6] |= 1ull << (k & 63);
+    }
+    free(bits);
+  } else {
+    st_idmap map;
+    if (st_idmap_init(&map, n)) return SIZE_MAX - 1;
+    for (size_t i = 0; i < n && dup == SIZE_MAX; i++)
+      if (st_idmap_put(&map, ID_AT(i), i) != SIZE_MAX) dup = i;
+    st_idmap_free(&map);
+  }
+  if (dup != SIZE_MAX)
+    for (size_t i = 0; i < dup; i++)
+      if (ID_AT(i) == ID_AT(dup)) {
+        *first = i;
+        break;
+      }
+#undef ID_AT
+  return dup;
+}
+
+int st_model__dup_cameras(const st_camera *c, size_t n, const char *what) {
+  size_t first = 0, d = find_dup(c, sizeof *c, offsetof(st_camera, camera_id), 4, n, &first);
+  if (d == SIZE_MAX - 1) return st_error_code();
+  if (d != SIZE_MAX)
+    return st_error_set(ST_ERR_FORMAT, "%s: camera record %zu: duplicate camera_id %" PRIu32 " (also record %zu)", what,
+                        d, c[d].camera_id, first);
+  return ST_OK;
 }
 
 int st_model__dup_images(const st_image_rec *im, size_t n, const char *what) {
-  st_idmap map;
-  int rc = st_idmap_init(&map, n);
-  for (size_t i = 0; rc == ST_OK && i < n; i++) {
-    size_t prev = st_idmap_put(&map, im[i].image_id, i);
-    if (prev != SIZE_MAX)
-      rc = st_error_set(ST_ERR_FORMAT, "%s: image record %zu: duplicate image_id %" PRIu32 " (also record %zu)", what, i,
-                        im[i].image_id, prev);
-  }
-  st_idmap_free(&map);
-  return rc;
+  size_t first = 0, d = find_dup(im, sizeof *im, offsetof(st_image_rec, image_id), 4, n, &first);
+  if (d == SIZE_MAX - 1) return st_error_code();
+  if (d != SIZE_MAX)
+    return st_error_set(ST_ERR_FORMAT, "%s: image record %zu: duplicate image_id %" PRIu32 " (also record %zu)", what, d,
+                        im[d].image_id, first);
+  return ST_OK;
 }
 
 int st_model__dup_points(const st_point3d *p, size_t n, const char *what) {
-  st_idmap map;
-  int rc = st_idmap_init(&map, n);
-  for (size_t i = 0; rc == ST_OK && i < n; i++) {
-    size_t prev = st_idmap_put(&map, p[i].point3D_id, i);
-    if (prev != SIZE_MAX)
-      rc = st_error_set(ST_ERR_FORMAT, "%s: point3D record %zu: duplicate point3D_id %" PRIu64 " (also record %zu)", what,
-                        i, p[i].point3D_id, prev);
-  }
-  st_idmap_free(&map);
-  return rc;
+  size_t first = 0, d = find_dup(p, sizeof *p, offsetof(st_point3d, point3D_id), 8, n, &first);
+  if (d == SIZE_MAX - 1) return st_error_code();
+  if (d != SIZE_MAX)
+    return st_error_set(ST_ERR_FORMAT, "%s: point3D record %zu: duplicate point3D_id %" PRIu64 " (also record %zu)", what,
+                        d, p[d].point3D_id, first);
+  return ST_OK;
 }
 
-int st_model_check_refs(const st_model *m, const char *cw, const char *iw, const char *pw) {
+static int check_refs(const st_model *m, const char *cw, const char *iw, const char *pw, int dups) {
   int rc;
-  if ((rc = st_model__dup_cameras(m->cameras, m->num_cameras, cw))) return rc;
-  if ((rc = st_model__dup_images(m->images, m->num_images, iw))) return rc;
-  if ((rc = st_model__dup_points(m->points, m->num_points, pw))) return rc;
-  st_idmap cams = {0}, ims = {0}, pts = {0};
+  if (dups && (rc = st_model__dup_cameras(m->cameras, m->num_cameras, cw))) return rc;
+  if (dups && (rc = st_model__dup_images(m->images, m->num_images, iw))) return rc;
+  if (dups && (rc = st_model__dup_points(m->points, m->num_points, pw))) return rc;
+  st_idmap cams = {0}, ims = {0};
   size_t *obs_base = NULL;
   uint8_t *seen = NULL;
-  if ((rc = st_idmap_init(&cams, m->num_cameras)) || (rc = st_idmap_init(&ims, m->num_images)) ||
-      (rc = st_idmap_init(&pts, m->num_points)))
-    goto done;
+  if ((rc = st_idmap_init(&cams, m->num_cameras)) || (rc = st_idmap_init(&ims, m->num_images))) goto done;
   for (size_t i = 0; i < m->num_cameras; i++) st_idmap_put(&cams, m->cameras[i].camera_id, i);
-  for (size_t i = 0; i < m->num_points; i++) st_idmap_put(&pts, m->points[i].point3D_id, i);
   /* Observations get a global index (prefix sum over images) so that the
    * track -> observation direction can mark what it covered. */
   obs_base = malloc((m->num_images + 1) * sizeof *obs_base);
@@ -425,7 +455,10 @@ int st_model_check_refs(const st_model *m, const char *cw, const char *iw, const
     for (uint64_t j = 0; j < im->num_points2D; j++) {
       uint64_t pid = im->point3D_ids[j];
       if (pid == ST_INVALID_POINT3D_ID || seen[obs_base[i] + j]) continue;
-      if (st_idmap_get(&pts, pid) == SIZE_MAX)
+      /* Error path only: which of the two messages applies. */
+      int exists = 0;
+      for (size_t p = 0; p < m->num_points && !exists; p++) exists = m->points[p].point3D_id == pid;
+      if (!exists)
         rc = st_error_set(ST_ERR_FORMAT,
                           "%s: image record %zu (image_id %" PRIu32 "): point2D %" PRIu64 " observes point3D_id %" PRIu64
                           ", not in %s",
@@ -443,8 +476,11 @@ done:
   free(obs_base);
   st_idmap_free(&cams);
   st_idmap_free(&ims);
-  st_idmap_free(&pts);
   return rc;
+}
+
+int st_model_check_refs(const st_model *m, const char *cw, const char *iw, const char *pw) {
+  return check_refs(m, cw, iw, pw, 1);
 }
 
 int st_model_validate(const st_model *m, const char *what) {
@@ -509,6 +545,34 @@ int st_model_write_part(FILE *fp, const st_model *m, st_model_part part, st_mode
 
 /* ------------------------------------------------------------ directories */
 
+/* Read-only mapping: parsing straight from the page cache saves a copy of
+ * ~200 MB for a large model. */
+static int map_file(const char *path, const uint8_t **buf, size_t *len) {
+  static const uint8_t empty[1] = {0};
+  int fd = open(path, O_RDONLY | O_CLOEXEC);
+  if (fd < 0) return st_error_set(ST_ERR_IO, "%s: cannot open: %s", path, strerror(errno));
+  struct stat st;
+  if (fstat(fd, &st) != 0 || !S_ISREG(st.st_mode)) {
+    close(fd);
+    return st_error_set(ST_ERR_IO, "%s: not a regular file", path);
+  }
+  *len = (size_t)st.st_size;
+  if (*len == 0) {
+    close(fd);
+    *buf = empty;
+    return ST_OK;
+  }
+  void *p = mmap(NULL, *len, PROT_READ, MAP_PRIVATE | MAP_POPULATE, fd, 0);
+  close(fd);
+  if (p == MAP_FAILED) return st_error_set(ST_ERR_IO, "%s: cannot map: %s", path, strerror(errno));
+  *buf = p;
+  return ST_OK;
+}
+
+static void unmap_file(const uint8_t *buf, size_t len) {
+  if (len) munmap((void *)(uintptr_t)buf, len);
+}
+
 static const char *const k_part_names[3] = {"cameras", "images", "points3D"};
 
 static int part_path(char *dst, size_t cap, const char *dir, int part, st_model_format fmt) {
@@ -537,15 +601,16 @@ int st_model_read_ex(st_model *out, const char *dir, st_model_format fmt, unsign
   st_model m = {0};
   int rc = ST_OK;
   for (int p = 0; p < 3 && rc == ST_OK; p++) {
-    uint8_t *buf;
-    size_t len;
-    if ((rc = st_read_file(path[p], &buf, &len))) break;
+    const uint8_t *buf = NULL;
+    size_t len = 0;
+    if ((rc = map_file(path[p], &buf, &len))) break;
     if (p == 0) rc = st_model_parse_cameras(buf, len, fmt, path[p], &m.cameras, &m.num_cameras);
     else if (p == 1) rc = st_model_parse_images(buf, len, fmt, path[p], flags, &m.images, &m.num_images);
     else rc = st_model_parse_points3D(buf, len, fmt, path[p], &m.points, &m.num_points);
-    free(buf);
+    unmap_file(buf, len);
   }
-  if (rc == ST_OK) rc = st_model_check_refs(&m, path[0], path[1], path[2]);
+  /* Each parser already rejected duplicate ids in its own file. */
+  if (rc == ST_OK) rc = check_refs(&m, path[0], path[1], path[2], 0);
   if (rc != ST_OK) {
     st_model_free(&m);
     return rc;

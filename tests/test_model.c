@@ -417,7 +417,7 @@ ST_TEST(against_colmap_binary) {
   snprintf(cb, sizeof cb, "%s/colmap_bin", root);
   snprintf(ct, sizeof ct, "%s/colmap_txt", root);
   st_model gen;
-  make_model(&gen, 9, 60, 120);
+  make_model(&gen, 300, 12, 500);
   gen.images[4].num_points2D = 0; /* an image with an empty POINTS2D line */
   for (size_t p = 0; p < gen.num_points; p++) { /* drop its observations from the tracks */
     st_point3d *pt = &gen.points[p];
@@ -493,11 +493,33 @@ ST_TEST(against_colmap_binary) {
   }
   st_model_free(&a);
 
-  /* 5. Exact mode is idempotent on a COLMAP-written model; COLMAP's own
-   *    converter is not (it renormalises each time) — documented, measured. */
-  snprintf(o, sizeof o, "%s/colmap_binbin", root);
-  st_mkdirs(o);
-  CHECK(run_colmap(cb, o, "BIN") == 0);
+  /* 5. COLMAP's own BIN -> BIN renormalises every quaternion again, so it is
+   *    not idempotent; colmap mode reproduces even that bit for bit, and
+   *    exact mode leaves whatever COLMAP wrote untouched. */
+  char cbb[4200];
+  snprintf(cbb, sizeof cbb, "%s/colmap_binbin", root);
+  st_mkdirs(cbb);
+  CHECK(run_colmap(cb, cbb, "BIN") == 0);
+  snprintf(o, sizeof o, "%s/ours_binbin_colmap", root);
+  snprintf(log, sizeof log, "%s.log", o);
+  CHECK(run_seathru(cb, o, "BIN", "--qvec_normalization colmap", log) == 0);
+  st_model x, y;
+  CHECK_OK(st_model_read(&x, cbb, ST_MODEL_BIN));
+  CHECK_OK(st_model_read(&y, o, ST_MODEL_BIN));
+  CHECK_OK(st_model_read(&a, cb, ST_MODEL_BIN));
+  reorder_like(&y, &x);
+  snprintf(o2, sizeof o2, "%s/reordered2", root);
+  CHECK_OK(st_model_write(&y, o2, ST_MODEL_BIN));
+  CHECK(files_identical(cbb, o2, "images.bin"));
+  reorder_like(&a, &x);
+  size_t changed = 0;
+  for (size_t i = 0; i < a.num_images && i < x.num_images; i++) changed += memcmp(a.images[i].qvec, x.images[i].qvec, 32) != 0;
+  printf("  colmap BIN->BIN changed %zu of %zu quaternions (exact mode: 0)\n", changed, a.num_images);
+  snprintf(o, sizeof o, "%s/ours_binbin_of_colmap_binbin", root);
+  snprintf(log, sizeof log, "%s.log", o);
+  CHECK(run_seathru(cbb, o, "BIN", "", log) == 0);
+  CHECK(files_identical(cbb, o, "images.bin"));
+  st_model_free(&x), st_model_free(&y), st_model_free(&a);
 }
 
 /* ------------------------------------------------------- bad input */
@@ -682,11 +704,13 @@ ST_TEST(cross_file_refs_and_cli_failures) {
     CHECK(st_model_read(&r, bad, ST_MODEL_AUTO) == ST_ERR_FORMAT);
     CHECK_MSG(strstr(st_error_message(), cases[c].expect) != NULL, "case %zu: %s", c, st_error_message());
     CHECK(r.images == NULL);
-    int rc = run_seathru(bad, out, "TXT", "", log);
-    CHECK(rc == 1);
-    char *msg = slurp(root, "log.txt", NULL);
-    CHECK_MSG(msg && strstr(msg, cases[c].expect) && strstr(msg, bad), "CLI said: %s", msg ? msg : "(nothing)");
-    free(msg);
+    if (c < 2) { /* the CLI path is the same reader; two runs show the exit code and message */
+      int rc = run_seathru(bad, out, "TXT", "", log);
+      CHECK(rc == 1);
+      char *msg = slurp(root, "log.txt", NULL);
+      CHECK_MSG(msg && strstr(msg, cases[c].expect) && strstr(msg, bad), "CLI said: %s", msg ? msg : "(nothing)");
+      free(msg);
+    }
     st_model_free(&e);
   }
   /* truncated images.bin (COLMAP 3.8 dies with std::bad_alloc here) */
