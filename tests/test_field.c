@@ -701,6 +701,17 @@ ST_TEST(contraction) {
   CHECK(x[1] == gx[1] && y[1] == gy[1] && z[1] == gz[1]);
 }
 
+#if defined(__SANITIZE_ADDRESS__)
+#define ST_ASAN 1
+#elif defined(__has_feature)
+#if __has_feature(address_sanitizer)
+#define ST_ASAN 1
+#endif
+#endif
+#ifndef ST_ASAN
+#define ST_ASAN 0
+#endif
+
 static double now_s(void) {
   struct timespec t;
   clock_gettime(CLOCK_MONOTONIC, &t);
@@ -718,7 +729,7 @@ static void bench_field(int ray_ordered) {
   st_field_config_default(&c);
   st_field *f;
   CHECK_OK(st_field_create(&f, &c));
-#if defined(__SANITIZE_ADDRESS__) || (defined(__has_feature) && __has_feature(address_sanitizer))
+#if ST_ASAN
   enum { N = 4096 }; /* sanitizer builds: exercise the code, the figure means nothing */
 #else
   enum { N = 65536 };
