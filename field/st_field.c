@@ -23,6 +23,7 @@
 
 struct st_field_ws {
   size_t max_samples, max_rays;
+  size_t shape[8]; /* network sizes the buffers were made for */
   int nthreads;
   size_t last_n, last_rays; /* sizes of the last forward, for backward */
   int have_fwd, have_med;
@@ -226,6 +227,23 @@ float *st_field_grads(st_field *f, int group) { return group >= 0 && group < ST_
 
 static int imax(int a, int b) { return a > b ? a : b; }
 
+static void ws_shape(const st_field *f, size_t shape[8]) {
+  const st_field_config *c = &f->cfg;
+  size_t s[8] = {(size_t)f->enc_dim, (size_t)c->density_hidden, (size_t)c->geo_features, (size_t)f->sh_dim,
+                 (size_t)c->color_hidden, (size_t)c->color_layers, (size_t)c->medium_hidden,
+                 f->count[1] + f->count[2] + f->count[3]};
+  memcpy(shape, s, sizeof s);
+}
+
+/* A workspace made for another network shape would overrun its buffers. */
+static int ws_check(const st_field *f, const st_field_ws *ws, const char *what) {
+  size_t s[8];
+  ws_shape(f, s);
+  if (memcmp(s, ws->shape, sizeof s))
+    return st_error_set(ST_ERR_ARG, "%s: workspace was created for a field of another shape", what);
+  return ST_OK;
+}
+
 int st_field_ws_create(st_field_ws **out, const st_field *f, size_t max_samples, size_t max_rays) {
   *out = NULL;
   const st_field_config *c = &f->cfg;
@@ -235,6 +253,7 @@ int st_field_ws_create(st_field_ws **out, const st_field *f, size_t max_samples,
   if (!w) return st_error_set(ST_ERR_NOMEM, "field workspace: out of memory");
   w->max_samples = max_samples;
   w->max_rays = max_rays;
+  ws_shape(f, w->shape);
   w->nthreads = omp_get_max_threads();
   if (w->nthreads < 1) w->nthreads = 1;
   int md = imax(f->enc_dim, imax(c->density_hidden, imax(1 + c->geo_features + f->sh_dim, c->color_hidden)));
@@ -343,6 +362,7 @@ static const float *LB(const st_field *f, int k) { return f->p[f->layer[k].group
 int st_field_density(const st_field *f, st_field_ws *ws, size_t n, const float *gx, const float *gy, const float *gz,
                      float *sigma) {
   if (n == 0) return ST_OK;
+  if (ws_check(f, ws, "field density")) return ST_ERR_ARG;
   const st_field_config *c = &f->cfg;
   const int E = f->enc_dim, H = c->density_hidden, D = f->dens_out;
   int T = ws->nthreads;
@@ -372,6 +392,7 @@ int st_field_density(const st_field *f, st_field_ws *ws, size_t n, const float *
 int st_field_forward(const st_field *f, st_field_ws *ws, size_t n, const float *gx, const float *gy, const float *gz,
                      const float *dx, const float *dy, const float *dz, float *sigma, float *r, float *g, float *b) {
   const st_field_config *c = &f->cfg;
+  if (ws_check(f, ws, "field forward")) return ST_ERR_ARG;
   if (n > ws->max_samples)
     return st_error_set(ST_ERR_ARG, "field forward: %zu samples > workspace %zu", n, ws->max_samples);
   if (c->view_dependent && (!dx || !dy || !dz))
@@ -461,6 +482,7 @@ static float *partial_of(st_field_ws *ws, const st_field *f, int t, int group, s
 
 int st_field_backward(st_field *f, st_field_ws *ws, size_t n, const float *d_sigma, const float *d_r, const float *d_g,
                       const float *d_b) {
+  if (ws_check(f, ws, "field backward")) return ST_ERR_ARG;
   if (!ws->have_fwd || n != ws->last_n)
     return st_error_set(ST_ERR_STATE, "field backward: %zu samples but the last forward had %zu", n, ws->last_n);
   if (n == 0) return ST_OK;
@@ -536,6 +558,7 @@ int st_field_backward(st_field *f, st_field_ws *ws, size_t n, const float *d_sig
 int st_medium_forward(const st_field *f, st_field_ws *ws, size_t nrays, const float *dx, const float *dy,
                       const float *dz, float *med) {
   const st_field_config *c = &f->cfg;
+  if (ws_check(f, ws, "medium forward")) return ST_ERR_ARG;
   if (nrays > ws->max_rays)
     return st_error_set(ST_ERR_ARG, "medium forward: %zu rays > workspace %zu", nrays, ws->max_rays);
   ws->last_rays = nrays;
@@ -585,6 +608,7 @@ int st_medium_forward(const st_field *f, st_field_ws *ws, size_t nrays, const fl
 
 int st_medium_backward(st_field *f, st_field_ws *ws, size_t nrays, const float *d_med) {
   const st_field_config *c = &f->cfg;
+  if (ws_check(f, ws, "medium backward")) return ST_ERR_ARG;
   if (!ws->have_med || nrays != ws->last_rays)
     return st_error_set(ST_ERR_STATE, "medium backward: %zu rays but the last medium forward had %zu", nrays,
                         ws->last_rays);
@@ -750,13 +774,18 @@ int st_field_adam_step(st_field *f, const st_adam_config *c) {
   const int F = f->hg.n_features;
 #pragma omp parallel for schedule(dynamic, 1)
   for (int l = 0; l < f->hg.n_levels; l++) {
+    /* update and clear in one pass over the touched rows */
     FOR_TOUCHED_ROWS(f, l, r, {
       size_t base = r * F;
-      for (int j = 0; j < F; j++)
+      for (int j = 0; j < F; j++) {
         adam_update(f->p[0] + base + j, f->m[0] + base + j, f->v[0] + base + j, f->g[0][base + j] * scale, b1, b2, lr_t,
                     eps_t);
+        f->g[0][base + j] = 0.0f;
+      }
+      f->touched[r] = 0;
     });
+    f->list_count[l] = 0;
   }
-  st_field_zero_grad(f);
+  for (int g = 1; g < ST_NGROUPS; g++) memset(f->g[g], 0, sizeof(float) * f->count[g]);
   return ST_OK;
 }

@@ -65,8 +65,6 @@ static inline uint32_t corner_row(const st_hashgrid *g, int l, uint32_t x, uint3
            (bz ? fr[2] : (T)1 - fr[2]);                                        \
   }
 
-#define CORNERS_BODY_FAST CORNERS_BODY(float, floorf)
-
 void st_hashgrid_corners(const st_hashgrid *g, int level, float x, float y, float z, uint32_t row[8], float w[8]) {
   CORNERS_BODY(float, floorf)
 }
@@ -83,9 +81,47 @@ void st_hashgrid_corners_f64(const st_hashgrid *g, int level, double x, double y
  * (<= T rows) stays in cache while all samples visit it. */
 #define HG_BLOCK 32
 
-static inline void corners_fast(const st_hashgrid *g, int level, float x, float y, float z, uint32_t row[8],
-                                float w[8]) {
-  CORNERS_BODY_FAST
+/* The hot-path version of st_hashgrid_corners: same cell and weight rule,
+ * with the index arithmetic hoisted per axis (dense: strides; hashed: the
+ * per-axis hash terms, XOR-combined). */
+__attribute__((always_inline)) static inline void corners_fast(const st_hashgrid *g, int level, float x, float y,
+                                                               float z, uint32_t row[8], float w[8]) {
+  const uint32_t N = g->res[level];
+  const float Nf = (float)N;
+  float p[3] = {x, y, z}, fr[3];
+  uint32_t i0[3];
+  for (int k = 0; k < 3; k++) {
+    float c = p[k] > 0.0f ? (p[k] < 1.0f ? p[k] : 1.0f) : 0.0f; /* NaN -> 0 */
+    float sc = c * Nf;
+    uint32_t ii = (uint32_t)sc; /* sc >= 0: truncation is floor */
+    if (ii >= N) ii = N - 1;
+    i0[k] = ii;
+    fr[k] = sc - (float)ii;
+  }
+  uint32_t ax[2], ay[2], az[2];
+  if (g->dense[level]) {
+    uint32_t v = N + 1;
+    ax[0] = i0[0];
+    ax[1] = i0[0] + 1;
+    ay[0] = i0[1] * v;
+    ay[1] = ay[0] + v;
+    az[0] = i0[2] * v * v;
+    az[1] = az[0] + v * v;
+    uint32_t base = (uint32_t)g->row_offset[level];
+    for (int c = 0; c < 8; c++) row[c] = base + ax[c & 1] + ay[(c >> 1) & 1] + az[c >> 2];
+  } else {
+    ax[0] = i0[0];
+    ax[1] = i0[0] + 1;
+    ay[0] = i0[1] * 2654435761u;
+    ay[1] = (i0[1] + 1) * 2654435761u;
+    az[0] = i0[2] * 805459861u;
+    az[1] = (i0[2] + 1) * 805459861u;
+    uint32_t base = (uint32_t)g->row_offset[level], mask = (1u << g->log2_table_size) - 1u;
+    for (int c = 0; c < 8; c++) row[c] = base + ((ax[c & 1] ^ ay[(c >> 1) & 1] ^ az[c >> 2]) & mask);
+  }
+  float wx[2] = {1.0f - fr[0], fr[0]}, wy[2] = {1.0f - fr[1], fr[1]}, wz[2] = {1.0f - fr[2], fr[2]};
+  /* same product order as st_hashgrid_corners: (wx * wy) * wz */
+  for (int c = 0; c < 8; c++) w[c] = wx[c & 1] * wy[(c >> 1) & 1] * wz[c >> 2];
 }
 
 void st_hashgrid_encode(const st_hashgrid *g, const float *table, const float *x, const float *y, const float *z,

@@ -502,6 +502,17 @@ ST_TEST(trunc_exp_bound_and_density) {
   CHECK(isfinite(st_field_grad_norm(f)) && st_field_grad_norm(f) > 0);
   CHECK(st_field_backward(f, ws, NB - 1, B.ws, B.wr, B.wg, B.wb) == ST_ERR_STATE);
   CHECK(st_field_forward(f, ws, NB + 1, B.x, B.y, B.z, NULL, NULL, NULL, sg, r, g, b) == ST_ERR_ARG);
+  /* a workspace of another network shape is refused, not overrun */
+  st_field_config c2 = c;
+  c2.density_hidden = 32;
+  st_field *f2;
+  st_field_ws *ws2;
+  CHECK_OK(st_field_create(&f2, &c2));
+  CHECK_OK(st_field_ws_create(&ws2, f2, NB, NR));
+  CHECK(st_field_forward(f, ws2, NB, B.x, B.y, B.z, NULL, NULL, NULL, sg, r, g, b) == ST_ERR_ARG);
+  CHECK(st_field_density(f, ws2, NB, B.x, B.y, B.z, sg) == ST_ERR_ARG);
+  st_field_ws_free(ws2);
+  st_field_free(f2);
   st_field_ws_free(ws);
   st_field_free(f);
 }
