@@ -809,3 +809,42 @@ ST_TEST(bench_field_65536) {
   bench_field(0);
   bench_field(1);
 }
+
+/* Real SH are orthonormal on the sphere: quadrature with the midpoint rule in
+ * z = cos(theta) (the products are polynomials in z once the phi integral is
+ * taken) and a uniform phi grid (exact for these trigonometric degrees). */
+ST_TEST(spherical_harmonics_orthonormal) {
+  enum { NZ = 20000, NP = 16, K = 16 };
+  static double gram[K][K];
+  memset(gram, 0, sizeof gram);
+  double y[K];
+  for (int a = 0; a < NZ; a++) {
+    double z = -1.0 + (a + 0.5) * 2.0 / NZ, s = sqrt(1 - z * z);
+    for (int b = 0; b < NP; b++) {
+      double ph = 2 * M_PI * (b + 0.25) / NP;
+      st_sh_eval_f64(4, s * cos(ph), s * sin(ph), z, y);
+      for (int i = 0; i < K; i++)
+        for (int j = 0; j < K; j++) gram[i][j] += y[i] * y[j] * (2.0 / NZ) * (2 * M_PI / NP);
+    }
+  }
+  double worst = 0;
+  for (int i = 0; i < K; i++)
+    for (int j = 0; j < K; j++) worst = fmax(worst, fabs(gram[i][j] - (i == j)));
+  printf("  SH degree 4 Gram matrix: max |G - I| = %.3g\n", worst);
+  CHECK(worst < 1e-7); /* midpoint-rule error ~ (2/NZ)^2 */
+  /* lower degrees are prefixes; float batch matches double */
+  float dx[3] = {0.6f, 0.0f, -0.48f}, dy[3] = {0.0f, 1.0f, 0.6f}, dz[3] = {0.8f, 0.0f, 0.64f}, out[K * 3];
+  st_sh_eval(4, 3, dx, dy, dz, out, 3);
+  for (int n = 0; n < 3; n++) {
+    double ref[K], r2[K];
+    st_sh_eval_f64(4, dx[n], dy[n], dz[n], ref);
+    st_sh_eval_f64(2, dx[n], dy[n], dz[n], r2);
+    for (int k = 0; k < 4; k++) CHECK(r2[k] == ref[k]);
+    for (int k = 0; k < K; k++) CHECK_NEAR(out[k * 3 + n], ref[k], 1e-6);
+  }
+  /* instant-ngp sign convention: Y_1 = -0.4886 y, Y_2 = 0.4886 z, Y_3 = -0.4886 x */
+  CHECK_NEAR(out[1 * 3 + 1], -0.48860251190291987, 1e-7);
+  CHECK_NEAR(out[2 * 3 + 0], 0.48860251190291987 * 0.8, 1e-7);
+  CHECK_NEAR(out[3 * 3 + 0], -0.48860251190291987 * 0.6, 1e-7);
+  CHECK_NEAR(out[0], 0.28209479177387814, 1e-7);
+}
