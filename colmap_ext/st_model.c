@@ -27,7 +27,7 @@ static uint64_t mix64(uint64_t x) { /* splitmix64 finaliser: ids are often dense
   return x ^ (x >> 31);
 }
 
-int st_idmap_init(st_idmap *m, size_t n) {
+int st_model__idmap_init(st_model__idmap *m, size_t n) {
   size_t cap = 16;
   while (cap < 2 * n) {
     if (cap > SIZE_MAX / 4 / sizeof(uint64_t)) return st_error_set(ST_ERR_NOMEM, "id map: %zu ids is too many", n);
@@ -37,14 +37,14 @@ int st_idmap_init(st_idmap *m, size_t n) {
   m->vals = malloc(cap * sizeof *m->vals);
   m->mask = cap - 1;
   if (!m->keys || !m->vals) {
-    st_idmap_free(m);
+    st_model__idmap_free(m);
     return st_error_set(ST_ERR_NOMEM, "id map: out of memory for %zu ids", n);
   }
   memset(m->vals, 0xff, cap * sizeof *m->vals);
   return ST_OK;
 }
 
-size_t st_idmap_put(st_idmap *m, uint64_t key, size_t val) {
+size_t st_model__idmap_put(st_model__idmap *m, uint64_t key, size_t val) {
   for (size_t h = mix64(key) & m->mask;; h = (h + 1) & m->mask) {
     if (m->vals[h] == SIZE_MAX) {
       m->keys[h] = key;
@@ -55,14 +55,14 @@ size_t st_idmap_put(st_idmap *m, uint64_t key, size_t val) {
   }
 }
 
-size_t st_idmap_get(const st_idmap *m, uint64_t key) {
+size_t st_model__idmap_get(const st_model__idmap *m, uint64_t key) {
   for (size_t h = mix64(key) & m->mask;; h = (h + 1) & m->mask) {
     if (m->vals[h] == SIZE_MAX) return SIZE_MAX;
     if (m->keys[h] == key) return m->vals[h];
   }
 }
 
-void st_idmap_free(st_idmap *m) {
+void st_model__idmap_free(st_model__idmap *m) {
   free(m->keys);
   free(m->vals);
   m->keys = NULL;
@@ -333,11 +333,11 @@ static size_t find_dup(const void *base, size_t stride, size_t off, int width, s
     }
     free(bits);
   } else {
-    st_idmap map;
-    if (st_idmap_init(&map, n)) return SIZE_MAX - 1;
+    st_model__idmap map;
+    if (st_model__idmap_init(&map, n)) return SIZE_MAX - 1;
     for (size_t i = 0; i < n && dup == SIZE_MAX; i++)
-      if (st_idmap_put(&map, ID_AT(i), i) != SIZE_MAX) dup = i;
-    st_idmap_free(&map);
+      if (st_model__idmap_put(&map, ID_AT(i), i) != SIZE_MAX) dup = i;
+    st_model__idmap_free(&map);
   }
   if (dup != SIZE_MAX)
     for (size_t i = 0; i < dup; i++)
@@ -381,11 +381,11 @@ static int check_refs(const st_model *m, const char *cw, const char *iw, const c
   if (dups && (rc = st_model__dup_cameras(m->cameras, m->num_cameras, cw))) return rc;
   if (dups && (rc = st_model__dup_images(m->images, m->num_images, iw))) return rc;
   if (dups && (rc = st_model__dup_points(m->points, m->num_points, pw))) return rc;
-  st_idmap cams = {0}, ims = {0};
+  st_model__idmap cams = {0}, ims = {0};
   size_t *obs_base = NULL;
   uint8_t *seen = NULL;
-  if ((rc = st_idmap_init(&cams, m->num_cameras)) || (rc = st_idmap_init(&ims, m->num_images))) goto done;
-  for (size_t i = 0; i < m->num_cameras; i++) st_idmap_put(&cams, m->cameras[i].camera_id, i);
+  if ((rc = st_model__idmap_init(&cams, m->num_cameras)) || (rc = st_model__idmap_init(&ims, m->num_images))) goto done;
+  for (size_t i = 0; i < m->num_cameras; i++) st_model__idmap_put(&cams, m->cameras[i].camera_id, i);
   /* Observations get a global index (prefix sum over images) so that the
    * track -> observation direction can mark what it covered. */
   obs_base = malloc((m->num_images + 1) * sizeof *obs_base);
@@ -396,8 +396,8 @@ static int check_refs(const st_model *m, const char *cw, const char *iw, const c
   size_t total = 0;
   for (size_t i = 0; i < m->num_images; i++) {
     const st_image_rec *im = &m->images[i];
-    st_idmap_put(&ims, im->image_id, i);
-    if (st_idmap_get(&cams, im->camera_id) == SIZE_MAX) {
+    st_model__idmap_put(&ims, im->image_id, i);
+    if (st_model__idmap_get(&cams, im->camera_id) == SIZE_MAX) {
       rc = st_error_set(ST_ERR_FORMAT, "%s: image record %zu (image_id %" PRIu32 "): camera_id %" PRIu32 " not in %s", iw,
                         i, im->image_id, im->camera_id, cw);
       goto done;
@@ -415,7 +415,7 @@ static int check_refs(const st_model *m, const char *cw, const char *iw, const c
     const st_point3d *p = &m->points[i];
     for (uint64_t t = 0; t < p->track_length; t++) {
       uint32_t iid = p->track[2 * t], idx = p->track[2 * t + 1];
-      size_t ii = st_idmap_get(&ims, iid);
+      size_t ii = st_model__idmap_get(&ims, iid);
       if (ii == SIZE_MAX) {
         rc = st_error_set(ST_ERR_FORMAT,
                           "%s: point3D record %zu (point3D_id %" PRIu64 "): track element %" PRIu64
@@ -474,8 +474,8 @@ static int check_refs(const st_model *m, const char *cw, const char *iw, const c
 done:
   free(seen);
   free(obs_base);
-  st_idmap_free(&cams);
-  st_idmap_free(&ims);
+  st_model__idmap_free(&cams);
+  st_model__idmap_free(&ims);
   return rc;
 }
 

@@ -9,14 +9,14 @@ typedef struct {
   uint64_t *keys;
   size_t *vals; /* SIZE_MAX marks an empty slot */
   size_t mask;
-} st_idmap;
+} st_model__idmap;
 
-int st_idmap_init(st_idmap *m, size_t n);
+int st_model__idmap_init(st_model__idmap *m, size_t n);
 /* Inserts key -> val; returns the index already stored for key, or SIZE_MAX
  * if it was new. */
-size_t st_idmap_put(st_idmap *m, uint64_t key, size_t val);
-size_t st_idmap_get(const st_idmap *m, uint64_t key);
-void st_idmap_free(st_idmap *m);
+size_t st_model__idmap_put(st_model__idmap *m, uint64_t key, size_t val);
+size_t st_model__idmap_get(const st_model__idmap *m, uint64_t key);
+void st_model__idmap_free(st_model__idmap *m);
 
 /* Per-record checks shared by the parsers and st_model_validate. */
 int st_model__check_camera(const st_camera *c, const char *what, size_t rec);
