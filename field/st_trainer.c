@@ -71,16 +71,19 @@ void st_train_config_default(st_train_config *c) {
   c->log_every = 100;
   c->progress = 1;
   st_field_config_default(&c->field);
+  st_march_config_default(&c->march);
 }
 
 double st_train_lr(const st_train_config *c, int64_t step) {
   double T = c->max_iterations > 0 ? (double)c->max_iterations : 1.0;
   double p = fmin(fmax((double)step / T, 0.0), 1.0);
   double lr = exp(log(c->lr_init) * (1.0 - p) + log(c->lr_final) * p);
-  if (c->lr_warmup > 0 && step < c->lr_warmup) {
+  /* a short run keeps most of its steps: the warm-up is at most 1/8 of it */
+  int64_t warm = c->lr_warmup < c->max_iterations / 8 ? c->lr_warmup : c->max_iterations / 8;
+  if (warm > 0 && step < warm) {
     /* multinerf's delayed start: from 1% of the rate up to it along a
      * quarter sine, so the early hash-grid updates cannot overshoot */
-    double w = (double)step / (double)c->lr_warmup;
+    double w = (double)step / (double)warm;
     lr *= 0.01 + 0.99 * sin(0.5 * M_PI * w);
   }
   return lr;
@@ -108,7 +111,6 @@ struct st_trainer {
   int64_t iteration;
   int medium_kind;
   int auto_pending; /* medium auto: decision not made yet */
-  int occ_started;  /* first grid update done (bits are density-derived) */
   st_ray_batch batch;
   st_samples samples;
   size_t sample_cap;
@@ -234,7 +236,9 @@ int st_trainer_create(st_trainer **out, const st_dataset *ds, const st_train_con
   if ((rc = st_field_create(&t->field, &fc))) goto fail;
   if ((rc = st_field_ws_create(&t->ws, t->field, (size_t)t->cfg.sample_budget, B))) goto fail;
   if ((rc = st_occ_create(&t->occ, cfg->occ_resolution))) goto fail;
-  st_march_config_default(&t->mcfg);
+  st_occ_set_min_step(t->occ, cfg->march.dt_min);
+  if ((size_t)t->cfg.sample_budget < st_occ_batch(t->occ)) st_occ_set_batch(t->occ, (size_t)t->cfg.sample_budget);
+  t->mcfg = cfg->march;
   t->mcfg.jitter = 1;
   for (int i = 0; i < NRNG; i++) st_rng_seed(&t->rng[i], cfg->seed, (uint64_t)i + 1);
   st_ray_batch_init(&t->batch);
@@ -344,7 +348,6 @@ int st_trainer_step(st_trainer *t, st_train_stats *st) {
   if (t->iteration >= t->cfg.occ_warmup && t->iteration % t->cfg.occ_update_every == 0) {
     if ((rc = st_occ_update(t->occ, t->field, t->ws, &t->rng[RNG_OCC], t->cfg.occ_decay, t->cfg.occ_threshold)))
       return rc;
-    t->occ_started = 1;
   }
 
   if (t->auto_pending) {
@@ -456,8 +459,9 @@ typedef struct {
   uint32_t magic, version;
   int64_t iteration;
   uint64_t rng[2 * NRNG];
-  int32_t medium_kind, auto_pending, occ_started, encoding;
+  int32_t medium_kind, auto_pending, occ_updates, encoding;
   int32_t loss_kind, occ_resolution;
+  float dt_min, occ_threshold;
   double center[3], scale, R[9];
   uint64_t signature;
   double elapsed_s;
@@ -477,7 +481,9 @@ int st_trainer_save(const st_trainer *t, const char *path) {
   for (int i = 0; i < NRNG; i++) h.rng[2 * i] = t->rng[i].state, h.rng[2 * i + 1] = t->rng[i].inc;
   h.medium_kind = t->medium_kind;
   h.auto_pending = t->auto_pending;
-  h.occ_started = t->occ_started;
+  h.occ_updates = st_occ_update_count(t->occ);
+  h.dt_min = t->mcfg.dt_min;
+  h.occ_threshold = t->cfg.occ_threshold;
   h.encoding = st_dataset_encoding(t->ds);
   h.loss_kind = t->loss_kind;
   h.occ_resolution = st_occ_resolution(t->occ);
@@ -508,6 +514,31 @@ static int parse_blob(const void *extra, size_t size, const char *path, st_train
   if (!(h->scale > 0) || !isfinite(h->scale))
     return st_error_set(ST_ERR_FORMAT, "%s: trainer state has a bad normalisation scale", path);
   *dens = (const float *)((const uint8_t *)extra + sizeof *h);
+  return ST_OK;
+}
+
+static int zero_density(void *ctx, size_t n, const float *gx, const float *gy, const float *gz, float *sigma) {
+  (void)ctx, (void)gx, (void)gy, (void)gz;
+  memset(sigma, 0, n * sizeof *sigma);
+  return ST_OK;
+}
+
+/* The grid's update counter is not settable, and it selects the update rule
+ * (every cell for the first ST_OCC_FULL_UPDATES updates, then a random half):
+ * replay that many no-op updates (decay 1, density 0: the EMA max keeps every
+ * value) so the resumed grid continues exactly like the original. */
+static int restore_occ(st_occupancy *o, const float *dens, const st_trainer_blob *h) {
+  if (h->occ_updates <= 0) return ST_OK; /* still the fresh all-occupied grid */
+  memcpy(st_occ_density(o), dens, h->occ_cells * sizeof(float));
+  int n = h->occ_updates < ST_OCC_FULL_UPDATES ? h->occ_updates : ST_OCC_FULL_UPDATES;
+  st_rng r;
+  st_rng_seed(&r, 0, 1234);
+  for (int i = 0; i < n; i++) {
+    int rc = st_occ_update_fn(o, zero_density, NULL, &r, 1.0f, h->occ_threshold, 1.0);
+    if (rc) return rc;
+  }
+  if (memcmp(st_occ_density(o), dens, h->occ_cells * sizeof(float)))
+    return st_error_set(ST_ERR_STATE, "occupancy grid restore changed the densities");
   return ST_OK;
 }
 
@@ -543,12 +574,10 @@ int st_trainer_resume(st_trainer *t, const char *path) {
   for (int i = 0; i < NRNG; i++) t->rng[i].state = h.rng[2 * i], t->rng[i].inc = h.rng[2 * i + 1];
   t->medium_kind = h.medium_kind;
   t->auto_pending = h.auto_pending;
-  t->occ_started = h.occ_started;
   t->loss_kind = h.loss_kind;
   t->elapsed_before = h.elapsed_s;
   t->t_start = now_s();
-  memcpy(st_occ_density(t->occ), dens, h.occ_cells * sizeof(float));
-  if (t->occ_started) st_occ_rebuild_bits(t->occ, t->cfg.occ_threshold);
+  if ((rc = restore_occ(t->occ, dens, &h))) goto done;
 done:
   st_field_free(f);
   free(extra);
@@ -568,10 +597,8 @@ int st_trained_load(const char *path, st_field **field, st_occupancy **occ, st_m
   st_occupancy *o = NULL;
   if ((rc = parse_blob(extra, esz, path, &h, &dens))) goto fail;
   if ((rc = st_occ_create(&o, h.occ_resolution))) goto fail;
-  if (h.occ_started) {
-    memcpy(st_occ_density(o), dens, h.occ_cells * sizeof(float));
-    st_occ_rebuild_bits(o, 0.01f);
-  }
+  st_occ_set_min_step(o, h.dt_min);
+  if ((rc = restore_occ(o, dens, &h))) goto fail;
   state->signature = h.signature;
   state->iteration = h.iteration;
   state->medium_kind = h.medium_kind;
@@ -666,7 +693,7 @@ void st_view_config_default(st_view_config *c) {
   c->medium_kind = ST_MEDIUM_6;
   c->opacity_threshold = 0.5f;
   c->t_min = 1e-4f;
-  c->tile_rays = 4096;
+  c->tile_rays = 1024;
 }
 
 void st_view_image_free(st_view_image *v) {
@@ -686,11 +713,12 @@ int st_render_view(const st_field *f, const st_occupancy *occ, const st_dataset_
   out->backscatter = malloc(3 * npx * sizeof(float));
   out->depth = malloc(npx * sizeof(float));
   out->opacity = malloc(npx * sizeof(float));
-  size_t tile = vc->tile_rays ? vc->tile_rays : 4096;
+  size_t tile = vc->tile_rays ? vc->tile_rays : 1024;
   st_march_config mc;
   st_march_config_default(&mc);
   mc.jitter = 0;
-  size_t cap_samples = tile * 256;
+  /* a tile whose rays need more samples than this is split in halves */
+  size_t cap_samples = tile * 64;
   st_field_ws *ws = NULL;
   st_ray_batch rb;
   st_ray_batch_init(&rb);

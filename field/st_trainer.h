@@ -45,7 +45,7 @@ typedef struct {
   int medium;               /* ST_MEDIUM_AUTO or st_medium_kind (default auto) */
   int loss;                 /* st_loss_kind (auto: rawnerf, mse_srgb for sRGB inputs with medium none) */
   double lr_init, lr_final; /* 1e-2 -> 1e-4 */
-  int64_t lr_warmup;        /* 512 */
+  int64_t lr_warmup;        /* 512 (capped at max_iterations / 8) */
   double prior_weight;      /* 1e-4 (eq. 24 lambda) */
   double grad_clip;         /* global-norm clip, 0: off */
   int occ_resolution;       /* 64 */
@@ -57,6 +57,7 @@ typedef struct {
   int64_t log_every;        /* 100 (plain log lines when stderr is not a terminal) */
   int progress;             /* 1: progress on stderr, 0: silent */
   st_field_config field;    /* st_field_config_default */
+  st_march_config march;    /* st_march_config_default (jitter forced on for training) */
 } st_train_config;
 
 void st_train_config_default(st_train_config *c);
@@ -94,7 +95,8 @@ int64_t st_trainer_iteration(const st_trainer *t);
 st_field *st_trainer_field(st_trainer *t);
 const st_occupancy *st_trainer_occupancy(const st_trainer *t);
 int st_trainer_medium_kind(const st_trainer *t);
-/* Learning rate at a step: linear warm-up over lr_warmup steps then
+/* Learning rate at a step: quarter-sine warm-up from 1% over min(lr_warmup,
+ * max_iterations / 8) steps, times the
  * log-linear decay lr_init -> lr_final at max_iterations. */
 double st_train_lr(const st_train_config *c, int64_t step);
 
@@ -138,7 +140,7 @@ typedef struct {
   int medium_kind;           /* of the field (NONE renders no medium) */
   float opacity_threshold;   /* 0.5: below it the depth is 0 ("no surface") */
   float t_min;               /* early ray termination: 1e-4 */
-  size_t tile_rays;          /* 4096 */
+  size_t tile_rays;          /* 1024 rays per tile (64 samples a ray on average before a split) */
   int progress;              /* print a progress line on stderr */
 } st_view_config;
 void st_view_config_default(st_view_config *c);
