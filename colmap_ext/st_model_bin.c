@@ -15,6 +15,7 @@
 #include "core/st_error.h"
 
 #include <inttypes.h>
+#include <sys/mman.h>
 #include <stdlib.h>
 #include <string.h>
 
@@ -28,6 +29,23 @@ typedef struct {
   const uint8_t *p;
   size_t left;
 } rd;
+
+/* Zeroed record array; a large one is 2 MiB aligned and marked for
+ * transparent huge pages, which cuts the page faults of first touch (about
+ * half the read time of a million-point model) by 512x.  Still free()-able. */
+static void *records_calloc(size_t n, size_t size) {
+  if (n == 0) n = 1;
+  if (n > SIZE_MAX / size) return NULL;
+  size_t bytes = n * size;
+  if (bytes < (8u << 20)) return calloc(n, size);
+  void *p = NULL;
+  if (posix_memalign(&p, 2u << 20, bytes) != 0) return NULL;
+#ifdef MADV_HUGEPAGE
+  madvise(p, bytes & ~(size_t)((2u << 20) - 1), MADV_HUGEPAGE);
+#endif
+  memset(p, 0, bytes);
+  return p;
+}
 
 static uint64_t le64(const uint8_t *p) {
   uint64_t v = 0;
@@ -126,7 +144,7 @@ int st_model__parse_images_bin(const uint8_t *buf, size_t len, const char *what,
   size_t cnt = 0;
   int rc = read_count(&r, what, "image", IMG_MIN_BYTES, &cnt);
   if (rc) return rc;
-  st_image_rec *ims = calloc(cnt ? cnt : 1, sizeof *ims);
+  st_image_rec *ims = records_calloc(cnt, sizeof *ims);
   if (!ims) return st_error_set(ST_ERR_NOMEM, "%s: out of memory for %zu images", what, cnt);
   size_t done = 0;
   for (size_t i = 0; i < cnt && rc == ST_OK; i++) {
@@ -197,7 +215,7 @@ int st_model__parse_points_bin(const uint8_t *buf, size_t len, const char *what,
   size_t cnt = 0;
   int rc = read_count(&r, what, "point3D", PT_MIN_BYTES, &cnt);
   if (rc) return rc;
-  st_point3d *pts = calloc(cnt ? cnt : 1, sizeof *pts);
+  st_point3d *pts = records_calloc(cnt, sizeof *pts);
   if (!pts) return st_error_set(ST_ERR_NOMEM, "%s: out of memory for %zu points", what, cnt);
   size_t done = 0;
   for (size_t i = 0; i < cnt && rc == ST_OK; i++) {
