@@ -245,6 +245,8 @@ ST_TEST(activations) {
   printf("  activation derivatives vs central differences: max rel err %.3g\n", worst);
 }
 
+/* Wall time: on a shared machine every figure (the peak included) is
+ * diluted alike, so the ratios stay meaningful. */
 static double now_s(void) {
   struct timespec t;
   clock_gettime(CLOCK_MONOTONIC, &t);
@@ -265,33 +267,95 @@ static double cpu_mhz(void) {
   return mhz;
 }
 
+#if defined(__x86_64__)
+#include <immintrin.h>
+/* Measured FMA peak: 16 independent FMA chains on registers, no memory.
+ * 512-bit when the CPU has AVX-512, else 256-bit. */
+__attribute__((target("avx512f"))) static double fma_peak_avx512(double secs) {
+  __m512 a[16], x = _mm512_set1_ps(0.999999f), y = _mm512_set1_ps(1e-7f);
+  for (int k = 0; k < 16; k++) a[k] = _mm512_set1_ps((float)k);
+  long iters = 0;
+  double t0 = now_s(), t;
+  do {
+    for (int r = 0; r < 1000; r++)
+#pragma GCC unroll 16
+      for (int k = 0; k < 16; k++) a[k] = _mm512_fmadd_ps(a[k], x, y);
+    iters += 1000;
+  } while ((t = now_s()) - t0 < secs);
+  __m512 s = a[0];
+  for (int k = 1; k < 16; k++) s = _mm512_add_ps(s, a[k]);
+  volatile float sink = _mm512_reduce_add_ps(s);
+  (void)sink;
+  return iters * 16.0 * 16 * 2 / (t - t0) * 1e-9;
+}
+__attribute__((target("avx2,fma"))) static double fma_peak_avx2(double secs) {
+  __m256 a[12], x = _mm256_set1_ps(0.999999f), y = _mm256_set1_ps(1e-7f);
+  for (int k = 0; k < 12; k++) a[k] = _mm256_set1_ps((float)k);
+  long iters = 0;
+  double t0 = now_s(), t;
+  do {
+    for (int r = 0; r < 1000; r++)
+#pragma GCC unroll 12
+      for (int k = 0; k < 12; k++) a[k] = _mm256_fmadd_ps(a[k], x, y);
+    iters += 1000;
+  } while ((t = now_s()) - t0 < secs);
+  float out[8];
+  __m256 s = a[0];
+  for (int k = 1; k < 12; k++) s = _mm256_add_ps(s, a[k]);
+  _mm256_storeu_ps(out, s);
+  volatile float sink = out[0];
+  (void)sink;
+  return iters * 12.0 * 8 * 2 / (t - t0) * 1e-9;
+}
+#endif
+
 /* Not asserted: one-thread GFLOP/s of the 64x64 layer on 512-sample tiles. */
+enum { BO = 64, BI = 64, BNS = 512 };
+static float bW[BO * BI], bb[BO], bin[BI * BNS], bout[BO * BNS], bdW[BO * BI], bdb[BO];
+
+/* GFLOP/s of one figure: the best of 8 windows of 15 ms, so that time slices
+ * lost to other jobs on the shared machine do not count. */
+static double best_rate(int what, int lvl) {
+  double best = 0;
+  for (int w = 0; w < 8; w++) {
+#if defined(__x86_64__)
+    if (what == 2) {
+      double p = lvl == 2 ? fma_peak_avx512(0.015) : fma_peak_avx2(0.015);
+      best = fmax(best, p);
+      continue;
+    }
+#endif
+    long reps = 0;
+    double t0 = now_s(), t;
+    do {
+      if (what == 0)
+        st_layer_fwd((st_simd_level)lvl, BO, BI, bW, bb, bin, BNS, bout, BNS, BNS);
+      else
+        st_layer_bwd_w((st_simd_level)lvl, BO, BI, bout, BNS, bin, BNS, BNS, bdW, bdb);
+      reps++;
+    } while ((t = now_s()) - t0 < 0.015);
+    best = fmax(best, 2.0 * BO * BI * BNS * reps / (t - t0) * 1e-9);
+  }
+  return best;
+}
+
 ST_TEST(bench_layer_gflops) {
-  enum { O = 64, I = 64, NS = 512 };
-  static float W[O * I], b[O], in[I * NS], out[O * NS], dW[O * I], db[O];
   st_rng r;
   st_rng_seed(&r, 5, 1);
-  fill(&r, W, O * I, 0);
-  fill(&r, b, O, 0);
-  fill(&r, in, I * NS, 0);
-  double mhz = cpu_mhz();
-  printf("  CPU %s at %.0f MHz; FMA peak per core with 2 x 256-bit FMA pipes: %.1f GFLOP/s\n", st_cpu_model_name(),
-         mhz, mhz * 1e-3 * 32);
+  fill(&r, bW, BO * BI, 0);
+  fill(&r, bb, BO, 0);
+  fill(&r, bin, BI * BNS, 0);
+  double mhz = cpu_mhz(), peak[3] = {0, 0, 0};
+  if (st_cpu_simd_hw() >= ST_SIMD_AVX2) peak[1] = best_rate(2, 1);
+  if (st_cpu_simd_hw() >= ST_SIMD_AVX512) peak[2] = best_rate(2, 2);
+  printf("  CPU %s (nominal %.0f MHz); measured FMA peak, 1 thread: avx2 %.1f GFLOP/s, avx512 %.1f GFLOP/s\n",
+         st_cpu_model_name(), mhz, peak[1], peak[2]);
   for (int lvl = 0; lvl <= (int)st_cpu_simd_hw(); lvl++) {
-    /* about 0.1 s per figure, whatever the build (sanitizers are ~100x slower) */
-    int rf = 0, rb = 0;
-    double t0 = now_s(), t1, t2;
-    do {
-      st_layer_fwd((st_simd_level)lvl, O, I, W, b, in, NS, out, NS, NS);
-      rf++;
-    } while ((t1 = now_s()) - t0 < 0.1);
-    do {
-      st_layer_bwd_w((st_simd_level)lvl, O, I, out, NS, in, NS, NS, dW, db);
-      rb++;
-    } while ((t2 = now_s()) - t1 < 0.1);
-    double flop = 2.0 * O * I * NS;
-    printf("  %-6s 64x64 layer, 1 thread: forward %.1f GFLOP/s, weight grad %.1f GFLOP/s\n", st_simd_name(lvl),
-           flop * rf / (t1 - t0) * 1e-9, flop * rb / (t2 - t1) * 1e-9);
+    double gf = best_rate(0, lvl), gb = best_rate(1, lvl);
+    printf("  %-6s 64x64 layer, 512-sample tile, 1 thread: forward %.1f GFLOP/s, weight grad %.1f GFLOP/s",
+           st_simd_name(lvl), gf, gb);
+    if (peak[lvl] > 0) printf(" (%.0f%% / %.0f%% of the measured peak)", 100 * gf / peak[lvl], 100 * gb / peak[lvl]);
+    printf("\n");
   }
-  CHECK(isfinite(out[0]) && isfinite(dW[0]));
+  CHECK(isfinite(bout[0]) && isfinite(bdW[0]));
 }
