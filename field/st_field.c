@@ -547,9 +547,16 @@ int st_field_backward(st_field *f, st_field_ws *ws, size_t n, const float *d_sig
   /* table scatter: one level per thread, so no two threads write one row */
   const st_hashgrid *hg = &f->hg;
 #pragma omp parallel for schedule(dynamic, 1) num_threads(T)
-  for (int l = 0; l < hg->n_levels; l++)
+  for (int l = 0; l < hg->n_levels; l++) {
+    /* When this batch could touch more than 1/8 of the level (8 corners per
+     * sample), the optimiser will scan the flags anyway: skip the list. */
+    size_t rows = hg->rows[l];
+    int scan = f->list_count[l] == ST_LIST_SCAN || (f->list_count[l] + 8 * n) > rows / 8;
+    if (scan && f->list_count[l] != ST_LIST_SCAN) f->list_count[l] = ST_LIST_SCAN;
+    size_t dummy = 0;
     st_hashgrid_backward_level(hg, l, ws->pos, ws->pos + ld, ws->pos + 2 * ld, n, ws->d_enc, ld, f->g[0], f->touched,
-                               f->list + hg->row_offset[l], &f->list_count[l]);
+                               scan ? NULL : f->list + hg->row_offset[l], scan ? &dummy : &f->list_count[l]);
+  }
   return ST_OK;
 }
 
@@ -685,7 +692,7 @@ void st_adam_config_default(st_adam_config *c) {
 #define FOR_TOUCHED_ROWS(f, l, r, BODY)                                            \
   do {                                                                             \
     size_t lo_ = (f)->hg.row_offset[l], hi_ = (f)->hg.row_offset[(l) + 1];         \
-    if ((f)->list_count[l] * 8 > hi_ - lo_) {                                      \
+    if ((f)->list_count[l] == ST_LIST_SCAN || (f)->list_count[l] * 8 > hi_ - lo_) { \
       for (size_t r = lo_; r < hi_; r++)                                           \
         if ((f)->touched[r]) BODY                                                  \
     } else {                                                                       \

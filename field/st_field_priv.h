@@ -12,6 +12,7 @@
 /* Samples per inner tile: the activations of one tile (<= 128 channels x 512
  * floats) stay in L2 while a tile runs through the whole network. */
 #define ST_TILE 512
+#define ST_LIST_SCAN ((size_t)-1)
 
 typedef struct {
   int O, I, group;
@@ -28,7 +29,7 @@ struct st_field {
   /* table rows with a gradient since the last step: flag per row + per-level list */
   uint8_t *touched;
   uint32_t *list;
-  size_t list_count[ST_HG_MAX_LEVELS];
+  size_t list_count[ST_HG_MAX_LEVELS]; /* ST_LIST_SCAN: only the flags are valid, scan them */
   /* network shape */
   int enc_dim, dens_out, sh_dim, col_in;
   int n_layers; /* object layers: 0,1 density, 2.. colour */

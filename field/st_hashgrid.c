@@ -190,7 +190,9 @@ void st_hashgrid_backward_level(const st_hashgrid *g, int l, const float *x, con
         uint32_t r = rows[k][c];
         float *gr = grad + (size_t)r * F;
         for (int f = 0; f < F; f++) gr[f] += ws[k][c] * d[k][f];
-        if (!touched[r]) {
+        if (!list) {
+          touched[r] = 1; /* flag-only mode: a branch-free store */
+        } else if (!touched[r]) {
           touched[r] = 1;
           list[cnt++] = r;
         }

@@ -47,7 +47,9 @@ void st_hashgrid_encode(const st_hashgrid *g, const float *table, const float *x
 /* Accumulates grad[row][f] += w * d_enc for every sample, for ONE level, in
  * sample order (so the result does not depend on threading).  Rows seen for
  * the first time (touched[row] == 0) are marked and appended to list, whose
- * length *count grows; list has room for the level's rows. */
+ * length *count grows; list has room for the level's rows.  With list NULL
+ * rows are only flagged (for levels where most rows get touched anyway and
+ * the caller scans the flags). */
 void st_hashgrid_backward_level(const st_hashgrid *g, int level, const float *x, const float *y, const float *z,
                                 size_t n, const float *d_enc, size_t ld, float *grad, uint8_t *touched,
                                 uint32_t *list, size_t *count);

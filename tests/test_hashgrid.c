@@ -189,6 +189,18 @@ ST_TEST(backward_scatter) {
     }
   }
   CHECK(nseen == nlist);
+  /* flag-only mode (list NULL): same gradients bit for bit, same flags */
+  {
+    float *grad2 = calloc(np, sizeof(float));
+    uint8_t *t2 = calloc(rows, 1);
+    size_t dummy = 0;
+    for (int l = 0; l < 4; l++) st_hashgrid_backward_level(&g, l, x, y, z, N, d, N, grad2, t2, NULL, &dummy);
+    CHECK(!memcmp(grad, grad2, np * sizeof(float)));
+    CHECK(!memcmp(touched, t2, rows));
+    CHECK(dummy == 0);
+    free(grad2);
+    free(t2);
+  }
   /* float central differences of L = sum d . enc with respect to table entries */
   int checked = 0;
   for (size_t k = 0; k < np && checked < 60; k += 13) {
