@@ -249,6 +249,13 @@ void st_image_world_to_cam(const st_image_rec *im, const double xw[3], double xc
   for (int r = 0; r < 3; r++) xc[r] = R[3 * r] * xw[0] + R[3 * r + 1] * xw[1] + R[3 * r + 2] * xw[2] + im->tvec[r];
 }
 
+void st_image_cam_to_world(const st_image_rec *im, const double xc[3], double xw[3]) {
+  double R[9], d[3];
+  st_quat_to_rotmat(im->qvec, R);
+  for (int k = 0; k < 3; k++) d[k] = xc[k] - im->tvec[k];
+  for (int k = 0; k < 3; k++) xw[k] = R[k] * d[0] + R[3 + k] * d[1] + R[6 + k] * d[2];
+}
+
 void st_image_center(const st_image_rec *im, double c[3]) {
   double R[9];
   st_quat_to_rotmat(im->qvec, R);

@@ -120,6 +120,10 @@ void st_model_free_points(st_point3d *points, size_t n);
 /* COLMAP's NormalizeQuaternion: q / |q| with |q|^2 summed as Eigen's SSE2
  * reduction does, (w^2 + y^2) + (x^2 + z^2); (1,0,0,0) for a zero q. */
 void st_quat_normalize_colmap(const double q[4], double out[4]);
+/* Inverse of st_image_world_to_cam: xw = R^T (xc - t). */
+void st_image_cam_to_world(const st_image_rec *im, const double xc[3], double xw[3]);
+/* st_model_read/_write without flags are the _ex versions with flags 0;
+ * st_model_write with ST_MODEL_AUTO writes BIN. */
 
 #ifdef __cplusplus
 }

@@ -305,6 +305,13 @@ ST_TEST(quat_round_trips) {
     st_image_center(&im, c);
     st_image_world_to_cam(&im, c, o);
     CHECK_NEAR(o[0], 0, 1e-13); CHECK_NEAR(o[1], 0, 1e-13); CHECK_NEAR(o[2], 0, 1e-13);
+    /* cam_to_world inverts world_to_cam; the origin of the camera frame is C */
+    double xw[3] = {grand(), grand(), grand()}, xcam[3], back[3], zero[3] = {0, 0, 0};
+    st_image_world_to_cam(&im, xw, xcam);
+    st_image_cam_to_world(&im, xcam, back);
+    for (int k = 0; k < 3; k++) CHECK_NEAR(back[k], xw[k], 1e-13);
+    st_image_cam_to_world(&im, zero, back);
+    for (int k = 0; k < 3; k++) CHECK_NEAR(back[k], c[k], 1e-13);
   }
   CHECK_NEAR(worst, 0, 1e-15 * 4);
   CHECK_NEAR(worst_orth, 0, 4e-15);
