@@ -2,7 +2,12 @@
 
 #include <math.h>
 
+#include "core/st_cpu.h"
 #include "core/st_error.h"
+
+#if defined(__x86_64__)
+#include <immintrin.h>
+#endif
 
 int st_hashgrid_init(st_hashgrid *g, int L, int F, int log2T, int base, int maxres) {
   if (L < 1 || L > ST_HG_MAX_LEVELS) return st_error_set(ST_ERR_ARG, "hash grid: %d levels (1..%d)", L, ST_HG_MAX_LEVELS);
@@ -124,8 +129,8 @@ __attribute__((always_inline)) static inline void corners_fast(const st_hashgrid
   for (int c = 0; c < 8; c++) w[c] = wx[c & 1] * wy[(c >> 1) & 1] * wz[c >> 2];
 }
 
-void st_hashgrid_encode(const st_hashgrid *g, const float *table, const float *x, const float *y, const float *z,
-                        size_t n0, size_t n1, float *enc, size_t ld) {
+static void encode_scalar(const st_hashgrid *g, const float *table, const float *x, const float *y, const float *z,
+                          size_t n0, size_t n1, float *enc, size_t ld) {
   const int F = g->n_features, L = g->n_levels;
   uint32_t rows[HG_BLOCK][8];
   float ws[HG_BLOCK][8];
@@ -199,4 +204,102 @@ void st_hashgrid_backward_level(const st_hashgrid *g, int l, const float *x, con
       }
   }
   *count = cnt;
+}
+
+#if defined(__x86_64__)
+/* AVX-512 encoding for F = 2: corner rows and weights of 16 samples at once
+ * (same arithmetic as corners_fast, so the same cells and weights), and the
+ * 8-byte rows fetched with 64-bit gathers. */
+__attribute__((target("avx512f,avx512bw,avx512vl"))) static void encode_avx512_f2(
+    const st_hashgrid *g, const float *table, const float *x, const float *y, const float *z, size_t n0, size_t n1,
+    float *enc, size_t ld) {
+  const __m512 zero = _mm512_setzero_ps(), one = _mm512_set1_ps(1.0f);
+  /* lanes 0..15 of (even, odd) floats of two 8-row gathers */
+  const __m512i ev = _mm512_setr_epi32(0, 2, 4, 6, 8, 10, 12, 14, 16, 18, 20, 22, 24, 26, 28, 30);
+  const __m512i od = _mm512_setr_epi32(1, 3, 5, 7, 9, 11, 13, 15, 17, 19, 21, 23, 25, 27, 29, 31);
+  for (int l = 0; l < g->n_levels; l++) {
+    const uint32_t N = g->res[l];
+    const __m512 Nf = _mm512_set1_ps((float)N);
+    const __m512i Nm1 = _mm512_set1_epi32((int)(N - 1)), base = _mm512_set1_epi32((int)g->row_offset[l]);
+    const __m512i onei = _mm512_set1_epi32(1);
+    const int dense = g->dense[l];
+    const __m512i mask = _mm512_set1_epi32((int)((1u << g->log2_table_size) - 1u));
+    const __m512i v1 = _mm512_set1_epi32((int)(N + 1)), v2 = _mm512_set1_epi32((int)((N + 1) * (N + 1)));
+    const __m512i P1 = _mm512_set1_epi32((int)2654435761u), P2 = _mm512_set1_epi32((int)805459861u);
+    float *e0 = enc + (size_t)(2 * l) * ld, *e1 = e0 + ld;
+    for (size_t b = n0; b < n1; b += 16) {
+      size_t rem = n1 - b;
+      __mmask16 m = rem >= 16 ? (__mmask16)0xffff : (__mmask16)((1u << rem) - 1u);
+      const float *pp[3] = {x + b, y + b, z + b};
+      __m512i i0[3];
+      __m512 fr[3];
+      for (int k = 0; k < 3; k++) {
+        __m512 p = _mm512_maskz_loadu_ps(m, pp[k]);
+        __m512 c = _mm512_min_ps(_mm512_max_ps(p, zero), one); /* max(NaN, 0) = 0 */
+        __m512 sc = _mm512_mul_ps(c, Nf);
+        __m512i ii = _mm512_min_epu32(_mm512_cvttps_epu32(sc), Nm1);
+        i0[k] = ii;
+        fr[k] = _mm512_sub_ps(sc, _mm512_cvtepu32_ps(ii));
+      }
+      __m512i ax[2], ay[2], az[2];
+      ax[0] = i0[0];
+      ax[1] = _mm512_add_epi32(i0[0], onei);
+      if (dense) {
+        ay[0] = _mm512_mullo_epi32(i0[1], v1);
+        ay[1] = _mm512_add_epi32(ay[0], v1);
+        az[0] = _mm512_mullo_epi32(i0[2], v2);
+        az[1] = _mm512_add_epi32(az[0], v2);
+      } else {
+        ay[0] = _mm512_mullo_epi32(i0[1], P1);
+        ay[1] = _mm512_mullo_epi32(_mm512_add_epi32(i0[1], onei), P1);
+        az[0] = _mm512_mullo_epi32(i0[2], P2);
+        az[1] = _mm512_mullo_epi32(_mm512_add_epi32(i0[2], onei), P2);
+      }
+      __m512 wx[2] = {_mm512_sub_ps(one, fr[0]), fr[0]}, wy[2] = {_mm512_sub_ps(one, fr[1]), fr[1]};
+      __m512 wz[2] = {_mm512_sub_ps(one, fr[2]), fr[2]};
+      __m512 a0 = zero, a1 = zero;
+      for (int c = 0; c < 8; c++) {
+        __m512i row;
+        if (dense)
+          row = _mm512_add_epi32(base, _mm512_add_epi32(ax[c & 1], _mm512_add_epi32(ay[(c >> 1) & 1], az[c >> 2])));
+        else
+          row = _mm512_add_epi32(
+              base, _mm512_and_si512(_mm512_xor_si512(ax[c & 1], _mm512_xor_si512(ay[(c >> 1) & 1], az[c >> 2])), mask));
+        /* masked-off lanes gather row 0 of the level: always valid memory */
+        row = _mm512_maskz_mov_epi32(m, row);
+        row = _mm512_mask_mov_epi32(base, m, row);
+        __m512 w = _mm512_mul_ps(_mm512_mul_ps(wx[c & 1], wy[(c >> 1) & 1]), wz[c >> 2]);
+        __m512d lo = _mm512_i32gather_pd(_mm512_castsi512_si256(row), (const double *)table, 8);
+        __m512d hi = _mm512_i32gather_pd(_mm512_extracti64x4_epi64(row, 1), (const double *)table, 8);
+        __m512 lf = _mm512_castpd_ps(lo), hf = _mm512_castpd_ps(hi);
+        __m512 f0 = _mm512_permutex2var_ps(lf, ev, hf), f1 = _mm512_permutex2var_ps(lf, od, hf);
+        a0 = _mm512_add_ps(a0, _mm512_mul_ps(w, f0));
+        a1 = _mm512_add_ps(a1, _mm512_mul_ps(w, f1));
+      }
+      _mm512_mask_storeu_ps(e0 + b, m, a0);
+      _mm512_mask_storeu_ps(e1 + b, m, a1);
+    }
+  }
+}
+#endif
+
+void st_hashgrid_encode_level(st_simd_level level, const st_hashgrid *g, const float *table, const float *x,
+                              const float *y, const float *z, size_t n0, size_t n1, float *enc, size_t ld) {
+#if defined(__x86_64__)
+  if (level >= ST_SIMD_AVX512 && st_cpu_simd_hw() >= ST_SIMD_AVX512 && g->n_features == 2) {
+    encode_avx512_f2(g, table, x, y, z, n0, n1, enc, ld);
+    return;
+  }
+#else
+  (void)level;
+#endif
+  encode_scalar(g, table, x, y, z, n0, n1, enc, ld);
+}
+
+/* Production path: scalar with prefetch.  The AVX-512 gather variant is
+ * measured slower on this hardware (test_hashgrid prints both): the time
+ * goes into cache misses, and the gathers add latency instead of hiding it. */
+void st_hashgrid_encode(const st_hashgrid *g, const float *table, const float *x, const float *y, const float *z,
+                        size_t n0, size_t n1, float *enc, size_t ld) {
+  encode_scalar(g, table, x, y, z, n0, n1, enc, ld);
 }

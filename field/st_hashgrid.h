@@ -13,6 +13,8 @@
 #include <stddef.h>
 #include <stdint.h>
 
+#include "core/st_cpu.h"
+
 #ifdef __cplusplus
 extern "C" {
 #endif
@@ -40,9 +42,15 @@ void st_hashgrid_corners(const st_hashgrid *g, int level, float x, float y, floa
 void st_hashgrid_corners_f64(const st_hashgrid *g, int level, double x, double y, double z, uint32_t row[8],
                              double w[8]);
 
-/* Encodes samples [n0, n1). */
+/* Encodes samples [n0, n1): scalar with software prefetch (measured faster
+ * than the AVX-512 gather variant below). */
 void st_hashgrid_encode(const st_hashgrid *g, const float *table, const float *x, const float *y, const float *z,
                         size_t n0, size_t n1, float *enc, size_t ld);
+
+/* The same with an explicit SIMD level: ST_SIMD_AVX512 with F = 2 uses
+ * 64-bit gathers, anything else the scalar path (tests compare and time them). */
+void st_hashgrid_encode_level(st_simd_level level, const st_hashgrid *g, const float *table, const float *x,
+                              const float *y, const float *z, size_t n0, size_t n1, float *enc, size_t ld);
 
 /* Accumulates grad[row][f] += w * d_enc for every sample, for ONE level, in
  * sample order (so the result does not depend on threading).  Rows seen for

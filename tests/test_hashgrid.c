@@ -227,3 +227,77 @@ ST_TEST(backward_scatter) {
   free(seen);
   free(list);
 }
+
+#include <time.h>
+#include "core/st_cpu.h"
+
+static double now_s(void) {
+  struct timespec t;
+  clock_gettime(CLOCK_MONOTONIC, &t);
+  return t.tv_sec + 1e-9 * t.tv_nsec;
+}
+
+/* Every SIMD encoder against the scalar one (random points, faces, out of
+ * range, NaN, odd tails), plus a printed timing of both (not asserted). */
+ST_TEST(simd_encode_matches_scalar) {
+  st_hashgrid g;
+  CHECK_OK(st_hashgrid_init(&g, 16, 2, 19, 16, 2048));
+  size_t np = st_hashgrid_num_params(&g);
+  float *table = malloc(np * sizeof(float));
+  st_rng r;
+  st_rng_seed(&r, 10, 1);
+  for (size_t k = 0; k < np; k++) table[k] = st_rng_f32(&r) - 0.5f;
+  enum { N = 65536 };
+  float *x = malloc(sizeof(float) * N * 3), *y = x + N, *z = y + N;
+  float *e1 = malloc(sizeof(float) * N * 32), *e2 = malloc(sizeof(float) * N * 32);
+  for (int k = 0; k < 3 * N; k++) x[k] = st_rng_f32(&r);
+  float special[] = {0.0f, 1.0f, -0.5f, 1.5f, NAN, INFINITY, -INFINITY, 0.99999994f, 1e-30f};
+  for (int k = 0; k < 9; k++) {
+    x[k] = special[k];
+    y[N - 1 - k] = special[k];
+    z[100 + k] = special[k];
+  }
+  for (int lvl = 1; lvl <= (int)st_cpu_simd_hw(); lvl++) {
+    size_t ranges[][2] = {{0, N}, {3, 20}, {5, 6}, {N - 13, N}};
+    double worst = 0;
+    for (int q = 0; q < 4; q++) {
+      size_t a = ranges[q][0], b = ranges[q][1];
+      st_hashgrid_encode_level(ST_SIMD_SCALAR, &g, table, x, y, z, a, b, e1, N);
+      for (size_t k = 0; k < (size_t)N * 32; k++) e2[k] = 777.0f;
+      st_hashgrid_encode_level((st_simd_level)lvl, &g, table, x, y, z, a, b, e2, N);
+      for (int c = 0; c < 32; c++) {
+        for (size_t n = a; n < b; n++) worst = fmax(worst, fabs(e1[c * N + n] - e2[c * N + n]));
+        if (a > 0) CHECK(e2[c * N + a - 1] == 777.0f);
+        if (b < N) CHECK(e2[c * N + b] == 777.0f);
+      }
+    }
+    printf("  encode %s vs scalar: max abs diff %.3g (features in [-0.5, 0.5])\n", st_simd_name(lvl), worst);
+    CHECK(worst < 1e-6);
+  }
+  for (int kind = 0; kind < 2; kind++) {
+    if (kind == 1) /* points along rays: 256 per ray, step 1/512 */
+      for (int ray = 0; ray < N / 256; ray++) {
+        float o[3] = {st_rng_f32(&r), st_rng_f32(&r), st_rng_f32(&r)}, d[3];
+        for (int k = 0; k < 3; k++) d[k] = st_rng_f32(&r) - 0.5f;
+        for (int k = 0; k < 256; k++) {
+          x[ray * 256 + k] = o[0] + k / 512.0f * d[0];
+          y[ray * 256 + k] = o[1] + k / 512.0f * d[1];
+          z[ray * 256 + k] = o[2] + k / 512.0f * d[2];
+        }
+      }
+    for (int lvl = 0; lvl <= (int)st_cpu_simd_hw(); lvl += 2) {
+      double best = 1e30;
+      for (int rep = 0; rep < 5; rep++) {
+        double t0 = now_s();
+        st_hashgrid_encode_level((st_simd_level)lvl, &g, table, x, y, z, 0, N, e1, N);
+        best = fmin(best, now_s() - t0);
+      }
+      printf("  encode 16 levels, %d %s points, 1 thread, %s: %.0f points/s\n", N,
+             kind ? "ray-ordered" : "uniform random", st_simd_name(lvl), N / best);
+    }
+  }
+  free(table);
+  free(x);
+  free(e1);
+  free(e2);
+}
