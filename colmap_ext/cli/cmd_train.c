@@ -36,7 +36,7 @@ int st_cmd_train(int argc, char **argv) {
   const char *test_list = NULL, *medium = "auto", *encoding = "auto", *loss = "auto";
   double dt_min = -1, max_time = 0, lr_init = -1, lr_final = -1, prior_weight = -1;
   int64_t max_iter = -1, num_threads = 0, seed = 0, batch = -1, ckpt_every = -1, log_every = -1, stop_at = 0;
-  int64_t occ_res = -1;
+  int64_t occ_res = -1, hash_log2 = -1;
   int resume = 0, quiet = 0, view_dep = 0;
   st_option opts[] = {
       {"workspace_path", ST_OPT_STRING, &workspace, 0, "COLMAP workspace W (images/, sparse/0)", 0},
@@ -59,6 +59,7 @@ int st_cmd_train(int argc, char **argv) {
       {"prior_weight", ST_OPT_DOUBLE, &prior_weight, 0, "transmittance prior weight (1e-4)", 0},
       {"occupancy_resolution", ST_OPT_INT, &occ_res, 0, "occupancy grid cells per axis (64)", 0},
       {"dt_min", ST_OPT_DOUBLE, &dt_min, 0, "smallest march step, normalised units (0.0034)", 0},
+      {"hash_table_log2", ST_OPT_INT, &hash_log2, 0, "log2 of the hash table rows per level (19)", 0},
       {"view_dependent", ST_OPT_BOOL, &view_dep, 0, "object colour depends on the view direction (0)", 0},
       {"checkpoint_every", ST_OPT_INT, &ckpt_every, 0, "checkpoint period in iterations (1000)", 0},
       {"log_every", ST_OPT_INT, &log_every, 0, "log/CSV period in iterations (100)", 0},
@@ -105,6 +106,7 @@ int st_cmd_train(int argc, char **argv) {
   if (occ_res > 0) tc.occ_resolution = (int)occ_res;
   tc.field.view_dependent = view_dep;
   if (dt_min > 0) tc.march.dt_min = (float)dt_min;
+  if (hash_log2 > 0) tc.field.log2_table_size = (int)hash_log2;
   tc.max_time_s = max_time;
   tc.stop_at_iteration = stop_at;
   tc.seed = (uint64_t)seed;

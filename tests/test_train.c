@@ -1,0 +1,366 @@
+/* Training on a small simulated underwater scene (seathru simulate, true
+ * PINHOLE cameras in metres): the loss falls, the held-out view reaches a
+ * PSNR floor, the medium moves towards the truth, resume is bit exact, and
+ * the CLI rejects bad input without leaving a model directory. */
+#include "colmap_ext/st_dataset.h"
+#include "colmap_ext/st_image.h"
+#include "core/st_error.h"
+#include "core/st_fs.h"
+#include "core/st_json.h"
+#include "field/st_medium_json.h"
+#include "field/st_trainer.h"
+#include "tests/st_test.h"
+
+#include <math.h>
+#include <omp.h>
+#include <stdlib.h>
+#include <string.h>
+
+static const char *scene(void) {
+  static char dir[4096];
+  if (dir[0]) return dir;
+  snprintf(dir, sizeof dir, "%s/ws", st_test_tmpdir("scene"));
+  int rc = st_test_system("%s simulate --output_path %s --num_images 8 --width 96 --height 72 --quiet 1", st_test_cli(),
+                          dir);
+  CHECK_MSG(rc == 0, "seathru simulate failed (%d)", rc);
+  return dir;
+}
+
+static int load_scene(st_dataset **ds, int load_test) {
+  const char *w = scene();
+  char sp[4200], lin[4200], tl[4200];
+  snprintf(sp, sizeof sp, "%s/sparse_gt/0", w);
+  snprintf(lin, sizeof lin, "%s/linear", w);
+  snprintf(tl, sizeof tl, "%s/test_images.txt", w);
+  st_dataset_config c;
+  st_dataset_config_default(&c);
+  c.workspace_path = w;
+  c.input_path = sp;
+  c.linear_image_path = lin;
+  c.test_image_list_path = tl;
+  c.load_test = load_test;
+  return st_dataset_load(ds, &c);
+}
+
+/* Small but real: 8 hash levels of 2^15 rows, coarse steps, 32^3 grid. */
+static void small_config(st_train_config *tc, int64_t iters) {
+  st_train_config_default(tc);
+  tc->max_iterations = iters;
+  tc->batch_rays = 512;
+  tc->sample_budget = 512 * 48;
+  tc->march.dt_min = 0.03f;
+  tc->occ_resolution = 32;
+  tc->occ_warmup = 16;
+  tc->medium = ST_MEDIUM_6;
+  tc->lr_init = 1e-2;
+  tc->lr_final = 1e-3;
+  tc->checkpoint_every = 0;
+  tc->progress = 0;
+  tc->seed = 5;
+  tc->field.n_levels = 8;
+  tc->field.log2_table_size = 15;
+  tc->field.max_resolution = 256;
+}
+
+static double view_psnr(st_trainer *t, const st_dataset *ds, size_t mi) {
+  const st_model *m = st_dataset_model(ds);
+  const st_image_rec *im = &m->images[mi];
+  const st_camera *cam = st_model_find_camera(m, im->camera_id);
+  st_view_config vc;
+  st_view_config_default(&vc);
+  vc.medium_kind = st_trainer_medium_kind(t);
+  float nr, fr;
+  st_dataset_near_far(ds, mi, &nr, &fr);
+  st_view_image v;
+  CHECK_OK(st_render_view(st_trainer_field(t), st_trainer_occupancy(t), st_dataset_get_norm(ds), cam, im, nr, fr, &vc, &v));
+  float *tgt;
+  int w, h;
+  CHECK_OK(st_dataset_image_pixels(ds, mi, &tgt, &w, &h));
+  if (!tgt || !v.rgb) return 0;
+  double se = 0;
+  size_t n = (size_t)w * h;
+  for (size_t i = 0; i < 3 * n; i++) {
+    double d = fmin(fmax(v.rgb[i], 0), 1) - tgt[i];
+    se += d * d;
+  }
+  /* depth is finite, >= 0, and present where the gt has a surface */
+  size_t nz = 0;
+  for (size_t i = 0; i < n; i++) {
+    CHECK(isfinite(v.depth[i]) && v.depth[i] >= 0);
+    nz += v.depth[i] > 0;
+  }
+  CHECK(nz > n / 4);
+  free(tgt);
+  st_view_image_free(&v);
+  return -10 * log10(se / (3.0 * n));
+}
+
+ST_TEST(train_loss_falls_and_test_view_psnr) {
+  omp_set_num_threads(2);
+  st_dataset *ds = NULL;
+  CHECK_OK(load_scene(&ds, 1));
+  if (!ds) return;
+  CHECK(st_dataset_num_test(ds) == 1 && st_dataset_num_train(ds) == 7);
+  st_train_config tc;
+  small_config(&tc, 160);
+  st_trainer *t;
+  CHECK_OK(st_trainer_create(&t, ds, &tc));
+  if (!t) return;
+  double first = 0, last = 0;
+  st_train_stats st;
+  size_t mi = st_dataset_test_image(ds, 0);
+  double psnr0 = view_psnr(t, ds, mi);
+  for (int i = 0; i < 160; i++) {
+    CHECK_OK(st_trainer_step(t, &st));
+    if (st_test_failed_now()) break;
+    if (i < 10) first += st.loss / 10;
+    if (i >= 150) last += st.loss / 10;
+  }
+  double psnr = view_psnr(t, ds, mi);
+  printf("  loss %.5f -> %.5f, test view PSNR %.2f -> %.2f dB (linear), occupancy %.3f\n", first, last, psnr0, psnr,
+         st.occ_fraction);
+  CHECK(last < 0.5 * first);
+  CHECK(psnr > psnr0 + 3);
+  CHECK(psnr > 24.0);
+  /* medium, in 1/m (the true cameras are in metres): in this budget the
+   * attenuation beta_D moves from its initial 0.1 per normalised unit
+   * (0.015 1/m here) to the right order of magnitude with the true channel
+   * order (red attenuates most); beta_B and B_inf are NOT yet recovered in
+   * 160 iterations (the object field first explains the water colour), so
+   * they are printed, not asserted. */
+  st_medium_summary ms;
+  CHECK_OK(st_trainer_medium_summary(t, &ms));
+  double s = st_dataset_get_norm(ds)->scale;
+  printf("  B_inf %.3f %.3f %.3f (gt 0.05 0.18 0.3)  beta_D %.3f %.3f %.3f (gt 0.4 0.2 0.12)  beta_B %.3f %.3f %.3f "
+         "(gt 0.3 0.16 0.1) 1/m\n",
+         ms.B_inf[0], ms.B_inf[1], ms.B_inf[2], ms.beta_D[0] * s, ms.beta_D[1] * s, ms.beta_D[2] * s,
+         ms.beta_B[0] * s, ms.beta_B[1] * s, ms.beta_B[2] * s);
+  CHECK(ms.beta_D[0] * s > 0.1 && ms.beta_D[0] * s < 1.2); /* gt 0.4 */
+  CHECK(ms.beta_D[0] > ms.beta_D[1] && ms.beta_D[0] > ms.beta_D[2]);
+  for (int k = 0; k < 3; k++) CHECK(isfinite(ms.B_inf[k]) && ms.B_inf[k] >= 0 && ms.B_inf[k] <= 1);
+  st_trainer_free(t);
+  st_dataset_free(ds);
+}
+
+static void params_of(st_trainer *t, float **out, size_t *n) {
+  st_field *f = st_trainer_field(t);
+  size_t tot = 0;
+  for (int g = 0; g < 4; g++) tot += st_field_param_count(f, g);
+  float *p = malloc(tot * sizeof *p);
+  size_t o = 0;
+  for (int g = 0; g < 4; g++) {
+    size_t c = st_field_param_count(f, g);
+    if (c) memcpy(p + o, st_field_params(f, g), c * sizeof *p);
+    o += c;
+  }
+  *out = p;
+  *n = tot;
+}
+
+ST_TEST(train_resume_is_bit_exact) {
+  omp_set_num_threads(2);
+  st_dataset *ds = NULL;
+  CHECK_OK(load_scene(&ds, 0));
+  if (!ds) return;
+  const char *dir = st_test_tmpdir("resume");
+  char ck[4200];
+  snprintf(ck, sizeof ck, "%s/field.ckpt", dir);
+  st_train_config tc;
+  small_config(&tc, 40);
+  /* straight run */
+  st_trainer *a;
+  CHECK_OK(st_trainer_create(&a, ds, &tc));
+  if (!a) return;
+  CHECK_OK(st_trainer_run(a, NULL, NULL, NULL));
+  CHECK(st_trainer_iteration(a) == 40);
+  /* killed at 24 (after one grid update), resumed by a fresh trainer */
+  tc.stop_at_iteration = 24;
+  st_trainer *b;
+  CHECK_OK(st_trainer_create(&b, ds, &tc));
+  CHECK_OK(st_trainer_run(b, ck, NULL, NULL));
+  CHECK(st_trainer_iteration(b) == 24);
+  st_trainer_free(b);
+  tc.stop_at_iteration = 0;
+  st_trainer *c;
+  CHECK_OK(st_trainer_create(&c, ds, &tc));
+  CHECK_OK(st_trainer_resume(c, ck));
+  CHECK(st_trainer_iteration(c) == 24);
+  CHECK_OK(st_trainer_run(c, ck, NULL, NULL));
+  CHECK(st_trainer_iteration(c) == 40);
+  float *pa, *pc;
+  size_t na, nc;
+  params_of(a, &pa, &na);
+  params_of(c, &pc, &nc);
+  CHECK(na == nc && na > 0);
+  size_t ndiff = 0;
+  for (size_t i = 0; i < na && i < nc; i++) ndiff += memcmp(&pa[i], &pc[i], sizeof(float)) != 0;
+  CHECK_MSG(ndiff == 0, "%zu of %zu parameters differ after resume", ndiff, na);
+  /* occupancy grids agree too */
+  st_occupancy *oa = (st_occupancy *)st_trainer_occupancy(a), *oc = (st_occupancy *)st_trainer_occupancy(c);
+  CHECK(!memcmp(st_occ_density(oa), st_occ_density(oc), st_occ_num_cells(oa) * sizeof(float)));
+  free(pa);
+  free(pc);
+  st_trainer_free(a);
+  st_trainer_free(c);
+  /* a checkpoint of other data is refused */
+  st_dataset *ds2 = NULL;
+  {
+    const char *w = scene();
+    char sp[4200];
+    snprintf(sp, sizeof sp, "%s/sparse_gt/0", w);
+    st_dataset_config dc;
+    st_dataset_config_default(&dc);
+    dc.workspace_path = w;
+    dc.input_path = sp;
+    CHECK_OK(st_dataset_load(&ds2, &dc)); /* 8-bit images, no test split: another signature */
+  }
+  if (ds2) {
+    st_trainer *d;
+    CHECK_OK(st_trainer_create(&d, ds2, &tc));
+    CHECK(st_trainer_resume(d, ck) == ST_ERR_STATE);
+    st_trainer_free(d);
+    st_dataset_free(ds2);
+  }
+  st_dataset_free(ds);
+}
+
+ST_TEST(train_lr_schedule_and_medium_rule) {
+  st_train_config c;
+  st_train_config_default(&c);
+  c.max_iterations = 10000;
+  CHECK_CLOSE(st_train_lr(&c, 0), 1e-4, 1e-9, 0);
+  CHECK_CLOSE(st_train_lr(&c, 512), exp(log(1e-2) * (1 - 0.0512) + log(1e-4) * 0.0512), 1e-9, 0);
+  CHECK_CLOSE(st_train_lr(&c, 5000), 1e-3, 1e-9, 0);
+  CHECK_CLOSE(st_train_lr(&c, 10000), 1e-4, 1e-9, 0);
+  /* the warm-up rises (until the flat top of the sine meets the decay) */
+  for (int64_t s = 1; s < 256; s++) CHECK(st_train_lr(&c, s) > st_train_lr(&c, s - 1));
+  c.max_iterations = 800; /* short run: warm-up capped at 100 steps */
+  CHECK_CLOSE(st_train_lr(&c, 100), exp(log(1e-2) * (1 - 0.125) + log(1e-4) * 0.125), 1e-9, 0);
+  c.max_iterations = 10000;
+  for (int64_t s = 513; s <= 10000; s += 97) CHECK(st_train_lr(&c, s) < st_train_lr(&c, s - 1));
+  st_medium_summary m;
+  memset(&m, 0, sizeof m);
+  CHECK(st_medium_choose(&m) == ST_MEDIUM_NONE);
+  double bd[3] = {1.3, 1.2, 0.9}, bb[3] = {0.95, 0.85, 0.7};
+  memcpy(m.beta_D, bd, sizeof bd), memcpy(m.beta_B, bb, sizeof bb);
+  CHECK(st_medium_choose(&m) == ST_MEDIUM_6);
+  memcpy(m.beta_B, bd, sizeof bd);
+  CHECK(st_medium_choose(&m) == ST_MEDIUM_3);
+  for (int k = 0; k < 3; k++) m.beta_D[k] = m.beta_B[k] = 1.2;
+  CHECK(st_medium_choose(&m) == ST_MEDIUM_1);
+  CHECK(st_medium_kind_from_name("auto") == ST_MEDIUM_AUTO && st_medium_kind_from_name("3") == 3 &&
+        st_medium_kind_from_name("x") == -2);
+}
+
+ST_TEST(medium_json_round_trip_units) {
+  const char *dir = st_test_tmpdir("medium_json");
+  char p[8400];
+  snprintf(p, sizeof p, "%s/medium.json", dir);
+  st_medium_summary s;
+  memset(&s, 0, sizeof s);
+  s.kind = 6;
+  for (int k = 0; k < 3; k++) s.beta_D[k] = 1 + k, s.beta_B[k] = 0.5 + k, s.B_inf[k] = 0.1 * (k + 1);
+  CHECK_OK(st_medium_json_write(p, &s, 0.25));
+  double med[ST_MED_NCH];
+  int kind;
+  CHECK_OK(st_medium_json_read(p, med, &kind));
+  CHECK(kind == 6);
+  for (int k = 0; k < 3; k++) {
+    CHECK_NEAR(med[ST_MED_ATTN_R + k], 0.25 * (1 + k), 1e-15);
+    CHECK_NEAR(med[ST_MED_BS_R + k], 0.25 * (0.5 + k), 1e-15);
+    CHECK_NEAR(med[ST_MED_CMED_R + k], 0.1 * (k + 1), 1e-15);
+  }
+  /* the simulator's gt/medium.json layout reads too */
+  CHECK_OK(st_medium_json_read(strcat(strcpy(p, scene()), "/gt/medium.json"), med, NULL));
+  CHECK_NEAR(med[ST_MED_ATTN_R], 0.4, 1e-12);
+}
+
+/* The CLI end to end (tiny run) and its refusals. */
+ST_TEST(train_cli_outputs_and_bad_input) {
+  const char *w = scene();
+  const char *dir = st_test_tmpdir("cli");
+  const char *cli = st_test_cli();
+  const char *small = "--max_iterations 12 --batch_rays 256 --dt_min 0.05 --occupancy_resolution 16 "
+                      "--hash_table_log2 14 --num_threads 2 --quiet 1";
+  int rc = st_test_system("%s train --workspace_path %s --input_path %s/sparse_gt/0 --linear_image_path %s/linear "
+                          "--test_image_list_path %s/test_images.txt --output_path %s/m --medium 3 %s >/dev/null",
+                          cli, w, w, w, w, dir, small);
+  CHECK(rc == 0);
+  const char *outs[] = {"field.ckpt", "medium.json", "normalization.json", "train_log.csv", "sparse/cameras.bin",
+                        "sparse/images.bin"};
+  char p[8400];
+  for (size_t i = 0; i < sizeof outs / sizeof outs[0]; i++) {
+    snprintf(p, sizeof p, "%s/m/%s", dir, outs[i]);
+    CHECK_MSG(st_path_exists(p), "missing %s", p);
+  }
+  snprintf(p, sizeof p, "%s/m/medium.json", dir);
+  double med[ST_MED_NCH];
+  int kind = -1;
+  CHECK_OK(st_medium_json_read(p, med, &kind));
+  CHECK(kind == 3);
+  for (int k = 0; k < 3; k++) CHECK_NEAR(med[ST_MED_ATTN_R + k], med[ST_MED_BS_R + k], 1e-6 * med[ST_MED_BS_R + k]);
+  /* render one view, under other water too */
+  snprintf(p, sizeof p, "%s/list.txt", dir);
+  FILE *f = fopen(p, "w");
+  fprintf(f, "img_002.png\n");
+  fclose(f);
+  rc = st_test_system("%s render --model_path %s/m --output_path %s/r --image_list_path %s --medium_path %s/gt/medium.json "
+                      "--num_threads 2 --quiet 1 >/dev/null",
+                      cli, dir, dir, p, w);
+  CHECK(rc == 0);
+  const char *sfx[] = {"medium.exr", "clean.exr", "backscatter.exr", "direct.exr", "depth.exr", "medium.png", "clean.png"};
+  for (size_t i = 0; i < 7; i++) {
+    snprintf(p, sizeof p, "%s/r/img_002.%s", dir, sfx[i]);
+    CHECK_MSG(st_path_exists(p), "missing %s", p);
+  }
+  snprintf(p, sizeof p, "%s/r/img_002.depth.exr", dir);
+  st_image_info info;
+  CHECK_OK(st_image_probe(p, &info));
+  CHECK(info.channels == 1 && info.width == 96 && info.height == 72);
+  rc = st_test_system("%s eval --model_path %s/m --workspace_path %s --test_image_list_path %s/test_images.txt --quiet 1 "
+                      "--num_threads 2 >/dev/null",
+                      cli, dir, w, w);
+  CHECK(rc == 0);
+  snprintf(p, sizeof p, "%s/m/eval.json", dir);
+  st_json_doc *doc = NULL;
+  CHECK_OK(st_json_read_file(&doc, p));
+  if (doc) {
+    double v = st_json_number(st_json_get(st_json_root(doc), "psnr"), NAN);
+    CHECK(v > 10 && v < 60);
+    CHECK(st_json_get(st_json_root(doc), "clean_psnr") && st_json_get(st_json_root(doc), "depth_absrel"));
+    st_json_doc_free(doc);
+  }
+
+  /* bad input: non-zero exit, a message, and no model directory */
+  char bad[4200];
+  snprintf(bad, sizeof bad, "%s/bad", dir);
+  CHECK(st_test_system("mkdir -p %s && cp -r %s %s/ws && rm %s/ws/images/img_003.png", bad, w, bad, bad) == 0);
+  rc = st_test_system("%s train --workspace_path %s/ws --input_path %s/ws/sparse_gt/0 --output_path %s/m1 %s 2>%s/e1",
+                      cli, bad, bad, bad, small, bad);
+  snprintf(p, sizeof p, "%s/m1", bad);
+  CHECK(rc != 0 && !st_path_exists(p));
+  CHECK(st_test_system("grep -q img_003.png %s/e1", bad) == 0);
+  /* wrong size */
+  st_image img;
+  CHECK_OK(st_image_alloc(&img, 50, 40, 3));
+  snprintf(p, sizeof p, "%s/ws/images/img_003.png", bad);
+  CHECK_OK(st_image_write_png8(p, &img));
+  st_image_free(&img);
+  rc = st_test_system("%s train --workspace_path %s/ws --input_path %s/ws/sparse_gt/0 --output_path %s/m2 %s 2>%s/e2",
+                      cli, bad, bad, bad, small, bad);
+  snprintf(p, sizeof p, "%s/m2", bad);
+  CHECK(rc != 0 && !st_path_exists(p));
+  CHECK(st_test_system("grep -q 'img_003.png.*50x40' %s/e2", bad) == 0);
+  /* NaN pose */
+  CHECK(st_test_system("cp %s/images/img_003.png %s/ws/images/ && sed -i '0,/^1 /s/^1 [^ ]*/1 nan/' "
+                       "%s/ws/sparse_gt/0/images.txt",
+                       w, bad, bad) == 0);
+  rc = st_test_system("%s train --workspace_path %s/ws --input_path %s/ws/sparse_gt/0 --output_path %s/m3 %s 2>%s/e3",
+                      cli, bad, bad, bad, small, bad);
+  snprintf(p, sizeof p, "%s/m3", bad);
+  CHECK(rc != 0 && !st_path_exists(p));
+  CHECK(st_test_system("grep -q images.txt %s/e3", bad) == 0);
+  /* bad option */
+  rc = st_test_system("%s train --workspace_path %s --output_path %s/m4 --medium 2 2>/dev/null", cli, w, bad);
+  CHECK(rc == 2);
+}
