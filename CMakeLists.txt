@@ -24,6 +24,12 @@ endif()
 if(CMAKE_BUILD_TYPE STREQUAL "Release")
   add_compile_options(-O3)
 endif()
+if(SEATHRU_FUZZ)
+  # Coverage instrumentation in every library, so the fuzzers are guided
+  # through the parsers they call; the libFuzzer main is linked into the
+  # fuzz targets only.
+  add_compile_options(-fsanitize=fuzzer-no-link)
+endif()
 if(SEATHRU_SANITIZE)
   add_compile_options(-fsanitize=address,undefined -fno-sanitize-recover=undefined -fno-omit-frame-pointer -g)
   add_link_options(-fsanitize=address,undefined)

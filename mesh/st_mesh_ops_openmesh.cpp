@@ -4,8 +4,10 @@
 // GCC 12 reports -Wmaybe-uninitialized inside OpenMesh's PropertyT::push_back
 // (a default-constructed VectorT copied into a std::vector): a false positive
 // in the library's templates, silenced for these headers' instantiations only.
+#if defined(__GNUC__) && !defined(__clang__)
 #pragma GCC diagnostic push
 #pragma GCC diagnostic ignored "-Wmaybe-uninitialized"
+#endif
 #include <OpenMesh/Core/Mesh/TriMesh_ArrayKernelT.hh>
 #include <OpenMesh/Tools/Decimater/DecimaterT.hh>
 #include <OpenMesh/Tools/Decimater/ModQuadricT.hh>
@@ -154,4 +156,6 @@ int st_mesh_manifold_stats(const st_mesh *m, size_t *boundary_edges, size_t *non
 
 }  // extern "C"
 
+#if defined(__GNUC__) && !defined(__clang__)
 #pragma GCC diagnostic pop
+#endif

@@ -5,12 +5,6 @@
 #define _GNU_SOURCE
 #include "colmap_ext/st_model.h"
 
-/* The parsers are compiled into this target (not taken from libst_colmap)
- * so that they carry libFuzzer's coverage instrumentation, which the build
- * applies to fuzz targets only; the library's copies are then never linked. */
-#include "colmap_ext/st_model.c"
-#include "colmap_ext/st_model_bin.c"
-#include "colmap_ext/st_model_txt.c"
 
 #include <stdio.h>
 #include <stdlib.h>
