@@ -8,7 +8,7 @@
 #include "core/st_error.h"
 
 #define LEAF_MAX 4
-#define STACK_MAX 64
+#define STACK_MAX 128
 
 typedef struct {
   float lo[3], hi[3];

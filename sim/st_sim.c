@@ -150,9 +150,9 @@ int st_sim_rig(const st_sim_config *cfg, const st_scene *scene, int i, st_sim_ca
     st_rng_seed(&r, cfg->seed, 0x10000u + (uint64_t)i);
     sway = 0.30 * sin(s / 0.9 + p1) + 0.02 * (2 * st_rng_f64(&r) - 1);
     heave = 0.06 * sin(s / 1.3 + p2) + 0.02 * (2 * st_rng_f64(&r) - 1);
-    yaw = (9.0 * sin(s / 1.1 + p2) + 1.5 * (2 * st_rng_f64(&r) - 1)) * DEG;
-    pitch += 2.0 * (2 * st_rng_f64(&r) - 1) * DEG;
-    roll = 2.0 * (2 * st_rng_f64(&r) - 1) * DEG;
+    yaw = (15.0 * sin(s / 0.6 + p2) + 2.0 * (2 * st_rng_f64(&r) - 1)) * DEG;
+    pitch += (5.0 * sin(s / 0.45 + p1) + 1.5 * (2 * st_rng_f64(&r) - 1)) * DEG;
+    roll = 3.0 * (2 * st_rng_f64(&r) - 1) * DEG;
   }
   double C[3] = {x0 + sway, y0 + s, ground + cfg->camera_height + heave};
   double fw[3] = {cos(pitch) * sin(yaw), cos(pitch) * cos(yaw), sin(pitch)};
@@ -458,7 +458,11 @@ int st_sim_run(const st_sim_config *cfg, const char *out_dir) {
   if ((rc = write_test_list(cfg, path))) goto out;
   if (cfg->run_colmap) {
     if (cfg->verbose) fprintf(stderr, "simulate: running COLMAP (%.2f s)\n", now_s() - t0);
-    if ((rc = st_sim_run_colmap(tmp, cfg->colmap_bin, cfg->single_camera, cfg->num_threads, cfg->verbose))) goto out;
+    double ff = cams[0].fx / (W > H ? W : H);
+    double kp[4] = {cams[0].fx, cams[0].fy, cams[0].cx, cams[0].cy};
+    if ((rc = st_sim_run_colmap(tmp, cfg->colmap_bin, cfg->single_camera, ff, cfg->colmap_known_intrinsics ? kp : NULL,
+                                cfg->num_threads, cfg->verbose)))
+      goto out;
   }
   rc = st_adir_commit(tmp, out_dir);
   if (rc == ST_OK && cfg->verbose) fprintf(stderr, "simulate: wrote %s (%.2f s)\n", out_dir, now_s() - t0);

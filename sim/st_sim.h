@@ -53,6 +53,7 @@ typedef struct {
   int jitter;            /* 1: diver-like sway/yaw/roll wobble; 0: a perfectly straight rig */
   int run_colmap;        /* 0 */
   int single_camera;     /* passed to COLMAP's ImageReader.single_camera; 1 */
+  int colmap_known_intrinsics; /* 1: give COLMAP the true focal/principal point and keep them fixed; 0 */
   const char *colmap_bin;/* NULL: $SEATHRU_COLMAP or "colmap" on PATH */
   int num_threads;       /* <= 0: OpenMP default */
   int num_points;        /* sparse_gt sample points per image (before the track filter); 64 */
@@ -92,10 +93,13 @@ int st_sim_run(const st_sim_config *cfg, const char *out_dir);
 
 /* Runs COLMAP feature_extractor / exhaustive_matcher / mapper on
  * workspace/images into workspace/sparse (database workspace/database.db,
- * log workspace/colmap.log).  Errors quote the failing step and the log's
- * last line. */
-int st_sim_run_colmap(const char *workspace, const char *colmap_bin, int single_camera, int num_threads,
-                      int verbose);
+ * log workspace/colmap.log).  focal_factor = focal / max(width, height) is
+ * passed as ImageReader.default_focal_length_factor (what EXIF would give;
+ * <= 0: COLMAP's 1.2).  known_pinhole (fx, fy, cx, cy) or NULL: when given,
+ * the camera starts from those values with k = 0 and bundle adjustment keeps
+ * them fixed.  Errors quote the failing step and the log's last line. */
+int st_sim_run_colmap(const char *workspace, const char *colmap_bin, int single_camera, double focal_factor,
+                      const double *known_pinhole, int num_threads, int verbose);
 
 #ifdef __cplusplus
 }

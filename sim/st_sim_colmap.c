@@ -55,10 +55,11 @@ static int run_step(const char *bin, char *const argv[], const char *log, const 
                       WIFSIGNALED(status) ? WTERMSIG(status) : -1, log, tail);
 }
 
-int st_sim_run_colmap(const char *ws, const char *colmap_bin, int single_camera, int num_threads, int verbose) {
+int st_sim_run_colmap(const char *ws, const char *colmap_bin, int single_camera, double focal_factor,
+                      const double *known_pinhole, int num_threads, int verbose) {
   const char *bin = colmap_bin && *colmap_bin ? colmap_bin : getenv("SEATHRU_COLMAP");
   if (!bin || !*bin) bin = "colmap";
-  char db[4096], images[4096], sparse[4096], log[4096], model0[4200], thr[32], sc[8];
+  char db[4096], images[4096], sparse[4096], log[4096], model0[4200], thr[32], sc[8], ff[64];
   if (snprintf(db, sizeof db, "%s/database.db", ws) >= (int)sizeof db ||
       snprintf(images, sizeof images, "%s/images", ws) >= (int)sizeof images ||
       snprintf(sparse, sizeof sparse, "%s/sparse", ws) >= (int)sizeof sparse ||
@@ -66,16 +67,29 @@ int st_sim_run_colmap(const char *ws, const char *colmap_bin, int single_camera,
     return st_error_set(ST_ERR_ARG, "%s: workspace path too long", ws);
   snprintf(thr, sizeof thr, "%d", num_threads > 0 ? num_threads : -1);
   snprintf(sc, sizeof sc, "%d", single_camera ? 1 : 0);
+  /* Without EXIF COLMAP starts from f = 1.2 max(w, h); for a forward-moving
+   * rig that start can converge to a wrong focal length and a bent
+   * trajectory, so pass the focal a camera's EXIF would give (still refined
+   * by bundle adjustment). */
+  snprintf(ff, sizeof ff, "%.9g", focal_factor > 0 ? focal_factor : 1.2);
   int rc = st_mkdirs(sparse);
   if (rc) return rc;
   st_remove_tree(db);
+  char params[256];
+  if (known_pinhole)
+    snprintf(params, sizeof params, "%.17g,%.17g,%.17g,0", 0.5 * (known_pinhole[0] + known_pinhole[1]),
+             known_pinhole[2], known_pinhole[3]);
   char *fe[] = {(char *)bin, "feature_extractor", "--database_path", db, "--image_path", images,
-                "--ImageReader.single_camera", sc, "--SiftExtraction.use_gpu", "0",
-                "--SiftExtraction.num_threads", thr, NULL};
+                "--ImageReader.single_camera", sc, "--ImageReader.default_focal_length_factor", ff,
+                "--SiftExtraction.use_gpu", "0", "--SiftExtraction.num_threads", thr,
+                known_pinhole ? "--ImageReader.camera_params" : NULL, params, NULL};
   char *em[] = {(char *)bin, "exhaustive_matcher", "--database_path", db, "--SiftMatching.use_gpu", "0",
                 "--SiftMatching.num_threads", thr, NULL};
+  /* Known intrinsics: SIMPLE_RADIAL (COLMAP's default model) with k = 0,
+   * held fixed in bundle adjustment. */
   char *mp[] = {(char *)bin, "mapper", "--database_path", db, "--image_path", images, "--output_path", sparse,
-                "--Mapper.num_threads", thr, NULL};
+                "--Mapper.num_threads", thr, known_pinhole ? "--Mapper.ba_refine_focal_length" : NULL, "0",
+                "--Mapper.ba_refine_extra_params", "0", "--Mapper.ba_refine_principal_point", "0", NULL};
   struct {
     char **argv;
     const char *name;

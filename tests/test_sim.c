@@ -595,6 +595,10 @@ ST_TEST(test_colmap_registers) {
   c.height = 240;
   c.run_colmap = 1;
   c.num_threads = 2;
+  /* Self-calibration from a forward-moving transect is weak (COLMAP often
+   * settles 5-20 % off in focal length and bends the path), so this test of
+   * the simulator's geometry gives COLMAP the true intrinsics. */
+  c.colmap_known_intrinsics = 1;
   char ws[4096];
   snprintf(ws, sizeof ws, "%s/ws", st_test_tmpdir("colmap"));
   CHECK_OK(st_sim_run(&c, ws));
@@ -616,8 +620,51 @@ ST_TEST(test_colmap_registers) {
   }
   st_similarity T;
   CHECK_OK(st_align_similarity(src, dst, NULL, n, &T));
-  /* Transect is 2.75 m long: centres within ~1 cm after alignment. */
-  CHECK_MSG(T.rms < 0.02, "camera centre rms after alignment %g m", T.rms);
+  /* Incremental SfM of a forward-moving transect drifts in scale (measured:
+   * 5-7 % rms of the 2.75 m path, even with the true intrinsics), so the
+   * mapper's trajectory is only checked for gross errors here ... */
+  CHECK_MSG(T.rms < 0.1 * 2.75, "camera centre rms after alignment %g m", T.rms);
+  fprintf(stderr, "  colmap: %zu/12 images registered, %zu points, centre rms %.4f m after similarity (scale %.3f)\n",
+          rec.num_images, rec.num_points, T.rms, T.s);
+  /* ... and the images' geometry is checked exactly: COLMAP triangulates its
+   * own matches from the TRUE poses and intrinsics with sub-pixel error. */
+  st_model tri_in;
+  CHECK_OK(st_model_copy(&tri_in, &gt));
+  if (st_test_failed_now()) return;
+  for (size_t i = 0; i < tri_in.num_images; i++) {
+    /* The database numbers images in extraction order; the mapper's model
+     * carries those ids. */
+    int64_t j = st_model_find_image_by_name(&rec, tri_in.images[i].name);
+    CHECK_MSG(j >= 0, "%s not registered", tri_in.images[i].name);
+    if (j >= 0) tri_in.images[i].image_id = rec.images[j].image_id;
+    free(tri_in.images[i].xy), free(tri_in.images[i].point3D_ids);
+    tri_in.images[i].xy = NULL, tri_in.images[i].point3D_ids = NULL, tri_in.images[i].num_points2D = 0;
+  }
+  for (size_t p = 0; p < tri_in.num_points; p++) free(tri_in.points[p].track);
+  free(tri_in.points);
+  tri_in.points = NULL, tri_in.num_points = 0;
+  char tin[4200], tout[4200];
+  snprintf(tin, sizeof tin, "%s/tri_in", ws);
+  snprintf(tout, sizeof tout, "%s/tri_out", ws);
+  CHECK_OK(st_model_write(&tri_in, tin, ST_MODEL_TXT));
+  CHECK_OK(st_mkdirs(tout));
+  int rc = st_test_system("QT_QPA_PLATFORM=offscreen colmap point_triangulator --database_path '%s/database.db' "
+                          "--image_path '%s/images' --input_path '%s' --output_path '%s' >'%s/tri.log' 2>&1",
+                          ws, ws, tin, tout, ws);
+  CHECK_MSG(rc == 0, "point_triangulator failed (%d)", rc);
+  st_model tri;
+  CHECK_OK(st_model_read(&tri, tout, ST_MODEL_AUTO));
+  if (!st_test_failed_now()) {
+    double e = 0;
+    for (size_t p = 0; p < tri.num_points; p++) e += tri.points[p].error;
+    e /= tri.num_points ? (double)tri.num_points : 1;
+    fprintf(stderr, "  colmap: %zu points triangulated from the true poses, mean reprojection error %.3f px\n",
+            tri.num_points, e);
+    CHECK(tri.num_points > 300);
+    CHECK_MSG(e < 0.7, "reprojection error with the true poses %g px", e);
+    st_model_free(&tri);
+  }
+  st_model_free(&tri_in);
   st_model_free(&gt);
   st_model_free(&rec);
 }

@@ -15,7 +15,7 @@ int st_cmd_simulate(int argc, char **argv) {
   int64_t num_images = cfg.num_images, width = cfg.width, height = cfg.height, seed = (int64_t)cfg.seed;
   int64_t num_threads = 0, num_points = cfg.num_points;
   double bD[3], bB[3], Bi[3];
-  int run_colmap = 0, single_camera = 1, jitter = 1, quiet = 0;
+  int run_colmap = 0, single_camera = 1, jitter = 1, quiet = 0, known = 0;
   st_option opts[] = {
       {"output_path", ST_OPT_STRING, &out, 1, "workspace to create (replaced atomically)", 0},
       {"num_images", ST_OPT_INT, &num_images, 0, "number of views along the transect (24)", 0},
@@ -37,6 +37,7 @@ int st_cmd_simulate(int argc, char **argv) {
       {"num_points", ST_OPT_INT, &num_points, 0, "sparse_gt surface samples per image (64)", 0},
       {"run_colmap", ST_OPT_BOOL, &run_colmap, 0, "also reconstruct sparse/0 with COLMAP (0)", 0},
       {"single_camera", ST_OPT_BOOL, &single_camera, 0, "COLMAP ImageReader.single_camera (1)", 0},
+      {"colmap_known_intrinsics", ST_OPT_BOOL, &known, 0, "COLMAP: fix the true focal/principal point (0)", 0},
       {"colmap_path", ST_OPT_STRING, &colmap_bin, 0, "COLMAP executable ($SEATHRU_COLMAP or colmap)", 0},
       {"num_threads", ST_OPT_INT, &num_threads, 0, "threads (0 = all cores)", 0},
       {"quiet", ST_OPT_BOOL, &quiet, 0, "no progress on stderr (0)", 0},
@@ -87,6 +88,7 @@ int st_cmd_simulate(int argc, char **argv) {
   cfg.num_points = (int)num_points;
   cfg.run_colmap = run_colmap;
   cfg.single_camera = single_camera;
+  cfg.colmap_known_intrinsics = known;
   cfg.colmap_bin = colmap_bin;
   cfg.jitter = jitter;
   cfg.verbose = !quiet;
