@@ -1,5 +1,8 @@
 #include "field/st_trainer.h"
 
+/* Iterations the medium is fitted before `--medium auto` may decide. */
+#define ST_AUTO_MIN_ITERATIONS 500
+
 #include "core/st_error.h"
 #include "core/st_fs.h"
 #include "field/st_loss.h"
@@ -59,12 +62,12 @@ void st_train_config_default(st_train_config *c) {
   c->loss = ST_LOSS_AUTO;
   c->lr_init = 1e-2;
   c->lr_final = 1e-4;
-  c->lr_warmup = 512;
+  c->lr_warmup = 100;
   c->prior_weight = 1e-4;
   c->grad_clip = 0;
   c->occ_resolution = 64;
   c->occ_update_every = 16;
-  c->occ_warmup = 256;
+  c->occ_warmup = 4;
   c->occ_decay = 0.95f;
   c->occ_threshold = 0.01f;
   c->checkpoint_every = 1000;
@@ -76,7 +79,11 @@ void st_train_config_default(st_train_config *c) {
 
 double st_train_lr(const st_train_config *c, int64_t step) {
   double T = c->max_iterations > 0 ? (double)c->max_iterations : 1.0;
-  double p = fmin(fmax((double)step / T, 0.0), 1.0);
+  return st_train_lr_progress(c, step, (double)step / T);
+}
+
+double st_train_lr_progress(const st_train_config *c, int64_t step, double progress) {
+  double p = fmin(fmax(progress, 0.0), 1.0);
   double lr = exp(log(c->lr_init) * (1.0 - p) + log(c->lr_final) * p);
   /* a short run keeps most of its steps: the warm-up is at most 1/8 of it */
   int64_t warm = c->lr_warmup < c->max_iterations / 8 ? c->lr_warmup : c->max_iterations / 8;
@@ -335,7 +342,12 @@ int st_trainer_step(st_trainer *t, st_train_stats *st) {
   if (has_med && (rc = st_medium_backward(t->field, t->ws, nr, t->d_med))) return rc;
   st_adam_config ac;
   st_adam_config_default(&ac);
-  double lr = st_train_lr(&t->cfg, t->iteration);
+  /* A time budget is a length too: the decay follows whichever of the
+   * iteration count and the wall clock is further along, so a run stopped by
+   * --max_time_s still ends at lr_final instead of mid-schedule. */
+  double progress = t->cfg.max_iterations > 0 ? (double)t->iteration / (double)t->cfg.max_iterations : 0.0;
+  if (t->cfg.max_time_s > 0) progress = fmax(progress, (t->elapsed_before + now_s() - t->t_start) / t->cfg.max_time_s);
+  double lr = st_train_lr_progress(&t->cfg, t->iteration, progress);
   ac.lr = (float)lr;
   ac.clip_norm = (float)t->cfg.grad_clip;
   rc = st_field_adam_step(t->field, &ac);
@@ -345,7 +357,8 @@ int st_trainer_step(st_trainer *t, st_train_stats *st) {
   if (rc) return rc;
   t->iteration++;
 
-  if (t->iteration >= t->cfg.occ_warmup && t->iteration % t->cfg.occ_update_every == 0) {
+  if (t->iteration == t->cfg.occ_warmup ||
+      (t->iteration > t->cfg.occ_warmup && t->iteration % t->cfg.occ_update_every == 0)) {
     if ((rc = st_occ_update(t->occ, t->field, t->ws, &t->rng[RNG_OCC], t->cfg.occ_decay, t->cfg.occ_threshold)))
       return rc;
   }
@@ -353,7 +366,12 @@ int st_trainer_step(st_trainer *t, st_train_stats *st) {
   if (t->auto_pending) {
     int64_t at = t->cfg.auto_decide_iteration > 0 ? t->cfg.auto_decide_iteration : t->cfg.max_iterations / 4;
     double el = t->elapsed_before + now_s() - t->t_start;
-    int due = t->iteration >= at || (t->cfg.max_time_s > 0 && el >= 0.25 * t->cfg.max_time_s);
+    /* A time budget may decide earlier than the iteration point, but never
+     * before the medium has been fitted for ST_AUTO_MIN_ITERATIONS: the
+     * untrained medium network outputs equal channels (its init), which the
+     * rule would read as fog. */
+    int due = t->iteration >= at ||
+              (t->cfg.max_time_s > 0 && el >= 0.25 * t->cfg.max_time_s && t->iteration >= ST_AUTO_MIN_ITERATIONS);
     if (due) {
       st_medium_summary sm;
       if ((rc = st_trainer_medium_summary(t, &sm))) return rc;
@@ -644,7 +662,14 @@ int st_trainer_run(st_trainer *t, const char *ckpt_path, FILE *csv, st_train_sta
   while (t->iteration < end) {
     double el = t->elapsed_before + now_s() - t->t_start;
     if (c->max_time_s > 0 && el >= c->max_time_s) break;
-    if ((rc = st_trainer_step(t, &st))) break;
+    if ((rc = st_trainer_step(t, &st))) {
+      if (tty) fputc('\n', stderr), tty = 0;
+      rc = st_error_wrap(rc, "training stopped at iteration %lld%s", (long long)t->iteration + 1,
+                         rc == ST_ERR_NUMERIC || rc == ST_ERR_RANGE ? " (non-finite values; the last checkpoint, if any, "
+                                                                      "is the last good state)"
+                                                                    : "");
+      break;
+    }
     rays_window += (double)st.rays;
     double now = now_s();
     if (now - t_window >= 1.0) {

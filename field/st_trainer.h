@@ -45,14 +45,14 @@ typedef struct {
   int medium;               /* ST_MEDIUM_AUTO or st_medium_kind (default auto) */
   int loss;                 /* st_loss_kind (auto: rawnerf, mse_srgb for sRGB inputs with medium none) */
   double lr_init, lr_final; /* 1e-2 -> 1e-4 */
-  int64_t lr_warmup;        /* 512 (capped at max_iterations / 8) */
+  int64_t lr_warmup;        /* 100 (capped at max_iterations / 8) */
   double prior_weight;      /* 1e-4 (eq. 24 lambda) */
   double grad_clip;         /* global-norm clip, 0: off */
   int occ_resolution;       /* 64 */
   int occ_update_every;     /* 16 */
-  int64_t occ_warmup;       /* 256: no grid updates before (all cells occupied) */
+  int64_t occ_warmup;       /* 4: first grid update (before it all cells are occupied), then every occ_update_every */
   float occ_decay, occ_threshold; /* 0.95, 0.01 */
-  int64_t auto_decide_iteration; /* medium auto: decision point, 0: max_iterations / 4 (or a quarter of max_time_s) */
+  int64_t auto_decide_iteration; /* medium auto: decision point, 0: max_iterations / 4 (or a quarter of max_time_s, after >= 500 iterations) */
   int64_t checkpoint_every; /* 1000 (and at the end) */
   int64_t log_every;        /* 100 (plain log lines when stderr is not a terminal) */
   int progress;             /* 1: progress on stderr, 0: silent */
@@ -99,6 +99,9 @@ int st_trainer_medium_kind(const st_trainer *t);
  * max_iterations / 8) steps, times the
  * log-linear decay lr_init -> lr_final at max_iterations. */
 double st_train_lr(const st_train_config *c, int64_t step);
+/* The same with the decay at a given training progress in [0,1] (the
+ * trainer uses max(step / max_iterations, elapsed / max_time_s)). */
+double st_train_lr_progress(const st_train_config *c, int64_t step, double progress);
 
 /* Medium coefficients over the training directions (normalised units, per
  * channel): mean and standard deviation of beta_D, beta_B, B_inf. */

@@ -228,6 +228,7 @@ ST_TEST(train_lr_schedule_and_medium_rule) {
   st_train_config c;
   st_train_config_default(&c);
   c.max_iterations = 10000;
+  c.lr_warmup = 512;
   CHECK_CLOSE(st_train_lr(&c, 0), 1e-4, 1e-9, 0);
   CHECK_CLOSE(st_train_lr(&c, 512), exp(log(1e-2) * (1 - 0.0512) + log(1e-4) * 0.0512), 1e-9, 0);
   CHECK_CLOSE(st_train_lr(&c, 5000), 1e-3, 1e-9, 0);
@@ -238,6 +239,9 @@ ST_TEST(train_lr_schedule_and_medium_rule) {
   CHECK_CLOSE(st_train_lr(&c, 100), exp(log(1e-2) * (1 - 0.125) + log(1e-4) * 0.125), 1e-9, 0);
   c.max_iterations = 10000;
   for (int64_t s = 513; s <= 10000; s += 97) CHECK(st_train_lr(&c, s) < st_train_lr(&c, s - 1));
+  /* progress from the wall clock: half-way in time is half-way in the decay */
+  CHECK_CLOSE(st_train_lr_progress(&c, 2000, 0.5), 1e-3, 1e-9, 0);
+  CHECK_CLOSE(st_train_lr_progress(&c, 2000, 1.5), 1e-4, 1e-9, 0);
   st_medium_summary m;
   memset(&m, 0, sizeof m);
   CHECK(st_medium_choose(&m) == ST_MEDIUM_NONE);
@@ -360,6 +364,13 @@ ST_TEST(train_cli_outputs_and_bad_input) {
   snprintf(p, sizeof p, "%s/m3", bad);
   CHECK(rc != 0 && !st_path_exists(p));
   CHECK(st_test_system("grep -q images.txt %s/e3", bad) == 0);
+  /* divergence (absurd learning rate): stops with a message, writes nothing */
+  rc = st_test_system("%s train --workspace_path %s --input_path %s/sparse_gt/0 --output_path %s/m5 %s --lr_init 1e30 "
+                      "--lr_final 1e30 2>%s/e5",
+                      cli, w, w, bad, small, bad);
+  snprintf(p, sizeof p, "%s/m5", bad);
+  CHECK(rc == 1 && !st_path_exists(p));
+  CHECK(st_test_system("grep -q 'training stopped at iteration' %s/e5", bad) == 0);
   /* bad option */
   rc = st_test_system("%s train --workspace_path %s --output_path %s/m4 --medium 2 2>/dev/null", cli, w, bad);
   CHECK(rc == 2);
