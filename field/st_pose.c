@@ -384,3 +384,379 @@ double st_pose_rotation_deg(const double qa[4], const double qb[4]) {
   double s2 = 1 - d * d;
   return 2.0 * atan2(sqrt(s2 > 0 ? s2 : 0), d) * 180.0 / M_PI;
 }
+
+/* ------------------------------------------------------------------ whole model */
+
+#include <time.h>
+
+#include "core/st_fs.h"
+
+static double st_now_seconds_(void) {
+  struct timespec ts;
+  clock_gettime(CLOCK_MONOTONIC, &ts);
+  return (double)ts.tv_sec + 1e-9 * (double)ts.tv_nsec;
+}
+
+void st_pose_refine_options_default(st_pose_refine_options *o) {
+  memset(o, 0, sizeof *o);
+  o->pixels_per_image = 2048;
+  o->max_iterations = 50;
+  o->rounds = 1;
+  o->refine_intrinsics = 0;
+  o->photometric_weight = 1.0;
+  o->reprojection_weight = 1.0;
+  o->huber = 0.05;
+  o->cauchy_px = 1.0;
+  o->min_gain = 0.01;
+  o->rawnerf = 1;
+  o->num_threads = 0;
+  o->seed = 0;
+  o->verbose = 0;
+  st_march_config_default(&o->march);
+}
+
+void st_pose_report_free(st_pose_report *r) {
+  if (!r) return;
+  free(r->images);
+  r->images = NULL;
+  r->num_images = 0;
+}
+
+/* RMS of the unweighted linear residual of the last evaluation. */
+static double last_rms(const st_pose_problem *p) {
+  if (!p || !p->n) return 0.0;
+  double s = 0;
+  for (size_t c = 0; c < 3; c++)
+    for (size_t i = 0; i < p->n; i++) {
+      double d = (double)p->rgb[c * p->n + i] - p->target[c * p->n + i];
+      s += d * d;
+    }
+  return sqrt(s / (3.0 * (double)p->n));
+}
+
+static int photo_eval(st_pose_problem *p, const double q[4], const double t[3], double *cost, double *rms) {
+  *cost = 0, *rms = 0;
+  if (!p || !p->n) return ST_OK;
+  double *r = malloc(3 * p->n * sizeof(double));
+  if (!r) return st_error_set(ST_ERR_NOMEM, "pose refinement: out of memory");
+  int rc = st_pose_residuals(p, q, t, r, NULL, NULL);
+  if (!rc) {
+    for (size_t k = 0; k < 3 * p->n; k++) *cost += r[k] * r[k];
+    *rms = last_rms(p);
+  }
+  free(r);
+  return rc;
+}
+
+/* Reprojection RMSE (px) of image i's observations; *count observations. */
+static double reproj_rmse(const st_model *m, size_t i, const double *q, const double *t, const double *xyz,
+                          const int64_t *point_index, const st_camera *cams, size_t *count) {
+  const st_image_rec *im = &m->images[i];
+  const st_camera *cam = NULL;
+  for (size_t c = 0; c < m->num_cameras; c++)
+    if (cams[c].camera_id == im->camera_id) cam = &cams[c];
+  double R[9], s = 0;
+  size_t n = 0;
+  st_quat_to_rotmat(q, R);
+  for (uint64_t k = 0; k < im->num_points2D && cam; k++) {
+    if (im->point3D_ids[k] == ST_INVALID_POINT3D_ID) continue;
+    int64_t pi = point_index[k];
+    if (pi < 0) continue;
+    const double *X = xyz + 3 * pi;
+    double xc[3], uv[2];
+    mat_vec(R, X, xc);
+    for (int a = 0; a < 3; a++) xc[a] += t[a];
+    if (st_camera_project(cam, xc, uv) != ST_OK) continue;
+    double du = uv[0] - im->xy[2 * k], dv = uv[1] - im->xy[2 * k + 1];
+    s += du * du + dv * dv;
+    n++;
+  }
+  st_error_clear();
+  *count = n;
+  return n ? sqrt(s / (double)n) : 0.0;
+}
+
+static int cmp_u64(const void *a, const void *b) {
+  uint64_t x = *(const uint64_t *)a, y = *(const uint64_t *)b;
+  return x < y ? -1 : x > y;
+}
+
+int st_pose_refine_model(const st_field *f, const st_occupancy *occ, const st_dataset *ds, st_model *model,
+                         const st_pose_refine_options *o, st_pose_report *rep) {
+  memset(rep, 0, sizeof *rep);
+  const st_model *dm = st_dataset_model(ds);
+  const size_t N = model->num_images, NP = model->num_points;
+  if (dm->num_images != N)
+    return st_error_set(ST_ERR_ARG, "pose refinement: model has %zu images, dataset %zu", N, dm->num_images);
+  if (N == 0) return st_error_set(ST_ERR_ARG, "pose refinement: no images");
+  const st_scene_norm *norm = st_dataset_get_norm(ds);
+  double t0 = st_now_seconds_();
+  int rc = ST_OK;
+  st_pose_problem **P = calloc(N, sizeof *P);
+  double *q = malloc(4 * N * sizeof(double)), *t = malloc(3 * N * sizeof(double));
+  double *q0 = malloc(4 * N * sizeof(double)), *t0v = malloc(3 * N * sizeof(double));
+  double *xyz = malloc(3 * (NP ? NP : 1) * sizeof(double));
+  st_camera *cams = malloc((model->num_cameras ? model->num_cameras : 1) * sizeof(st_camera));
+  int64_t **pidx = calloc(N, sizeof *pidx);
+  uint64_t *ids = malloc(2 * (NP ? NP : 1) * sizeof(uint64_t));
+  rep->images = calloc(N, sizeof *rep->images);
+  rep->num_images = N;
+  float *buf = NULL;
+  double *uv = NULL;
+  st_ba *ba = NULL;
+  if (!P || !q || !t || !q0 || !t0v || !xyz || !cams || !pidx || !ids || !rep->images) {
+    rc = st_error_set(ST_ERR_NOMEM, "pose refinement: out of memory");
+    goto done;
+  }
+  memcpy(cams, model->cameras, model->num_cameras * sizeof(st_camera));
+  for (size_t i = 0; i < N; i++) {
+    memcpy(q + 4 * i, model->images[i].qvec, 4 * sizeof(double));
+    memcpy(t + 3 * i, model->images[i].tvec, 3 * sizeof(double));
+  }
+  memcpy(q0, q, 4 * N * sizeof(double));
+  memcpy(t0v, t, 3 * N * sizeof(double));
+  for (size_t k = 0; k < NP; k++) {
+    memcpy(xyz + 3 * k, model->points[k].xyz, 3 * sizeof(double));
+    ids[2 * k] = model->points[k].point3D_id, ids[2 * k + 1] = k;
+  }
+  qsort(ids, NP, 2 * sizeof(uint64_t), cmp_u64);
+  /* observation -> point index */
+  for (size_t i = 0; i < N; i++) {
+    const st_image_rec *im = &model->images[i];
+    pidx[i] = malloc((im->num_points2D ? im->num_points2D : 1) * sizeof(int64_t));
+    if (!pidx[i]) {
+      rc = st_error_set(ST_ERR_NOMEM, "pose refinement: out of memory");
+      goto done;
+    }
+    for (uint64_t k = 0; k < im->num_points2D; k++) {
+      pidx[i][k] = -1;
+      uint64_t id = im->point3D_ids[k];
+      if (id == ST_INVALID_POINT3D_ID) continue;
+      size_t lo = 0, hi = NP;
+      while (lo < hi) {
+        size_t mid = (lo + hi) / 2;
+        if (ids[2 * mid] < id) lo = mid + 1; else hi = mid;
+      }
+      if (lo < NP && ids[2 * lo] == id) pidx[i][k] = (int64_t)ids[2 * lo + 1];
+    }
+  }
+  /* photometric problems: pixels drawn once per training view */
+  const double wr = o->reprojection_weight > 0 ? o->reprojection_weight : 1.0;
+  const double wp = o->photometric_weight / wr; /* Ceres' minimiser is invariant to a global cost scale */
+  const size_t npix = o->pixels_per_image > 0 ? (size_t)o->pixels_per_image : 1;
+  buf = malloc(3 * npix * sizeof(float));
+  uv = malloc(2 * npix * sizeof(double));
+  if (!buf || !uv) {
+    rc = st_error_set(ST_ERR_NOMEM, "pose refinement: out of memory");
+    goto done;
+  }
+  st_pose_options po;
+  st_pose_options_default(&po);
+  po.weight = wp;
+  po.rawnerf = o->rawnerf;
+  po.march = o->march;
+  po.march.jitter = 0;
+  for (size_t i = 0; i < N; i++) {
+    st_pose_image_report *ir = &rep->images[i];
+    const st_image_rec *im = &model->images[i];
+    ir->image_id = im->image_id;
+    snprintf(ir->name, sizeof ir->name, "%s", im->name);
+    if (o->photometric_weight <= 0 || st_dataset_is_test(ds, i)) continue;
+    float *pix = NULL;
+    int w = 0, h = 0;
+    if (st_dataset_image_pixels(ds, i, &pix, &w, &h) != ST_OK) {
+      st_error_clear();
+      continue;
+    }
+    const st_camera *cam = st_model_find_camera(dm, im->camera_id);
+    st_rng rng;
+    st_rng_seed(&rng, o->seed, 1000 + i);
+    size_t wh = (size_t)w * (size_t)h;
+    for (size_t k = 0; k < npix; k++) {
+      uint32_t id = (uint32_t)(((uint64_t)st_rng_u32(&rng) * wh) >> 32);
+      uint32_t x = id % (uint32_t)w, y = id / (uint32_t)w;
+      uv[2 * k] = x + 0.5, uv[2 * k + 1] = y + 0.5;
+      for (int c = 0; c < 3; c++) buf[(size_t)c * npix + k] = pix[(size_t)c * wh + id];
+    }
+    free(pix);
+    float nearv, farv;
+    st_dataset_near_far(ds, i, &nearv, &farv);
+    if ((rc = st_pose_problem_create(&P[i], f, occ, norm, cam, npix, uv, buf, nearv, farv, &po))) goto done;
+    ir->photometric = 1;
+    ir->pixels = P[i]->n;
+  }
+  /* before */
+  for (size_t i = 0; i < N; i++) {
+    double c, r;
+    if (P[i]) {
+      if ((rc = photo_eval(P[i], q + 4 * i, t + 3 * i, &c, &r))) goto done;
+      rep->photo_cost_before += c;
+      rep->images[i].photo_before = r;
+    }
+    rep->images[i].reproj_rmse_before =
+        reproj_rmse(model, i, q + 4 * i, t + 3 * i, xyz, pidx[i], cams, &rep->images[i].observations);
+  }
+  for (int round = 0; round < (o->rounds > 0 ? o->rounds : 1); round++) {
+    if ((rc = st_ba_create(&ba, N, q, t))) goto done;
+    for (size_t i = 0; i < N; i++)
+      if (P[i] && (rc = st_pose_add_to_ba(P[i], ba, i, 1, o->huber * sqrt(wp)))) goto done;
+    if (o->reprojection_weight > 0) {
+      for (size_t i = 0; i < N; i++) {
+        const st_image_rec *im = &model->images[i];
+        st_camera *cam = NULL;
+        for (size_t c = 0; c < model->num_cameras; c++)
+          if (cams[c].camera_id == im->camera_id) cam = &cams[c];
+        if (!cam) continue;
+        for (uint64_t k = 0; k < im->num_points2D; k++) {
+          if (pidx[i][k] < 0) continue;
+          if ((rc = st_ba_add_reprojection(ba, i, cam, xyz + 3 * pidx[i][k], im->xy + 2 * k, o->cauchy_px))) goto done;
+        }
+      }
+      if (o->refine_intrinsics)
+        for (size_t c = 0; c < model->num_cameras; c++)
+          if ((rc = st_ba_refine_intrinsics(ba, &cams[c]))) goto done;
+      /* without photometric terms nothing else fixes the scale: hold the points */
+      if (o->photometric_weight <= 0) st_ba_set_points_constant(ba, 1);
+    }
+    st_ba_set_pose_constant(ba, 0);
+    rep->images[0].fixed = 1;
+    st_ba_options bo;
+    st_ba_options_default(&bo);
+    bo.max_iterations = o->max_iterations;
+    bo.num_threads = o->num_threads;
+    bo.verbose = o->verbose;
+    st_ba_summary sum;
+    if ((rc = st_ba_solve(ba, &bo, &sum))) goto done;
+    st_ba_free(ba);
+    ba = NULL;
+    rep->rounds_run = round + 1;
+    rep->iterations += sum.iterations;
+    double after = 0;
+    for (size_t i = 0; i < N; i++) {
+      double c, r;
+      if (P[i]) {
+        if ((rc = photo_eval(P[i], q + 4 * i, t + 3 * i, &c, &r))) goto done;
+        after += c;
+      }
+    }
+    if (o->verbose) fprintf(stderr, "pose refinement round %d: photometric cost %.6g -> %.6g (%s)\n", round + 1,
+                            rep->photo_cost_before, after, sum.message);
+    if (round == 0) {
+      rep->gain = rep->photo_cost_before > 0 ? (rep->photo_cost_before - after) / rep->photo_cost_before : 0.0;
+      int any_photo = 0;
+      for (size_t i = 0; i < N; i++) any_photo |= P[i] != NULL;
+      if (any_photo && rep->gain < o->min_gain) {
+        rep->skipped = 1;
+        snprintf(rep->message, sizeof rep->message,
+                 "skipped: the first round lowered the photometric cost by %.3g%% (< %.3g%%); input poses kept",
+                 100 * rep->gain, 100 * o->min_gain);
+        memcpy(q, q0, 4 * N * sizeof(double));
+        memcpy(t, t0v, 3 * N * sizeof(double));
+        for (size_t k = 0; k < NP; k++) memcpy(xyz + 3 * k, model->points[k].xyz, 3 * sizeof(double));
+        memcpy(cams, model->cameras, model->num_cameras * sizeof(st_camera));
+        break;
+      }
+    }
+  }
+  /* after */
+  for (size_t i = 0; i < N; i++) {
+    st_pose_image_report *ir = &rep->images[i];
+    double c = 0, r = 0;
+    if (P[i]) {
+      if ((rc = photo_eval(P[i], q + 4 * i, t + 3 * i, &c, &r))) goto done;
+      rep->photo_cost_after += c;
+      ir->photo_after = r;
+    }
+    size_t cnt;
+    ir->reproj_rmse_after = reproj_rmse(model, i, q + 4 * i, t + 3 * i, xyz, pidx[i], cams, &cnt);
+    ir->rot_change_deg = st_pose_rotation_deg(q0 + 4 * i, q + 4 * i);
+    double Ca[3], Cb[3], Ra[9], Rb[9];
+    st_quat_to_rotmat(q0 + 4 * i, Ra);
+    st_quat_to_rotmat(q + 4 * i, Rb);
+    matT_vec(Ra, t0v + 3 * i, Ca);
+    matT_vec(Rb, t + 3 * i, Cb);
+    ir->center_change = sqrt((Ca[0] - Cb[0]) * (Ca[0] - Cb[0]) + (Ca[1] - Cb[1]) * (Ca[1] - Cb[1]) +
+                             (Ca[2] - Cb[2]) * (Ca[2] - Cb[2]));
+  }
+  if (!rep->skipped) {
+    for (size_t i = 0; i < N; i++) {
+      double *qq = q + 4 * i, n = sqrt(qq[0] * qq[0] + qq[1] * qq[1] + qq[2] * qq[2] + qq[3] * qq[3]);
+      for (int k = 0; k < 4; k++) model->images[i].qvec[k] = qq[k] / n;
+      memcpy(model->images[i].tvec, t + 3 * i, 3 * sizeof(double));
+    }
+    for (size_t k = 0; k < NP; k++) memcpy(model->points[k].xyz, xyz + 3 * k, 3 * sizeof(double));
+    memcpy(model->cameras, cams, model->num_cameras * sizeof(st_camera));
+    snprintf(rep->message, sizeof rep->message, "refined: photometric cost %.6g -> %.6g (gain %.3g%%)",
+             rep->photo_cost_before, rep->photo_cost_after, 100 * rep->gain);
+  }
+  rep->seconds = st_now_seconds_() - t0;
+done:
+  st_ba_free(ba);
+  if (P)
+    for (size_t i = 0; i < N; i++) st_pose_problem_free(P[i]);
+  if (pidx)
+    for (size_t i = 0; i < N; i++) free(pidx[i]);
+  free(P), free(q), free(t), free(q0), free(t0v), free(xyz), free(cams), free(pidx), free(ids), free(buf), free(uv);
+  if (rc) st_pose_report_free(rep);
+  return rc;
+}
+
+static void json_str(FILE *fp, const char *s) {
+  fputc('"', fp);
+  for (; *s; s++) {
+    unsigned char c = (unsigned char)*s;
+    if (c == '"' || c == '\\')
+      fprintf(fp, "\\%c", c);
+    else if (c < 0x20)
+      fprintf(fp, "\\u%04x", c);
+    else
+      fputc(c, fp);
+  }
+  fputc('"', fp);
+}
+
+int st_pose_report_write_json(const st_pose_report *r, const char *path) {
+  st_afile *af = NULL;
+  int rc = st_afile_open(&af, path);
+  if (rc) return rc;
+  FILE *fp = st_afile_fp(af);
+  fprintf(fp, "{\n  \"skipped\": %s,\n  \"message\": ", r->skipped ? "true" : "false");
+  json_str(fp, r->message);
+  fprintf(fp, ",\n");
+  fprintf(fp, "  \"photometric_cost_before\": %.9g,\n  \"photometric_cost_after\": %.9g,\n  \"gain\": %.9g,\n",
+          r->photo_cost_before, r->photo_cost_after, r->gain);
+  fprintf(fp, "  \"rounds\": %d,\n  \"iterations\": %d,\n  \"seconds\": %.3f,\n  \"images\": [\n", r->rounds_run,
+          r->iterations, r->seconds);
+  for (size_t i = 0; i < r->num_images; i++) {
+    const st_pose_image_report *e = &r->images[i];
+    fprintf(fp, "    {\"image_id\": %u, \"name\": ", e->image_id);
+    json_str(fp, e->name);
+    fprintf(fp, ", ");
+    fprintf(fp,
+            "\"photometric\": %s, \"fixed\": %s, \"pixels\": %zu, "
+            "\"photometric_rms_before\": %.9g, \"photometric_rms_after\": %.9g, \"reprojection_rmse_before\": %.9g, "
+            "\"reprojection_rmse_after\": %.9g, \"observations\": %zu, \"rotation_change_deg\": %.9g, "
+            "\"center_change\": %.9g}%s\n",
+            e->photometric ? "true" : "false", e->fixed ? "true" : "false", e->pixels,
+            e->photo_before, e->photo_after, e->reproj_rmse_before, e->reproj_rmse_after, e->observations,
+            e->rot_change_deg, e->center_change, i + 1 < r->num_images ? "," : "");
+  }
+  fprintf(fp, "  ]\n}\n");
+  return st_afile_commit(af);
+}
+
+int st_pose_report_write_csv(const st_pose_report *r, const char *path) {
+  st_afile *af = NULL;
+  int rc = st_afile_open(&af, path);
+  if (rc) return rc;
+  FILE *fp = st_afile_fp(af);
+  fprintf(fp, "image_id,name,photometric,fixed,pixels,photometric_rms_before,photometric_rms_after,"
+              "reprojection_rmse_before,reprojection_rmse_after,observations,rotation_change_deg,center_change\n");
+  for (size_t i = 0; i < r->num_images; i++) {
+    const st_pose_image_report *e = &r->images[i];
+    fprintf(fp, "%u,%s,%d,%d,%zu,%.9g,%.9g,%.9g,%.9g,%zu,%.9g,%.9g\n", e->image_id, e->name, e->photometric,
+            e->fixed, e->pixels, e->photo_before, e->photo_after, e->reproj_rmse_before, e->reproj_rmse_after,
+            e->observations, e->rot_change_deg, e->center_change);
+  }
+  return st_afile_commit(af);
+}

@@ -54,7 +54,7 @@ static void quat_from_axis_angle(const double axis[3], double ang, double q[4]) 
   for (int k = 0; k < 3; k++) q[k + 1] = sin(ang / 2) * axis[k] / n;
 }
 
-static inline void qmul(const double a[4], const double b[4], double o[4]) {
+static void qmul(const double a[4], const double b[4], double o[4]) {
   o[0] = a[0] * b[0] - a[1] * b[1] - a[2] * b[2] - a[3] * b[3];
   o[1] = a[0] * b[1] + a[1] * b[0] + a[2] * b[3] - a[3] * b[2];
   o[2] = a[0] * b[2] - a[1] * b[3] + a[2] * b[0] + a[3] * b[1];
@@ -163,4 +163,177 @@ ST_TEST(jacobian_vs_numeric) {
   check_jacobian(1, ST_MEDIUM_6, 1);
   check_jacobian(0, ST_MEDIUM_NONE, 1);
   check_jacobian(1, ST_MEDIUM_3, 0);
+}
+
+/* ---- refinement on a scene whose true poses are known exactly ----
+ * The "scene" is a frozen field (a volumetric cloud with structure at every
+ * hash level) and its targets are the field's own renders at the true poses,
+ * so the truth is a zero of the photometric cost: refinement from the truth
+ * must stay there and refinement from a perturbed pose must come back. */
+
+typedef struct {
+  st_field *f;
+  st_occupancy *occ;
+  st_scene_norm norm;
+  st_camera cam;
+  int nimg;
+  double qt[4 * 4], tt[3 * 4]; /* true world-to-camera poses */
+  st_pose_problem *P[4];
+} scene;
+
+/* camera at C looking at the origin (COLMAP: x right, y down, z forward) */
+static void look_at(const double C[3], double q[4], double t[3]) {
+  double z[3] = {-C[0], -C[1], -C[2]}, up[3] = {0, 0, 1}, x[3], y[3];
+  double n = sqrt(z[0] * z[0] + z[1] * z[1] + z[2] * z[2]);
+  for (int k = 0; k < 3; k++) z[k] /= n;
+  x[0] = z[1] * up[2] - z[2] * up[1], x[1] = z[2] * up[0] - z[0] * up[2], x[2] = z[0] * up[1] - z[1] * up[0];
+  n = sqrt(x[0] * x[0] + x[1] * x[1] + x[2] * x[2]);
+  for (int k = 0; k < 3; k++) x[k] /= n;
+  y[0] = z[1] * x[2] - z[2] * x[1], y[1] = z[2] * x[0] - z[0] * x[2], y[2] = z[0] * x[1] - z[1] * x[0];
+  double R[9] = {x[0], x[1], x[2], y[0], y[1], y[2], z[0], z[1], z[2]};
+  st_rotmat_to_quat(R, q);
+  for (int k = 0; k < 3; k++) t[k] = -(R[3 * k] * C[0] + R[3 * k + 1] * C[1] + R[3 * k + 2] * C[2]);
+}
+
+static void camera_center(const double q[4], const double t[3], double C[3]) {
+  double R[9];
+  st_quat_to_rotmat(q, R);
+  for (int k = 0; k < 3; k++) C[k] = -(R[k] * t[0] + R[3 + k] * t[1] + R[6 + k] * t[2]);
+}
+
+static int scene_init(scene *S, int npix, float noise) {
+  memset(S, 0, sizeof *S);
+  S->f = make_field(0, ST_MEDIUM_6, 21);
+  CHECK_OK(st_occ_create(&S->occ, 16));
+  if (!S->f || !S->occ) return 0;
+  /* contrast: a textured cloud (colour MLP x2.5, density MLP x1.6) so
+   * every pose direction changes the render */
+  {
+    float *p2 = st_field_params(S->f, 2), *p1 = st_field_params(S->f, 1);
+    size_t n2 = st_field_param_count(S->f, 2), n1 = st_field_param_count(S->f, 1);
+    for (size_t k = 0; k < n2; k++) p2[k] *= 2.5f;
+    for (size_t k = 0; k < n1; k++) p1[k] *= 1.6f;
+  }
+  S->norm.scale = 1.0;
+  S->norm.R[0] = S->norm.R[4] = S->norm.R[8] = 1.0;
+  pinhole(&S->cam, 64, 48, 48);
+  S->nimg = 3;
+  for (int i = 0; i < S->nimg; i++) {
+    double a = 0.5 * i, C[3] = {1.6 * cos(a), 1.6 * sin(a), 0.3};
+    look_at(C, S->qt + 4 * i, S->tt + 3 * i);
+  }
+  st_pose_options po;
+  st_pose_options_default(&po);
+  po.rawnerf = 0;
+  double *uv = malloc(2 * npix * sizeof(double)), *r = malloc(3 * npix * sizeof(double));
+  float *tg = malloc(3 * npix * sizeof(float));
+  st_rng rng;
+  st_rng_seed(&rng, 9, 9);
+  for (int i = 0; i < S->nimg; i++) {
+    for (int k = 0; k < npix; k++) {
+      uv[2 * k] = 64 * st_rng_f32(&rng), uv[2 * k + 1] = 48 * st_rng_f32(&rng);
+      for (int c = 0; c < 3; c++) tg[c * npix + k] = 0.0f;
+    }
+    /* targets: the render at the true pose (residual against 0 = rgb) */
+    st_pose_problem *p0 = NULL;
+    CHECK_OK(st_pose_problem_create(&p0, S->f, S->occ, &S->norm, &S->cam, npix, uv, tg, 0.05f, 4.0f, &po));
+    CHECK_OK(st_pose_residuals(p0, S->qt + 4 * i, S->tt + 3 * i, r, NULL, NULL));
+    for (int k = 0; k < npix; k++)
+      for (int c = 0; c < 3; c++) tg[c * npix + k] = (float)r[3 * k + c] + noise * (2 * st_rng_f32(&rng) - 1);
+    st_pose_problem_free(p0);
+    CHECK_OK(st_pose_problem_create(&S->P[i], S->f, S->occ, &S->norm, &S->cam, npix, uv, tg, 0.05f, 4.0f, &po));
+  }
+  free(uv), free(r), free(tg);
+  return 1;
+}
+
+static void scene_free(scene *S) {
+  for (int i = 0; i < S->nimg; i++) st_pose_problem_free(S->P[i]);
+  st_occ_free(S->occ);
+  st_field_free(S->f);
+}
+
+/* Solves with pose 0 held; returns the largest rotation (deg) and centre
+ * error over the free poses after the solve in *rot / *cen. */
+static void scene_solve(scene *S, double *q, double *t, double *rot, double *cen) {
+  st_ba *ba = NULL;
+  CHECK_OK(st_ba_create(&ba, (size_t)S->nimg, q, t));
+  if (!ba) return;
+  for (int i = 0; i < S->nimg; i++) CHECK_OK(st_pose_add_to_ba(S->P[i], ba, (size_t)i, 1, 0.05));
+  st_ba_set_pose_constant(ba, 0);
+  st_ba_options o;
+  st_ba_options_default(&o);
+  o.max_iterations = 20;
+  o.num_threads = 1;
+  o.verbose = getenv("ST_POSE_VERBOSE") != NULL;
+  st_ba_summary s;
+  CHECK_OK(st_ba_solve(ba, &o, &s));
+  CHECK(s.usable);
+  st_ba_free(ba);
+  *rot = *cen = 0;
+  for (int i = 1; i < S->nimg; i++) {
+    double Ca[3], Cb[3];
+    camera_center(q + 4 * i, t + 3 * i, Ca);
+    camera_center(S->qt + 4 * i, S->tt + 3 * i, Cb);
+    double d = sqrt((Ca[0] - Cb[0]) * (Ca[0] - Cb[0]) + (Ca[1] - Cb[1]) * (Ca[1] - Cb[1]) +
+                    (Ca[2] - Cb[2]) * (Ca[2] - Cb[2]));
+    *rot = fmax(*rot, st_pose_rotation_deg(q + 4 * i, S->qt + 4 * i));
+    *cen = fmax(*cen, d);
+  }
+}
+
+ST_TEST(true_poses_stay_put) {
+  scene S;
+  /* sensor-like noise (+-0.005 uniform) on the targets: the truth is no
+   * longer an exact zero of the cost, so the solver has a gradient to follow */
+  if (!scene_init(&S, 200, 0.005f)) return;
+  double q[16], t[12], rot, cen;
+  memcpy(q, S.qt, sizeof q), memcpy(t, S.tt, sizeof t);
+  scene_solve(&S, q, t, &rot, &cen);
+  printf("  from the truth (noise +-0.005): largest change %.3g deg, %.3g units (scene extent ~3.2)\n", rot, cen);
+  /* bound: 0.1 degree and 1e-3 normalised units (3e-4 of the extent);
+   * observed 0.04 deg / 2.7e-4 (the noise-limited optimum) */
+  CHECK(rot < 0.1);
+  CHECK(cen < 1e-3);
+  CHECK(rot > 0); /* it did move: the noise is felt */
+  scene_free(&S);
+}
+
+ST_TEST(perturbed_pose_comes_back) {
+  scene S;
+  if (!scene_init(&S, 200, 0.005f)) return;
+  double q[16], t[12], rot0 = 0, cen0 = 0, rot, cen;
+  memcpy(q, S.qt, sizeof q), memcpy(t, S.tt, sizeof t);
+  /* 1 degree about a random axis and 2% of the extent (3.2) off the centre */
+  st_rng r;
+  st_rng_seed(&r, 5, 5);
+  for (int i = 1; i < S.nimg; i++) {
+    double ax[3], dq[4], qn[4], C[3], R[9], dc[3];
+    for (int k = 0; k < 3; k++) ax[k] = st_rng_f32(&r) - 0.5;
+    quat_from_axis_angle(ax, M_PI / 180.0, dq);
+    qmul(dq, q + 4 * i, qn);
+    camera_center(q + 4 * i, t + 3 * i, C);
+    for (int k = 0; k < 3; k++) dc[k] = st_rng_f32(&r) - 0.5;
+    double n = sqrt(dc[0] * dc[0] + dc[1] * dc[1] + dc[2] * dc[2]);
+    for (int k = 0; k < 3; k++) C[k] += 0.02 * 3.2 * dc[k] / n;
+    memcpy(q + 4 * i, qn, sizeof qn);
+    st_quat_to_rotmat(qn, R);
+    for (int k = 0; k < 3; k++) t[3 * i + k] = -(R[3 * k] * C[0] + R[3 * k + 1] * C[1] + R[3 * k + 2] * C[2]);
+    rot0 = fmax(rot0, st_pose_rotation_deg(q + 4 * i, S.qt + 4 * i));
+    double Ct[3];
+    camera_center(S.qt + 4 * i, S.tt + 3 * i, Ct);
+    camera_center(q + 4 * i, t + 3 * i, C);
+    cen0 = fmax(cen0, sqrt((C[0] - Ct[0]) * (C[0] - Ct[0]) + (C[1] - Ct[1]) * (C[1] - Ct[1]) +
+                           (C[2] - Ct[2]) * (C[2] - Ct[2])));
+  }
+  CHECK_NEAR(rot0, 1.0, 1e-6);
+  CHECK_NEAR(cen0, 0.064, 1e-6);
+  scene_solve(&S, q, t, &rot, &cen);
+  printf("  perturbed %.3g deg / %.3g units -> %.3g deg / %.3g units\n", rot0, cen0, rot, cen);
+  /* stated factor: at least 10x closer in both (observed ~24x in angle,
+   * ~200x in position: it lands on the same noise-limited optimum as the
+   * stay-put run) */
+  CHECK(rot < rot0 / 10);
+  CHECK(cen < cen0 / 10);
+  scene_free(&S);
 }
