@@ -476,6 +476,49 @@ ST_TEST(depth_cli_on_trained_field) {
   fprintf(stderr, "  trained field (%d it) vs gt: AbsRel %.4f, coverage %.4f of %zu surface px, open water invalid "
                   "%.4f of %zu px\n",
           TRAIN_ITERS, ev.absrel, ev.coverage, ev.gt_surf, ev.water_invalid, ev.gt_water);
+  /* `seathru render --depth_formats` writes the same encodings for any poses */
+  rc = st_test_system("'%s' render --model_path '%s' --output_path '%s/render' --image_list_path '%s' "
+                      "--depth_formats tiff,png16 --quiet 1 > '%s/render.log' 2>&1",
+                      cli, model, root, list, root);
+  CHECK_MSG(rc == 0, "render failed (%d), see %s/render.log", rc, root);
+  if (rc == 0) {
+    st_image ex, tf, pn;
+    double step = -1;
+    snprintf(p, sizeof p, "%s/render/img_003.depth.exr", root);
+    CHECK_OK(load1(p, &ex));
+    snprintf(p, sizeof p, "%s/render/img_003.depth.tiff", root);
+    CHECK_OK(load1(p, &tf));
+    snprintf(p, sizeof p, "%s/render/img_003.depth.png", root);
+    CHECK_OK(load1(p, &pn));
+    snprintf(p, sizeof p, "%s/render/img_003.depth.png.json", root);
+    st_json_doc *side = NULL;
+    if (st_json_read_file(&side, p) == ST_OK) {
+      step = st_json_number(st_json_get(st_json_root(side), "png16_step"), -1);
+      st_json_doc_free(side);
+    }
+    CHECK(step > 0);
+    if (!st_test_failed_now() && ex.width == tf.width && ex.width == pn.width && ex.height == pn.height) {
+      double worst = 0;
+      int same = 1;
+      for (int64_t k = 0; k < ex.width * ex.height; k++) {
+        same &= ex.pixels[k] == tf.pixels[k];
+        long code = lrintf(pn.pixels[k] * 65535.0f);
+        if ((code == 0) != !(ex.pixels[k] > 0)) same = 0;
+        if (ex.pixels[k] > 0) worst = fmax(worst, fabs(code * step - ex.pixels[k]) / step);
+      }
+      CHECK(same);
+      CHECK(worst <= 0.5 + 1e-3);
+    } else {
+      CHECK(!"render depth files differ in size");
+    }
+    st_image_free(&ex), st_image_free(&tf), st_image_free(&pn);
+  }
+  rc = st_test_system("'%s' render --model_path '%s' --output_path '%s/render2' --depth_formats jpg --quiet 1 "
+                      "> '%s/render2.log' 2>&1",
+                      cli, model, root, root);
+  CHECK(rc > 0);
+  CHECK(st_test_system("grep -q 'depth_formats' '%s/render2.log'", root) == 0);
+
   /* the rendered colour went into images/ at the camera's size */
   st_image col;
   snprintf(p, sizeof p, "%s/images/img_006.png", dense);

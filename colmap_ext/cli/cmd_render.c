@@ -1,9 +1,11 @@
 /* `seathru render`: renders a trained model's views (docs/cli.md). */
 #include "colmap_ext/cli/cli_util.h"
 #include "colmap_ext/st_dataset.h"
+#include "colmap_ext/st_depth_export.h"
 #include "colmap_ext/st_image.h"
 #include "core/st_error.h"
 #include "core/st_fs.h"
+#include "core/st_json.h"
 #include "field/st_medium_json.h"
 #include "field/st_trainer.h"
 
@@ -35,11 +37,52 @@ static int write_planes(const char *dir, const char *stem, const char *suffix, c
   return rc;
 }
 
+/* --depth_formats: the z-depth also as float32 TIFF (STEM.depth.tiff) and/or
+ * 16-bit PNG (STEM.depth.png, depth = value * png16_step from the side-car
+ * STEM.depth.png.json), the Sea-thru encodings of `seathru depth`
+ * (colmap_ext/st_depth_export.h, docs/depth.md). */
+static int write_depth_extra(const char *dir, const char *stem, const float *depth, int w, int h, int tiff, int png16) {
+  size_t n = (size_t)w * h;
+  char name[1100], path[4096];
+  st_image img;
+  int rc = st_image_alloc(&img, w, h, 1);
+  if (rc) return rc;
+  if (tiff) {
+    memcpy(img.pixels, depth, n * sizeof(float));
+    snprintf(name, sizeof name, "%s.depth.tiff", stem);
+    if (!(rc = st_path_join(path, sizeof path, dir, name))) rc = st_image_write_tiff_float(path, &img);
+  }
+  if (!rc && png16) {
+    st_depth_range r;
+    if (!(rc = st_depth_range_of(depth, n, &r))) {
+      double step = st_depth_png16_step(r.max);
+      st_depth_png16_encode(depth, n, step, img.pixels);
+      snprintf(name, sizeof name, "%s.depth.png", stem);
+      if (!(rc = st_path_join(path, sizeof path, dir, name))) rc = st_image_write_png16(path, &img);
+      if (!rc) {
+        st_json_writer jw;
+        st_jw_init(&jw, 1);
+        st_jw_begin_object(&jw);
+        st_jw_kv_string(&jw, "decode", "depth = png_value * png16_step; png_value 0 = no depth");
+        st_jw_kv_number(&jw, "png16_step", step);
+        st_jw_kv_string(&jw, "units", "COLMAP model units (z-depth along the optical axis)");
+        st_jw_end_object(&jw);
+        snprintf(name, sizeof name, "%s.depth.png.json", stem);
+        if (!(rc = st_path_join(path, sizeof path, dir, name))) rc = st_jw_write_file(&jw, path);
+        st_jw_free(&jw);
+      }
+    }
+  }
+  st_image_free(&img);
+  return rc;
+}
+
 int st_cmd_render(int argc, char **argv) {
   const char *cmd = "render";
   const char *model_path = NULL, *output = NULL, *input_path = NULL, *list_path = NULL, *medium_path = NULL;
   int64_t num_threads = 0;
   int quiet = 0;
+  const char *depth_formats = "exr";
   st_option opts[] = {
       {"model_path", ST_OPT_STRING, &model_path, 1, "trained model directory M (seathru train)", 0},
       {"output_path", ST_OPT_STRING, &output, 1, "directory for the renders", 0},
@@ -48,12 +91,28 @@ int st_cmd_render(int argc, char **argv) {
       {"medium_path", ST_OPT_STRING, &medium_path, 0, "medium.json: constant water that replaces the fitted one", 0},
       {"num_threads", ST_OPT_INT, &num_threads, 0, "OpenMP threads (0 = all cores)", 0},
       {"quiet", ST_OPT_BOOL, &quiet, 0, "no progress output (0)", 0},
+      {"depth_formats", ST_OPT_STRING, &depth_formats, 0, "depth files besides STEM.depth.exr: tiff,png16 (exr)", 0},
   };
   int prc = st_cli_parse(argc, argv, opts, sizeof opts / sizeof opts[0], cmd,
                          "Writes STEM.{medium,clean,backscatter,direct}.exr (linear), STEM.depth.exr (z-depth, COLMAP "
                          "units, 0 = no surface) and STEM.{medium,clean}.png previews.");
   if (prc >= 0) return prc;
   if (num_threads > 0) omp_set_num_threads((int)num_threads);
+  int want_tiff = 0, want_png16 = 0;
+  {
+    char fmts[256];
+    snprintf(fmts, sizeof fmts, "%s", depth_formats);
+    for (char *sv = NULL, *tok = strtok_r(fmts, ",", &sv); tok; tok = strtok_r(NULL, ",", &sv)) {
+      if (!strcmp(tok, "tiff"))
+        want_tiff = 1;
+      else if (!strcmp(tok, "png16"))
+        want_png16 = 1;
+      else if (strcmp(tok, "exr")) {
+        st_error_set(ST_ERR_ARG, "--depth_formats: '%s' is not exr|tiff|png16", tok);
+        return st_cli_fail(cmd) + 1;
+      }
+    }
+  }
 
   char ckpt[4096], sparse[4096];
   if (st_path_join(ckpt, sizeof ckpt, model_path, "field.ckpt") || st_path_join(sparse, sizeof sparse, model_path, "sparse")) {
@@ -124,6 +183,8 @@ int st_cmd_render(int argc, char **argv) {
         !(rc = write_planes(output, stem, "backscatter", v.backscatter, v.width, v.height, 3, 0)) &&
         !(rc = write_planes(output, stem, "direct", v.direct, v.width, v.height, 3, 0)))
       rc = write_planes(output, stem, "depth", v.depth, v.width, v.height, 1, 0);
+    if (!rc && (want_tiff || want_png16))
+      rc = write_depth_extra(output, stem, v.depth, v.width, v.height, want_tiff, want_png16);
     st_view_image_free(&v);
     if (!quiet) {
       if (isatty(fileno(stderr)))
