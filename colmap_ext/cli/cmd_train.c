@@ -5,6 +5,7 @@
 #include "core/st_fs.h"
 #include "core/st_json.h"
 #include "field/st_medium_json.h"
+#include "field/st_pose.h"
 #include "field/st_trainer.h"
 
 #include <math.h>
@@ -30,6 +31,31 @@ static int write_normalization(const char *path, const st_scene_norm *n) {
   return rc;
 }
 
+/* --refine_poses 1 (docs/poses.md): one refinement round with the trained
+ * field; the refined model goes to M/sparse_refined (BIN, txt/, reports). */
+static int st_pose_refine_after_training(st_trainer *tr, const st_dataset *ds, const char *output, int quiet) {
+  st_model m;
+  int rc = st_model_copy(&m, st_dataset_model(ds));
+  if (rc) return rc;
+  st_pose_refine_options o;
+  st_pose_refine_options_default(&o);
+  o.verbose = !quiet;
+  st_pose_report rep;
+  char dir[4096], path[4096];
+  if (!(rc = st_pose_refine_model(st_trainer_field(tr), st_trainer_occupancy(tr), ds, &m, &o, &rep))) {
+    if (!(rc = st_path_join(dir, sizeof dir, output, "sparse_refined")) && !(rc = st_model_write(&m, dir, ST_MODEL_BIN)) &&
+        !(rc = st_path_join(path, sizeof path, dir, "txt")) && !(rc = st_model_write(&m, path, ST_MODEL_TXT)) &&
+        !(rc = st_path_join(path, sizeof path, dir, "refine_report.json")) &&
+        !(rc = st_pose_report_write_json(&rep, path)) &&
+        !(rc = st_path_join(path, sizeof path, dir, "refine_report.csv")))
+      rc = st_pose_report_write_csv(&rep, path);
+    if (!rc) printf("pose refinement: %s\n", rep.message);
+    st_pose_report_free(&rep);
+  }
+  st_model_free(&m);
+  return rc;
+}
+
 int st_cmd_train(int argc, char **argv) {
   const char *cmd = "train";
   const char *workspace = NULL, *output = NULL, *image_path = NULL, *linear_path = NULL, *input_path = NULL;
@@ -37,7 +63,7 @@ int st_cmd_train(int argc, char **argv) {
   double dt_min = -1, max_time = 0, lr_init = -1, lr_final = -1, prior_weight = -1;
   int64_t max_iter = -1, num_threads = 0, seed = 0, batch = -1, ckpt_every = -1, log_every = -1, stop_at = 0;
   int64_t occ_res = -1, hash_log2 = -1;
-  int resume = 0, quiet = 0, view_dep = 0;
+  int resume = 0, quiet = 0, view_dep = 0, refine_poses = 0;
   st_option opts[] = {
       {"workspace_path", ST_OPT_STRING, &workspace, 0, "COLMAP workspace W (images/, sparse/0)", 0},
       {"output_path", ST_OPT_STRING, &output, 1, "model directory M to write", 0},
@@ -65,6 +91,8 @@ int st_cmd_train(int argc, char **argv) {
       {"log_every", ST_OPT_INT, &log_every, 0, "log/CSV period in iterations (100)", 0},
       {"stop_at_iteration", ST_OPT_INT, &stop_at, 0, "stop (checkpointed) at this iteration as if killed (testing)", 0},
       {"quiet", ST_OPT_BOOL, &quiet, 0, "no progress output (0)", 0},
+      {"refine_poses", ST_OPT_BOOL, &refine_poses, 0,
+       "after training, refine the poses against the field (M/sparse_refined, docs/poses.md) (0)", 0},
   };
   int prc = st_cli_parse(argc, argv, opts, sizeof opts / sizeof opts[0], cmd,
                          "Trains SeaThru-NeRF (object field + medium) on a COLMAP model; writes M/field.ckpt, "
@@ -169,6 +197,7 @@ int st_cmd_train(int argc, char **argv) {
   if ((rc = st_path_join(path, sizeof path, output, "sparse")) ||
       (rc = st_model_write(st_dataset_model(ds), path, ST_MODEL_BIN)))
     goto fail;
+  if (refine_poses && (rc = st_pose_refine_after_training(tr, ds, output, quiet))) goto fail;
   printf("trained %lld iterations in %.1f s: loss %.6g, train PSNR %.2f dB, medium %s\n",
          (long long)st_trainer_iteration(tr), st.elapsed_s, st.loss, st.psnr,
          st_medium_kind_name(st_trainer_medium_kind(tr)));
