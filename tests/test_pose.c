@@ -337,3 +337,92 @@ ST_TEST(perturbed_pose_comes_back) {
   CHECK(cen < cen0 / 10);
   scene_free(&S);
 }
+
+/* ---- the CLI on a tiny simulated scene: outputs, COLMAP reads them, skip ---- */
+
+static const char *colmap_bin(void) {
+  const char *c = getenv("SEATHRU_COLMAP");
+  return c && *c ? c : "colmap";
+}
+
+static char *slurp(const char *path) {
+  FILE *fp = fopen(path, "rb");
+  if (!fp) return NULL;
+  fseek(fp, 0, SEEK_END);
+  long n = ftell(fp);
+  fseek(fp, 0, SEEK_SET);
+  char *b = malloc((size_t)n + 1);
+  if (b && fread(b, 1, (size_t)n, fp) != (size_t)n) n = 0;
+  if (b) b[n] = 0;
+  fclose(fp);
+  return b;
+}
+
+ST_TEST(cli_refine_poses) {
+  const char *d = st_test_tmpdir("refine_poses_cli"), *B = st_test_cli();
+  CHECK(st_test_system("%s simulate --output_path %s/ws --num_images 5 --width 40 --height 30 --quiet 1", B, d) == 0);
+  CHECK(st_test_system("%s train --workspace_path %s/ws --linear_image_path %s/ws/linear --input_path "
+                       "%s/ws/sparse_gt/0 --output_path %s/M --max_iterations 20 --batch_rays 128 "
+                       "--hash_table_log2 12 --occupancy_resolution 16 --quiet 1 > /dev/null",
+                       B, d, d, d, d) == 0);
+  const char *common = "--pixels_per_image 48 --max_iterations 3 --quiet 1";
+  CHECK(st_test_system("%s refine_poses --model_path %s/M --workspace_path %s/ws --linear_image_path %s/ws/linear "
+                       "--output_path %s/out %s --min_gain 0 > %s/out.log",
+                       B, d, d, d, d, common, d) == 0);
+  /* COLMAP itself reads the BIN model, and ours reads both */
+  CHECK(st_test_system("%s model_analyzer --path %s/out > %s/analyzer.log 2>&1", colmap_bin(), d, d) == 0);
+  char p[4096];
+  snprintf(p, sizeof p, "%s/analyzer.log", d);
+  char *log = slurp(p);
+  CHECK(log && strstr(log, "Registered images: 5"));
+  free(log);
+  st_model a, b, in;
+  snprintf(p, sizeof p, "%s/out", d);
+  CHECK_OK(st_model_read(&a, p, ST_MODEL_BIN));
+  snprintf(p, sizeof p, "%s/out/txt", d);
+  CHECK_OK(st_model_read(&b, p, ST_MODEL_TXT));
+  snprintf(p, sizeof p, "%s/M/sparse", d);
+  CHECK_OK(st_model_read(&in, p, ST_MODEL_AUTO));
+  CHECK(a.num_images == 5 && b.num_images == 5 && in.num_images == 5);
+  for (size_t i = 0; i < a.num_images && i < b.num_images && i < in.num_images; i++)
+    for (int k = 0; k < 4; k++) CHECK_NEAR(a.images[i].qvec[k], b.images[i].qvec[k], 1e-9);
+  /* gauge: the first image is exactly where it was */
+  for (int k = 0; k < 4; k++) CHECK(a.images[0].qvec[k] == in.images[0].qvec[k] || fabs(a.images[0].qvec[k] - in.images[0].qvec[k]) < 1e-15);
+  for (int k = 0; k < 3; k++) CHECK(a.images[0].tvec[k] == in.images[0].tvec[k]);
+  snprintf(p, sizeof p, "%s/out/refine_report.json", d);
+  char *js = slurp(p);
+  CHECK(js && strstr(js, "\"skipped\": false") && strstr(js, "\"reprojection_rmse_after\"") &&
+        strstr(js, "\"rotation_change_deg\""));
+  free(js);
+  snprintf(p, sizeof p, "%s/out/refine_report.csv", d);
+  char *cs = slurp(p);
+  int lines = 0;
+  for (char *c = cs; c && *c; c++) lines += *c == '\n';
+  CHECK(lines == 6); /* header + 5 images */
+  free(cs);
+  st_model_free(&a);
+  st_model_free(&b);
+  /* an unreachable gain threshold: skipped, said so, input poses written */
+  CHECK(st_test_system("%s refine_poses --model_path %s/M --workspace_path %s/ws --linear_image_path %s/ws/linear "
+                       "--output_path %s/skip %s --min_gain 1 > %s/skip.log",
+                       B, d, d, d, d, common, d) == 0);
+  snprintf(p, sizeof p, "%s/skip.log", d);
+  log = slurp(p);
+  CHECK(log && strstr(log, "skipped"));
+  free(log);
+  snprintf(p, sizeof p, "%s/skip/refine_report.json", d);
+  js = slurp(p);
+  CHECK(js && strstr(js, "\"skipped\": true"));
+  free(js);
+  snprintf(p, sizeof p, "%s/skip", d);
+  CHECK_OK(st_model_read(&a, p, ST_MODEL_BIN));
+  for (size_t i = 0; i < a.num_images && i < in.num_images; i++) {
+    for (int k = 0; k < 4; k++) CHECK_NEAR(a.images[i].qvec[k], in.images[i].qvec[k], 1e-15);
+    for (int k = 0; k < 3; k++) CHECK(a.images[i].tvec[k] == in.images[i].tvec[k]);
+  }
+  st_model_free(&a);
+  st_model_free(&in);
+  /* bad options */
+  CHECK(st_test_system("%s refine_poses --model_path %s/M --workspace_path %s/ws --output_path %s/bad "
+                       "--photometric_weight 0 --reprojection_weight 0 2> /dev/null", B, d, d, d) != 0);
+}
