@@ -960,6 +960,17 @@ int st_export_model_load(st_export_model **out, const st_export_model_config *c)
     st_dataset_near_far(m->ds, ii, &near, &far);
     if ((rc = st_render_view(m->field, m->occ, &m->state.norm, cam, im, near, far, &vc, &m->imgs[k]))) goto fail;
     m->nviews = k + 1;
+    /* keep only the planes the export reads (a view holds 14 floats a pixel) */
+    st_view_image *vi = &m->imgs[k];
+    free(vi->direct), free(vi->backscatter);
+    vi->direct = vi->backscatter = NULL;
+    if (c->with_medium) {
+      free(vi->clean);
+      vi->clean = NULL;
+    } else {
+      free(vi->rgb);
+      vi->rgb = NULL;
+    }
     m->views[k].cam = cam;
     m->views[k].im = im;
     m->views[k].color = c->with_medium ? m->imgs[k].rgb : m->imgs[k].clean;
