@@ -508,6 +508,17 @@ ST_TEST(depth_cli_on_trained_field) {
       }
       CHECK(same);
       CHECK(worst <= 0.5 + 1e-3);
+      /* seathru depth renders the same median depth as st_render_view (the
+       * model is the true frame: metric scale 1 up to rounding) */
+      st_image dd;
+      snprintf(p, sizeof p, "%s/depth/img_003.tiff", dense);
+      CHECK_OK(load1(p, &dd));
+      double maxrel = 0;
+      for (int64_t k = 0; dd.pixels && dd.width == ex.width && k < ex.width * ex.height; k++)
+        maxrel = fmax(maxrel, fabs(dd.pixels[k] - ex.pixels[k]) / fmax(ex.pixels[k], 1e-6f));
+      CHECK(dd.width == ex.width && dd.height == ex.height);
+      CHECK_MSG(maxrel < 1e-5, "seathru depth and seathru render differ by %.3g (relative)", maxrel);
+      st_image_free(&dd);
     } else {
       CHECK(!"render depth files differ in size");
     }
