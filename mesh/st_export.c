@@ -327,8 +327,11 @@ int st_export_surface(const st_export_source *s, const st_mesh_export_config *c,
     }
     if ((rc = s->density(s->density_user, k, xyz, xyz + k, xyz + 2 * k, vals + i0))) goto done;
   }
-  for (size_t i = 0; i < np; i++)
+  float vmax = 0;
+  for (size_t i = 0; i < np; i++) {
     if (!isfinite(vals[i])) vals[i] = 0;
+    if (vals[i] > vmax) vmax = vals[i];
+  }
   if (c->restrict_to_views == ST_RESTRICT_CELLS) {
     if ((rc = make_geo(s, &g))) goto done;
     size_t culled = 0;
@@ -360,9 +363,9 @@ int st_export_surface(const st_export_source *s, const st_mesh_export_config *c,
     st.clipped_triangles = removed;
   }
   if (!out->num_triangles) {
-    rc = st_error_set(ST_ERR_RANGE, "export: no surface at density %.4g (grid %lldx%lldx%lld): lower "
-                      "--density_threshold or check the model", iso, (long long)nn[0], (long long)nn[1],
-                      (long long)nn[2]);
+    rc = st_error_set(ST_ERR_RANGE, "export: no surface at density %.4g (grid %lldx%lldx%lld, largest density "
+                      "%.4g): lower --density_threshold or check the model", iso, (long long)nn[0], (long long)nn[1],
+                      (long long)nn[2], (double)vmax);
     goto done;
   }
   size_t largest = 0, before = out->num_triangles;
