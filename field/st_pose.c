@@ -22,6 +22,8 @@ void st_pose_options_default(st_pose_options *o) {
   o->march.jitter = 0;
 }
 
+#define WS_CHUNK ((size_t)16384)
+
 typedef struct {
   st_pose_problem *p;
   size_t first, count;
@@ -166,12 +168,34 @@ static int ensure_samples(st_pose_problem *p, size_t ns) {
     for (size_t k = 0; k < sizeof dst / sizeof dst[0]; k++) *dst[k] = b + k * cap;
     p->cap = cap;
   }
-  if (!p->ws || p->ws_cap < p->cap) {
-    st_field_ws_free(p->ws);
-    p->ws = NULL;
-    int rc = st_field_ws_create(&p->ws, p->f, p->cap, p->n ? p->n : 1);
+  if (!p->ws) {
+    /* the workspace only serves forward passes here (the input gradient
+     * keeps its own scratch), so a fixed chunk of samples is enough: a
+     * whole-image workspace would hold ~1 KB of activations per sample */
+    int rc = st_field_ws_create(&p->ws, p->f, WS_CHUNK, p->n ? p->n : 1);
     if (rc) return rc;
-    p->ws_cap = p->cap;
+    p->ws_cap = WS_CHUNK;
+  }
+  return ST_OK;
+}
+
+static int density_chunked(st_pose_problem *p, size_t ns, const float *gx, const float *gy, const float *gz,
+                           float *sigma) {
+  for (size_t a = 0; a < ns; a += WS_CHUNK) {
+    size_t m = ns - a < WS_CHUNK ? ns - a : WS_CHUNK;
+    int rc = st_field_density(p->f, p->ws, m, gx + a, gy + a, gz + a, sigma + a);
+    if (rc) return rc;
+  }
+  return ST_OK;
+}
+
+static int forward_chunked(st_pose_problem *p, size_t ns, int vd) {
+  for (size_t a = 0; a < ns; a += WS_CHUNK) {
+    size_t m = ns - a < WS_CHUNK ? ns - a : WS_CHUNK;
+    int rc = st_field_forward(p->f, p->ws, m, p->gx + a, p->gy + a, p->gz + a, vd ? p->sdx + a : NULL,
+                              vd ? p->sdy + a : NULL, vd ? p->sdz + a : NULL, p->sigma + a, p->cr + a, p->cg + a,
+                              p->cb + a);
+    if (rc) return rc;
   }
   return ST_OK;
 }
@@ -241,7 +265,7 @@ int st_pose_residuals(st_pose_problem *p, const double qin[4], const double t[3]
       return rc;
     if ((rc = ensure_samples(p, p->s.nsamples))) return rc;
     if (p->opt.t_min > 0 && p->s.nsamples) {
-      if ((rc = st_field_density(p->f, p->ws, p->s.nsamples, p->s.gx, p->s.gy, p->s.gz, p->sigma))) return rc;
+      if ((rc = density_chunked(p, p->s.nsamples, p->s.gx, p->s.gy, p->s.gz, p->sigma))) return rc;
       st_samples_truncate(&p->s, p->sigma, p->opt.t_min);
     }
     p->frozen = p->opt.freeze_samples;
@@ -260,9 +284,7 @@ int st_pose_residuals(st_pose_problem *p, const double qin[4], const double t[3]
     p->sdx[k] = p->dx[ri], p->sdy[k] = p->dy[ri], p->sdz[k] = p->dz[ri];
   }
   st_field_contract(ns, p->px, p->py, p->pz, p->gx, p->gy, p->gz);
-  if (ns && (rc = st_field_forward(p->f, p->ws, ns, p->gx, p->gy, p->gz, vd ? p->sdx : NULL, vd ? p->sdy : NULL,
-                                   vd ? p->sdz : NULL, p->sigma, p->cr, p->cg, p->cb)))
-    return rc;
+  if (ns && (rc = forward_chunked(p, ns, vd))) return rc;
   if (has_med && (rc = st_medium_forward(p->f, p->ws, n, p->dx, p->dy, p->dz, p->med))) return rc;
   st_render_input in = {.nrays = n, .ray_start = p->s.ray_start, .t0 = p->s.t0, .t1 = p->s.t1, .sigma = p->sigma,
                         .r = p->cr, .g = p->cg, .b = p->cb, .med = has_med ? p->med : NULL, .far = p->farv};
