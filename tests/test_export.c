@@ -666,7 +666,7 @@ ST_TEST(cli_on_briefly_trained_model) {
    * (a briefly trained field has no meaningful ln 2 / cell surface yet) */
   char M[4200];
   snprintf(M, sizeof M, "%s/M", dir);
-  st_export_model_config mc = {.model_path = M, .max_views = 1, .view_scale = 0.25};
+  st_export_model_config mc = {.model_path = M, .max_views = 1, .view_scale = 0.125};
   st_export_model *em = NULL;
   CHECK_OK(st_export_model_load(&em, &mc));
   if (!em) return;
@@ -675,6 +675,7 @@ ST_TEST(cli_on_briefly_trained_model) {
   st_mesh_export_config_default(&ec);
   ec.resolution = 48;
   ec.restrict_to_views = ST_RESTRICT_NONE;
+  ec.max_faces = 20000; /* a barely trained field is noisy; the atlas must fit 2048^2 */
   {
     enum { NQ = 4096 };
     float *q = malloc(4 * NQ * sizeof(float));
@@ -708,7 +709,7 @@ ST_TEST(cli_on_briefly_trained_model) {
   /* a transformed textured export through the CLI: its geometry is the
    * in-process one under x -> 2x + (1,2,3) + offset */
   rc = st_test_system("%s export_mesh --model_path %s --output_path %s/b.obj --resolution 48 --density_threshold %.9g "
-                      "--restrict none --view_scale 0.25 --max_views 2 --texture_size 2048 --transform %s "
+                      "--restrict none --max_faces 20000 --view_scale 0.125 --max_views 2 --texture_size 2048 --transform %s "
                       "--offset 100,200,-5 --quiet 1 > %s/b.log 2>&1",
                       cli, M, dir, ec.density_threshold, T, dir);
   CHECK_MSG(rc == 0, "export_mesh failed (%s/b.log)", dir);
@@ -743,7 +744,7 @@ ST_TEST(cli_on_briefly_trained_model) {
   }
   st_mesh_free(&mb);
   st_mesh_free(&ref);
-  rc = st_test_system("%s export_points --model_path %s/M --output_path %s/c.las --min_views 1 --min_opacity 0 --view_scale 0.25 --max_views 2 "
+  rc = st_test_system("%s export_points --model_path %s/M --output_path %s/c.las --min_views 1 --min_opacity 0 --view_scale 0.125 --max_views 2 "
                       "--quiet 1 > %s/c.log 2>&1",
                       cli, dir, dir, dir);
   CHECK_MSG(rc == 0, "export_points failed (%s/c.log)", dir);
