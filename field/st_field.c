@@ -65,6 +65,7 @@ void st_field_config_default(st_field_config *c) {
   c->medium_hidden = 128;
   c->medium_sigma_init = 0.1f;
   c->medium_cmed_init = 0.2f;
+  c->density_bias_init = 0.0f;
   c->seed = 0;
 }
 
@@ -172,6 +173,7 @@ int st_field_create(st_field **out, const st_field_config *cfg) {
   st_rng_seed(&r, cfg->seed, 2);
   init_layer(f, &f->layer[0], &r, 1, 1.0f);
   init_layer(f, &f->layer[1], &r, 0, 1.0f);
+  f->p[f->layer[1].group][f->layer[1].b] = cfg->density_bias_init; /* row 0 of the density head is log sigma */
   st_rng_seed(&r, cfg->seed, 3);
   for (int k = 2; k < f->n_layers; k++) init_layer(f, &f->layer[k], &r, k < f->n_layers - 1, 1.0f);
   st_rng_seed(&r, cfg->seed, 4);

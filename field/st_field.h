@@ -57,6 +57,12 @@ typedef struct {
   int medium_hidden;     /* 128, one softplus layer as in the official code */
   float medium_sigma_init; /* initial sigma_bs/sigma_attn (per normalised unit) */
   float medium_cmed_init;  /* initial c_med */
+  /* Bias of the density pre-activation: the initial object density is about
+   * e^b per normalised unit (default 0: instant-ngp's e^0 = 1).  A negative
+   * value starts the field nearly transparent (an experiment against the
+   * medium collapse, docs/training.md; initialisation only, not stored in
+   * checkpoints). */
+  float density_bias_init;
   uint64_t seed;
 } st_field_config;
 

@@ -44,6 +44,7 @@ struct st_occupancy {
   uint8_t *coarse2;     /* same for 16^3 blocks */
   float dt_min;
   float last_threshold;
+  int no_mean_clamp; /* 1: the threshold is absolute (st_occ_set_mean_clamp) */
   size_t batch;
   int nupdates;
 };
@@ -160,7 +161,7 @@ void st_occ_rebuild_bits(st_occupancy *o, float threshold) {
     nvis++;
   }
   double mean = nvis ? sum / (double)nvis : 0.0;
-  double th = fmin((double)threshold, mean);
+  double th = o->no_mean_clamp ? (double)threshold : fmin((double)threshold, mean);
   o->last_threshold = (float)th;
   memset(o->bits, 0, nwords * sizeof *o->bits);
   for (size_t i = 0; i < n; i++) {
@@ -169,6 +170,8 @@ void st_occ_rebuild_bits(st_occupancy *o, float threshold) {
   }
   rebuild_coarse(o);
 }
+
+void st_occ_set_mean_clamp(st_occupancy *o, int on) { o->no_mean_clamp = !on; }
 
 void st_occ_mark_visible(st_occupancy *o, const uint8_t *visible) {
   size_t nwords = (o->ncells + 63) / 64;

@@ -37,6 +37,13 @@ double st_occ_fraction(const st_occupancy *o);
 size_t st_occ_num_cells(const st_occupancy *o);
 float *st_occ_density(st_occupancy *o);
 void st_occ_rebuild_bits(st_occupancy *o, float threshold);
+/* instant-ngp clamps the threshold to the mean optical thickness so a nearly
+ * empty young field keeps its denser cells (on by default).  Underwater this
+ * also keeps a thin fog of object density alive forever, which then stands
+ * in for the medium; the trainer turns the clamp off after its warm-up so
+ * cells thinner than the absolute threshold are pruned and the medium must
+ * explain the water. */
+void st_occ_set_mean_clamp(st_occupancy *o, int on);
 
 /* ---- Added by the sampler implementation (G1) ---------------------------
  * Lower-level update with a density callback over grid-frame points, so the

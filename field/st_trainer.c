@@ -68,6 +68,7 @@ void st_train_config_default(st_train_config *c) {
   c->occ_resolution = 64;
   c->occ_update_every = 16;
   c->occ_warmup = 4;
+  c->occ_clamp_until = -1;
   c->occ_decay = 0.95f;
   c->occ_threshold = 0.01f;
   c->checkpoint_every = 1000;
@@ -357,6 +358,7 @@ int st_trainer_step(st_trainer *t, st_train_stats *st) {
   if (rc) return rc;
   t->iteration++;
 
+  if (t->cfg.occ_clamp_until >= 0 && t->iteration == t->cfg.occ_clamp_until) st_occ_set_mean_clamp(t->occ, 0);
   if (t->iteration == t->cfg.occ_warmup ||
       (t->iteration > t->cfg.occ_warmup && t->iteration % t->cfg.occ_update_every == 0)) {
     if ((rc = st_occ_update(t->occ, t->field, t->ws, &t->rng[RNG_OCC], t->cfg.occ_decay, t->cfg.occ_threshold)))
@@ -595,6 +597,7 @@ int st_trainer_resume(st_trainer *t, const char *path) {
   t->loss_kind = h.loss_kind;
   t->elapsed_before = h.elapsed_s;
   t->t_start = now_s();
+  st_occ_set_mean_clamp(t->occ, t->cfg.occ_clamp_until < 0 || t->iteration < t->cfg.occ_clamp_until);
   if ((rc = restore_occ(t->occ, dens, &h))) goto done;
 done:
   st_field_free(f);
@@ -616,6 +619,12 @@ int st_trained_load(const char *path, st_field **field, st_occupancy **occ, st_m
   if ((rc = parse_blob(extra, esz, path, &h, &dens))) goto fail;
   if ((rc = st_occ_create(&o, h.occ_resolution))) goto fail;
   st_occ_set_min_step(o, h.dt_min);
+  /* the grid as training left it: the absolute threshold after the warm-up */
+  {
+    st_train_config dc;
+    st_train_config_default(&dc);
+    st_occ_set_mean_clamp(o, dc.occ_clamp_until < 0 || h.iteration < dc.occ_clamp_until);
+  }
   if ((rc = restore_occ(o, dens, &h))) goto fail;
   state->signature = h.signature;
   state->iteration = h.iteration;

@@ -50,6 +50,7 @@ typedef struct {
   double grad_clip;         /* global-norm clip, 0: off */
   int occ_resolution;       /* 64 */
   int occ_update_every;     /* 16 */
+  int64_t occ_clamp_until;  /* -1 (never): iteration from which the occupancy threshold is absolute (st_occ_set_mean_clamp) */
   int64_t occ_warmup;       /* 4: first grid update (before it all cells are occupied), then every occ_update_every */
   float occ_decay, occ_threshold; /* 0.95, 0.01 */
   int64_t auto_decide_iteration; /* medium auto: decision point, 0: max_iterations / 4 (or a quarter of max_time_s, after >= 500 iterations) */

@@ -61,6 +61,7 @@ int st_cmd_train(int argc, char **argv) {
   const char *workspace = NULL, *output = NULL, *image_path = NULL, *linear_path = NULL, *input_path = NULL;
   const char *test_list = NULL, *medium = "auto", *encoding = "auto", *loss = "auto";
   double dt_min = -1, max_time = 0, lr_init = -1, lr_final = -1, prior_weight = -1;
+  double density_bias = NAN, medium_sigma = -1;
   int64_t max_iter = -1, num_threads = 0, seed = 0, batch = -1, ckpt_every = -1, log_every = -1, stop_at = 0;
   int64_t occ_res = -1, hash_log2 = -1;
   int resume = 0, quiet = 0, view_dep = 0, refine_poses = 0;
@@ -86,6 +87,10 @@ int st_cmd_train(int argc, char **argv) {
       {"occupancy_resolution", ST_OPT_INT, &occ_res, 0, "occupancy grid cells per axis (64)", 0},
       {"dt_min", ST_OPT_DOUBLE, &dt_min, 0, "smallest march step, normalised units (0.0034)", 0},
       {"hash_table_log2", ST_OPT_INT, &hash_log2, 0, "log2 of the hash table rows per level (19)", 0},
+      {"density_bias_init", ST_OPT_DOUBLE, &density_bias, 0,
+       "initial log object density per normalised unit (0; negative starts the field transparent)", 0},
+      {"medium_sigma_init", ST_OPT_DOUBLE, &medium_sigma, 0,
+       "initial beta_D, beta_B per normalised unit (0.1)", 0},
       {"view_dependent", ST_OPT_BOOL, &view_dep, 0, "object colour depends on the view direction (0)", 0},
       {"checkpoint_every", ST_OPT_INT, &ckpt_every, 0, "checkpoint period in iterations (1000)", 0},
       {"log_every", ST_OPT_INT, &log_every, 0, "log/CSV period in iterations (100)", 0},
@@ -135,6 +140,8 @@ int st_cmd_train(int argc, char **argv) {
   tc.field.view_dependent = view_dep;
   if (dt_min > 0) tc.march.dt_min = (float)dt_min;
   if (hash_log2 > 0) tc.field.log2_table_size = (int)hash_log2;
+  if (!isnan(density_bias)) tc.field.density_bias_init = (float)density_bias;
+  if (medium_sigma > 0) tc.field.medium_sigma_init = (float)medium_sigma;
   tc.max_time_s = max_time;
   tc.stop_at_iteration = stop_at;
   tc.seed = (uint64_t)seed;
