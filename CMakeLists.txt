@@ -106,7 +106,7 @@ foreach(src ${test_srcs})
   set_target_properties(${tname} PROPERTIES LINKER_LANGUAGE CXX)
   add_test(NAME ${tname} COMMAND ${tname})
   set_tests_properties(${tname} PROPERTIES
-    ENVIRONMENT "SEATHRU_BIN=$<TARGET_FILE:seathru>;SEATHRU_TEST_TMP=${CMAKE_BINARY_DIR}/test_tmp;QT_QPA_PLATFORM=offscreen"
+    ENVIRONMENT "SEATHRU_BIN=$<TARGET_FILE:seathru>;SEATHRU_TEST_TMP=${CMAKE_BINARY_DIR}/test_tmp;SEATHRU_SOURCE_DIR=${CMAKE_SOURCE_DIR};QT_QPA_PLATFORM=offscreen"
     TIMEOUT 900)
 endforeach()
 
