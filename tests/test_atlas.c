@@ -13,6 +13,19 @@
 
 static double sphere(double x, double y, double z) { return 0.8 - sqrt(x * x + y * y + z * z); }
 
+/* A coarse sphere (20^3 grid over [-1.2, 1.2]^3): a few thousand triangles. */
+static void sphere_mesh(st_mesh *m) {
+  enum { N = 20 };
+  float *v = malloc(sizeof(float) * N * N * N);
+  double step = 2.4 / (N - 1);
+  for (int z = 0; z < N; z++)
+    for (int y = 0; y < N; y++)
+      for (int x = 0; x < N; x++) v[(z * N + y) * N + x] = (float)sphere(-1.2 + x * step, -1.2 + y * step, -1.2 + z * step);
+  double lo[3] = {-1.2, -1.2, -1.2};
+  CHECK_OK(st_surface_nets(v, N, N, N, lo, step, 0.0f, m));
+  free(v);
+}
+
 static int color_of(void *user, const float p[3], const float n[3], float rgb[3]) {
   (void)user, (void)n;
   rgb[0] = 0.5f + 0.5f * p[0];
@@ -39,16 +52,8 @@ static void bilinear(const float *tex, int size, double u, double v, float out[3
 }
 
 ST_TEST(bake_reproduces_colour_function) {
-  enum { N = 20 };
-  float *v = malloc(sizeof(float) * N * N * N);
-  double step = 2.4 / (N - 1);
-  for (int z = 0; z < N; z++)
-    for (int y = 0; y < N; y++)
-      for (int x = 0; x < N; x++) v[(z * N + y) * N + x] = (float)sphere(-1.2 + x * step, -1.2 + y * step, -1.2 + z * step);
   st_mesh m;
-  double lo[3] = {-1.2, -1.2, -1.2};
-  CHECK_OK(st_surface_nets(v, N, N, N, lo, step, 0.0f, &m));
-  free(v);
+  sphere_mesh(&m);
   size_t ntri = m.num_triangles;
   const int size = 1024;
   CHECK_OK(st_atlas_unwrap(&m, size));
@@ -84,16 +89,8 @@ ST_TEST(bake_reproduces_colour_function) {
 }
 
 ST_TEST(too_many_faces_for_texture) {
-  enum { N = 20 };
-  float *v = malloc(sizeof(float) * N * N * N);
-  double step = 2.4 / (N - 1);
-  for (int z = 0; z < N; z++)
-    for (int y = 0; y < N; y++)
-      for (int x = 0; x < N; x++) v[(z * N + y) * N + x] = (float)sphere(-1.2 + x * step, -1.2 + y * step, -1.2 + z * step);
   st_mesh m;
-  double lo[3] = {-1.2, -1.2, -1.2};
-  CHECK_OK(st_surface_nets(v, N, N, N, lo, step, 0.0f, &m));
-  free(v);
+  sphere_mesh(&m);
   CHECK(st_atlas_unwrap(&m, 64) == ST_ERR_ARG);
   CHECK(strstr(st_error_message(), "texture_size") != NULL);
   st_mesh_free(&m);

@@ -24,6 +24,16 @@ static double two_spheres(double x, double y, double z) {
   return fmax(a, b);
 }
 
+/* The iso-surface of f on an n^3 grid over [-1.2, 1.2]^3; returns the step. */
+static double mesh_of(int64_t n, double (*f)(double, double, double), st_mesh *m) {
+  const double lo = -1.2, step = 2.4 / (double)(n - 1);
+  float *v = sample(n, lo, step, f);
+  double lo3[3] = {lo, lo, lo};
+  CHECK_OK(st_surface_nets(v, n, n, n, lo3, step, 0.0f, m));
+  free(v);
+  return step;
+}
+
 typedef struct { uint32_t a, b; } edge;
 static int cmp_edge(const void *p, const void *q) {
   const edge *x = p, *y = q;
@@ -32,13 +42,8 @@ static int cmp_edge(const void *p, const void *q) {
 }
 
 ST_TEST(sphere_closed_oriented_accurate) {
-  const int64_t n = 48;
-  const double lo = -1.2, step = 2.4 / (double)(n - 1);
-  float *v = sample(n, lo, step, sphere);
   st_mesh m;
-  double lo3[3] = {lo, lo, lo};
-  CHECK_OK(st_surface_nets(v, n, n, n, lo3, step, 0.0f, &m));
-  free(v);
+  const double step = mesh_of(48, sphere, &m);
   CHECK(m.num_triangles > 1000);
   double max_dev = 0, vol = 0;
   for (size_t i = 0; i < m.num_vertices; i++) {
@@ -75,13 +80,8 @@ ST_TEST(sphere_closed_oriented_accurate) {
 }
 
 ST_TEST(small_components_removed) {
-  const int64_t n = 48;
-  const double lo = -1.2, step = 2.4 / (double)(n - 1);
-  float *v = sample(n, lo, step, two_spheres);
   st_mesh m;
-  double lo3[3] = {lo, lo, lo};
-  CHECK_OK(st_surface_nets(v, n, n, n, lo3, step, 0.0f, &m));
-  free(v);
+  mesh_of(48, two_spheres, &m);
   size_t before = m.num_triangles;
   CHECK_OK(st_mesh_remove_small_components(&m, 0, 1));
   CHECK(m.num_triangles < before && m.num_triangles > before / 2);
@@ -100,13 +100,8 @@ ST_TEST(rejects_tiny_grid) {
 #include "mesh/st_mesh_ops.h"
 
 ST_TEST(decimation_keeps_shape_and_manifold) {
-  const int64_t n = 64;
-  const double lo = -1.2, step = 2.4 / (double)(n - 1);
-  float *v = sample(n, lo, step, sphere);
   st_mesh m;
-  double lo3[3] = {lo, lo, lo};
-  CHECK_OK(st_surface_nets(v, n, n, n, lo3, step, 0.0f, &m));
-  free(v);
+  mesh_of(64, sphere, &m);
   size_t be, nmv;
   CHECK_OK(st_mesh_manifold_stats(&m, &be, &nmv));
   CHECK_MSG(be == 0 && nmv == 0, "surface nets sphere: %zu boundary edges, %zu non-manifold vertices", be, nmv);
