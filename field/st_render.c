@@ -281,7 +281,7 @@ int st_render_forward_d(const st_render_input_d *in, st_render_output_d *out) {
  * A forward sweep stores X_i = T_i (alpha_i D_i + M_i), Y_i = T_{i+1} D_i and
  * Z_i = P'(T_i) T_i; a backward sweep forms the suffix sums. */
 static void backward_ray(const gin *in, const double *d_rgb_d, const float *d_rgb_f, double pscale, int prior_on,
-                         const ggrad *gr, double *scratch, size_t r, double *prior_sum) {
+                         double escale, const ggrad *gr, double *scratch, size_t r, double *prior_sum) {
   int dbl = in->dbl;
   int64_t s0 = in->ray_start[r], n = in->ray_start[r + 1] - s0;
   int64_t nr = (int64_t)in->nrays, ri = (int64_t)r;
@@ -319,7 +319,7 @@ static void backward_ray(const gin *in, const double *d_rgb_d, const float *d_rg
     Y[i] = Tnext * D;
     if (prior_on) {
       double dP;
-      psum += st_prior_value(T, &dP);
+      psum += pscale * st_prior_value(T, &dP);
       Z[i] = dP * T;
     }
     S += tau;
@@ -337,11 +337,19 @@ static void backward_ray(const gin *in, const double *d_rgb_d, const float *d_rg
     }
     R *= Tn;
   }
+  /* end prior: escale * P(T_n), T_n = exp(-sum tau), so every tau_j gets
+   * escale * P'(T_n) * (-T_n) */
+  double E = 0.0;
+  if (escale != 0.0) {
+    double dPe;
+    psum += escale * st_prior_value(Tn, &dPe);
+    E = escale * dPe * Tn;
+  }
   double Q = 0.0;
   for (int64_t i = n - 1; i >= 0; i--) {
     int64_t k = s0 + i;
     double delta = ld(in->t1, k, dbl) - ld(in->t0, k, dbl);
-    double g = Y[i] - R - (prior_on ? pscale * Q : 0.0);
+    double g = Y[i] - R - (prior_on ? pscale * Q : 0.0) - E;
     /* delta == 0: sigma does not enter the ray at all */
     if (gr->d_sigma) st(gr->d_sigma, k, delta > 0.0 ? delta * g : 0.0, dbl);
     R += X[i];
@@ -357,10 +365,10 @@ static void backward_ray(const gin *in, const double *d_rgb_d, const float *d_rg
   *prior_sum = psum;
 }
 
-static int backward_gen(const gin *in, const double *d_rgb_d, const float *d_rgb_f, double prior_weight, const ggrad *gr,
-                        double *prior_loss, const char *fn) {
+static int backward_gen(const gin *in, const double *d_rgb_d, const float *d_rgb_f, double prior_weight,
+                        double end_weight, const ggrad *gr, double *prior_loss, const char *fn) {
   if (prior_loss) *prior_loss = 0.0;
-  if (isnan(prior_weight)) return st_error_set(ST_ERR_ARG, "%s: prior_weight is NaN", fn);
+  if (isnan(prior_weight) || isnan(end_weight)) return st_error_set(ST_ERR_ARG, "%s: a prior weight is NaN", fn);
   int rc = validate_all(in, fn);
   if (rc) return rc;
   size_t nr = in->nrays;
@@ -372,10 +380,11 @@ static int backward_gen(const gin *in, const double *d_rgb_d, const float *d_rgb
   }
   int prior_on = prior_weight != 0.0 && ntot > 0;
   double pscale = prior_on ? prior_weight / (double)ntot : 0.0;
+  double escale = end_weight / (double)nr;
   /* per-ray prior sums, reduced afterwards in ray order: independent of the
    * thread count */
   double *psum = NULL;
-  if (prior_on) {
+  if (prior_on || escale != 0.0) {
     psum = malloc(nr * sizeof *psum);
     if (!psum) return st_error_set(ST_ERR_NOMEM, "%s: %zu rays", fn, nr);
   }
@@ -390,7 +399,7 @@ static int backward_gen(const gin *in, const double *d_rgb_d, const float *d_rgb
 #pragma omp for schedule(dynamic, 64)
     for (size_t r = 0; r < nr; r++) {
       double ps = 0.0;
-      if (scratch) backward_ray(in, d_rgb_d, d_rgb_f, pscale, prior_on, gr, scratch, r, &ps);
+      if (scratch) backward_ray(in, d_rgb_d, d_rgb_f, pscale, prior_on, escale, gr, scratch, r, &ps);
       if (psum) psum[r] = ps;
     }
     free(scratch);
@@ -403,23 +412,37 @@ static int backward_gen(const gin *in, const double *d_rgb_d, const float *d_rgb
     double total = 0.0;
     for (size_t r = 0; r < nr; r++) total += psum[r];
     free(psum);
-    if (prior_loss) *prior_loss = pscale * total;
+    if (prior_loss) *prior_loss = total;
   }
   return ST_OK;
 }
 
-int st_render_backward(const st_render_input *in, const float *d_rgb, float prior_weight, st_render_grads *grads,
-                       double *prior_loss) {
+int st_render_backward_ex(const st_render_input *in, const float *d_rgb, const st_render_prior *prior,
+                          st_render_grads *grads, double *prior_loss) {
   if (!in || !grads) return st_error_set(ST_ERR_ARG, "st_render_backward: NULL argument");
   gin g = {0, in->nrays, in->ray_start, in->t0, in->t1, in->sigma, {in->r, in->g, in->b}, in->med, in->far};
   ggrad gr = {grads->d_sigma, {grads->d_r, grads->d_g, grads->d_b}, grads->d_med};
-  return backward_gen(&g, NULL, d_rgb, (double)prior_weight, &gr, prior_loss, "st_render_backward");
+  return backward_gen(&g, NULL, d_rgb, prior ? prior->sample_weight : 0.0, prior ? prior->end_weight : 0.0, &gr,
+                      prior_loss, "st_render_backward");
+}
+
+int st_render_backward(const st_render_input *in, const float *d_rgb, float prior_weight, st_render_grads *grads,
+                       double *prior_loss) {
+  st_render_prior p = {(double)prior_weight, 0.0};
+  return st_render_backward_ex(in, d_rgb, &p, grads, prior_loss);
+}
+
+int st_render_backward_ex_d(const st_render_input_d *in, const double *d_rgb, const st_render_prior *prior,
+                            st_render_grads_d *grads, double *prior_loss) {
+  if (!in || !grads) return st_error_set(ST_ERR_ARG, "st_render_backward_d: NULL argument");
+  gin g = {1, in->nrays, in->ray_start, in->t0, in->t1, in->sigma, {in->r, in->g, in->b}, in->med, in->far};
+  ggrad gr = {grads->d_sigma, {grads->d_r, grads->d_g, grads->d_b}, grads->d_med};
+  return backward_gen(&g, d_rgb, NULL, prior ? prior->sample_weight : 0.0, prior ? prior->end_weight : 0.0, &gr,
+                      prior_loss, "st_render_backward_d");
 }
 
 int st_render_backward_d(const st_render_input_d *in, const double *d_rgb, double prior_weight, st_render_grads_d *grads,
                          double *prior_loss) {
-  if (!in || !grads) return st_error_set(ST_ERR_ARG, "st_render_backward_d: NULL argument");
-  gin g = {1, in->nrays, in->ray_start, in->t0, in->t1, in->sigma, {in->r, in->g, in->b}, in->med, in->far};
-  ggrad gr = {grads->d_sigma, {grads->d_r, grads->d_g, grads->d_b}, grads->d_med};
-  return backward_gen(&g, d_rgb, NULL, prior_weight, &gr, prior_loss, "st_render_backward_d");
+  st_render_prior p = {prior_weight, 0.0};
+  return st_render_backward_ex_d(in, d_rgb, &p, grads, prior_loss);
 }

@@ -64,6 +64,20 @@ typedef struct {
 int st_render_backward(const st_render_input *in, const float *d_rgb, float prior_weight, st_render_grads *grads,
                        double *prior_loss);
 
+/* Both transmittance priors: the official code's mean over samples
+ * (sample_weight, the call above's prior_weight) and the same mixture on each
+ * ray's final object transmittance T_n, weighted end_weight / nrays.  The
+ * official sampler spreads samples over [near, far], so about half of them
+ * lie behind the surface and its per-sample prior acts on T_n too; the
+ * occupancy marcher puts none there, so without the end term nothing keeps a
+ * surface from staying semi-transparent and showing B_inf through it (which
+ * mimics the attenuation e^{-beta z} and lets the medium collapse). */
+typedef struct {
+  double sample_weight, end_weight;
+} st_render_prior;
+int st_render_backward_ex(const st_render_input *in, const float *d_rgb, const st_render_prior *prior,
+                          st_render_grads *grads, double *prior_loss);
+
 /* Transmittance prior value and derivative for one T (exposed for tests). */
 double st_prior_value(double T, double *dP_dT);
 
@@ -98,6 +112,8 @@ typedef struct {
 int st_render_forward_d(const st_render_input_d *in, st_render_output_d *out);
 int st_render_backward_d(const st_render_input_d *in, const double *d_rgb, double prior_weight, st_render_grads_d *grads,
                          double *prior_loss);
+int st_render_backward_ex_d(const st_render_input_d *in, const double *d_rgb, const st_render_prior *prior,
+                            st_render_grads_d *grads, double *prior_loss);
 
 #ifdef __cplusplus
 }

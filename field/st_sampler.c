@@ -133,6 +133,15 @@ static void rebuild_coarse(st_occupancy *o) {
   }
 }
 
+/* Whether a cell's centre lies in the unit box |c|_inf <= 1 (contracted
+ * frame [-2,2]^3), where the marcher steps by dt_min. */
+static int cell_in_box(int res, size_t cell) {
+  int ix = (int)(cell % (size_t)res), iy = (int)((cell / (size_t)res) % (size_t)res);
+  int iz = (int)(cell / ((size_t)res * (size_t)res));
+  double cx = 4.0 * (ix + 0.5) / res - 2.0, cy = 4.0 * (iy + 0.5) / res - 2.0, cz = 4.0 * (iz + 0.5) / res - 2.0;
+  return fmax(fabs(cx), fmax(fabs(cy), fabs(cz))) <= 1.0;
+}
+
 float st_occ_cell_step(const st_occupancy *o, size_t cell) {
   int res = o->res;
   int ix = (int)(cell % (size_t)res), iy = (int)((cell / (size_t)res) % (size_t)res);
@@ -152,15 +161,22 @@ void st_occ_rebuild_bits(st_occupancy *o, float threshold) {
   size_t n = o->ncells, nwords = (n + 63) / 64;
   /* instant-ngp's clamp: a nearly empty field (early training) would
    * otherwise lose all cells; min(threshold, mean optical thickness) keeps
-   * the denser part of it. */
-  double sum = 0.0;
-  size_t nvis = 0;
+   * the denser part of it.
+   * The mean runs over the visible cells of the unit box only (instant-ngp
+   * takes it over its finest cascade): the shell's steps are up to m^2
+   * longer, so its optical thicknesses would lift the mean above the
+   * threshold and prune the whole inner box at the first update, leaving
+   * the field only the shell to put the scene on (a wall of "background"). */
+  double sum = 0.0, sum_all = 0.0;
+  size_t nvis = 0, nall = 0;
   for (size_t i = 0; i < n; i++) {
     if (bit_get(o->hidden, i)) continue;
-    sum += (double)o->density[i] * (double)st_occ_cell_step(o, i);
-    nvis++;
+    float step = st_occ_cell_step(o, i);
+    double tau = (double)o->density[i] * (double)step;
+    sum_all += tau, nall++;
+    if (step == o->dt_min && cell_in_box(o->res, i)) sum += tau, nvis++;
   }
-  double mean = nvis ? sum / (double)nvis : 0.0;
+  double mean = nvis ? sum / (double)nvis : nall ? sum_all / (double)nall : 0.0;
   double th = o->no_mean_clamp ? (double)threshold : fmin((double)threshold, mean);
   o->last_threshold = (float)th;
   memset(o->bits, 0, nwords * sizeof *o->bits);

@@ -64,6 +64,7 @@ void st_train_config_default(st_train_config *c) {
   c->lr_final = 1e-4;
   c->lr_warmup = 100;
   c->prior_weight = 1e-4;
+  c->end_prior_weight = 1e-2;
   c->grad_clip = 0;
   c->occ_resolution = 64;
   c->occ_update_every = 16;
@@ -71,6 +72,7 @@ void st_train_config_default(st_train_config *c) {
   c->occ_clamp_until = -1;
   c->occ_decay = 0.95f;
   c->occ_threshold = 0.01f;
+  c->t_min = 1e-4;
   c->checkpoint_every = 1000;
   c->log_every = 100;
   c->progress = 1;
@@ -122,6 +124,8 @@ struct st_trainer {
   st_ray_batch batch;
   st_samples samples;
   size_t sample_cap;
+  float *sigma_pre; /* density pre-pass over all marched samples (early termination) */
+  size_t pre_cap;
   /* per-iteration buffers */
   float *sdx, *sdy, *sdz;               /* per-sample directions (view-dependent colour) */
   float *sigma, *r, *g, *b;             /* per sample */
@@ -155,6 +159,7 @@ void st_trainer_free(st_trainer *t) {
                    t->med, t->d_med, t->pred, t->target, t->d_pred};
   for (size_t i = 0; i < sizeof bufs / sizeof bufs[0]; i++) free(bufs[i]);
   free(t->visible);
+  free(t->sigma_pre);
   free(t);
 }
 
@@ -174,9 +179,22 @@ static void uncontract(const double g[3], double x[3]) {
 /* A cell is visible if its centre projects inside some training image in
  * front of the camera: the field stays empty where no camera could have
  * constrained it (floaters behind the cameras cost samples and nothing else). */
+static double object_radius(const st_trainer *t) {
+  if (t->cfg.object_radius > 0) return fmin(t->cfg.object_radius, 2.0);
+  /* In water the far shell is open water: an object there would be a
+   * backdrop painted with the water colour that competes with the medium
+   * (the paper disables Mip-NeRF 360's infinite last interval for this
+   * reason).  The object field keeps a margin beyond the box (radius 1.5 in
+   * contracted units = twice the box) for reef the SfM points did not
+   * reach; in air the whole contracted space holds the background. */
+  return t->medium_kind == ST_MEDIUM_NONE ? 2.0 : 1.5;
+}
+
 static int compute_visibility(st_trainer *t) {
   int res = st_occ_resolution(t->occ);
+  const double rad = object_radius(t);
   size_t nc = (size_t)res * res * res;
+  free(t->visible);
   t->visible = calloc(nc, 1);
   if (!t->visible) return st_error_set(ST_ERR_NOMEM, "trainer: out of memory");
   const st_model *m = st_dataset_model(t->ds);
@@ -186,6 +204,8 @@ static int compute_visibility(st_trainer *t) {
   for (int64_t c = 0; c < (int64_t)nc; c++) {
     int ix = (int)(c % res), iy = (int)((c / res) % res), iz = (int)(c / ((int64_t)res * res));
     double g[3] = {(ix + 0.5) / res, (iy + 0.5) / res, (iz + 0.5) / res}, xn[3], xw[3];
+    double rc = fmax(fabs(4.0 * g[0] - 2.0), fmax(fabs(4.0 * g[1] - 2.0), fabs(4.0 * g[2] - 2.0)));
+    if (rc > rad) continue;
     uncontract(g, xn);
     st_norm_invert_point(nm, xn, xw);
     for (size_t v = 0; v < ntr && !t->visible[c]; v++) {
@@ -202,6 +222,15 @@ static int compute_visibility(st_trainer *t) {
     }
   }
   st_occ_mark_visible(t->occ, t->visible);
+  return ST_OK;
+}
+
+static int ensure_pre_cap(st_trainer *t, size_t ns) {
+  if (ns <= t->pre_cap) return ST_OK;
+  size_t cap = ns + ns / 4;
+  int rc = alloc_f(&t->sigma_pre, cap);
+  if (rc) return rc;
+  t->pre_cap = cap;
   return ST_OK;
 }
 
@@ -285,6 +314,22 @@ int st_trainer_step(st_trainer *t, st_train_stats *st) {
                           &t->rng[RNG_MARCH], &t->samples)))
     return st_error_wrap(rc, "iteration %lld: ray marching", (long long)t->iteration + 1);
   st_samples *s = &t->samples;
+  /* Early ray termination as in instant-ngp's training: a density-only pass
+   * (no colour MLP, no activations kept) over every marched sample, then
+   * each ray is cut where its object transmittance fell below t_min.  Behind
+   * an opaque surface nothing (object or medium) reaches the camera, so the
+   * cut changes the render by < t_min while the samples that remain go to
+   * more rays of the fixed budget. */
+  if (t->cfg.t_min > 0 && s->nsamples) {
+    if ((rc = ensure_pre_cap(t, s->nsamples))) return rc;
+    size_t chunk = (size_t)t->cfg.sample_budget;
+    for (size_t k = 0; k < s->nsamples; k += chunk) {
+      size_t m = s->nsamples - k < chunk ? s->nsamples - k : chunk;
+      if ((rc = st_field_density(t->field, t->ws, m, s->gx + k, s->gy + k, s->gz + k, t->sigma_pre + k)))
+        return rc;
+    }
+    st_samples_truncate(s, t->sigma_pre, (float)t->cfg.t_min);
+  }
   /* fixed sample budget: keep the longest prefix of rays that fits (rays are
    * in random order, so this drops a random subset) */
   size_t nr = s->nrays;
@@ -338,7 +383,8 @@ int st_trainer_step(st_trainer *t, st_train_stats *st) {
   st_render_grads gr = {.d_sigma = t->d_sigma, .d_r = t->d_r, .d_g = t->d_g, .d_b = t->d_b,
                         .d_med = has_med ? t->d_med : NULL};
   double prior = 0;
-  if ((rc = st_render_backward(&in, t->d_pred, (float)t->cfg.prior_weight, &gr, &prior))) return rc;
+  st_render_prior rp = {t->cfg.prior_weight, t->cfg.end_prior_weight};
+  if ((rc = st_render_backward_ex(&in, t->d_pred, &rp, &gr, &prior))) return rc;
   if (ns && (rc = st_field_backward(t->field, t->ws, ns, t->d_sigma, t->d_r, t->d_g, t->d_b))) return rc;
   if (has_med && (rc = st_medium_backward(t->field, t->ws, nr, t->d_med))) return rc;
   st_adam_config ac;
@@ -380,7 +426,10 @@ int st_trainer_step(st_trainer *t, st_train_stats *st) {
       int k = st_medium_choose(&sm);
       if (k != t->medium_kind) {
         if ((rc = st_field_set_medium_kind(t->field, k))) return rc;
+        double r0 = object_radius(t);
         t->medium_kind = k;
+        /* in air the far shell becomes the background's place */
+        if (object_radius(t) != r0 && (rc = compute_visibility(t))) return rc;
       }
       t->auto_pending = 0;
       if (t->cfg.progress)
@@ -598,6 +647,7 @@ int st_trainer_resume(st_trainer *t, const char *path) {
   t->elapsed_before = h.elapsed_s;
   t->t_start = now_s();
   st_occ_set_mean_clamp(t->occ, t->cfg.occ_clamp_until < 0 || t->iteration < t->cfg.occ_clamp_until);
+  if ((rc = compute_visibility(t))) goto done; /* the object radius follows the restored medium kind */
   if ((rc = restore_occ(t->occ, dens, &h))) goto done;
 done:
   st_field_free(f);

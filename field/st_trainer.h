@@ -47,12 +47,15 @@ typedef struct {
   double lr_init, lr_final; /* 1e-2 -> 1e-4 */
   int64_t lr_warmup;        /* 100 (capped at max_iterations / 8) */
   double prior_weight;      /* 1e-4 (eq. 24 lambda) */
+  double end_prior_weight;  /* 1e-2: the same prior on each ray's final object transmittance (st_render_prior) */
   double grad_clip;         /* global-norm clip, 0: off */
   int occ_resolution;       /* 64 */
   int occ_update_every;     /* 16 */
   int64_t occ_clamp_until;  /* -1 (never): iteration from which the occupancy threshold is absolute (st_occ_set_mean_clamp) */
   int64_t occ_warmup;       /* 4: first grid update (before it all cells are occupied), then every occ_update_every */
   float occ_decay, occ_threshold; /* 0.95, 0.01 */
+  double object_radius;     /* 0: auto (2 = all contracted space in air, 1.5 in water); contracted |x|_inf where object cells may be */
+  double t_min;             /* 1e-4: early ray termination in training (density pre-pass), 0: off */
   int64_t auto_decide_iteration; /* medium auto: decision point, 0: max_iterations / 4 (or a quarter of max_time_s, after >= 500 iterations) */
   int64_t checkpoint_every; /* 1000 (and at the end) */
   int64_t log_every;        /* 100 (plain log lines when stderr is not a terminal) */

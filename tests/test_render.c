@@ -142,16 +142,20 @@ static int render_d(const batch *b, outs *o) {
 
 /* L = sum d_rgb . rgb + w mean P(T_i), from the production forward (and the
  * production prior value). */
+/* weight of the end-of-ray prior in loss_d and gradcheck (st_render_prior) */
+static double g_end_weight = 0.0;
+
 static double loss_d(const batch *b, const double *drgb, double w) {
   outs o;
   if (render_d(b, &o)) return NAN;
   double L = 0.0;
   for (size_t i = 0; i < 3 * b->nrays; i++) L += drgb[i] * o.rgb[i];
-  if (w != 0.0) {
+  if (w != 0.0 || g_end_weight != 0.0) {
     st_render_input_d in = as_input(b);
     st_render_grads_d g = {0};
     double pl = NAN;
-    if (st_render_backward_d(&in, drgb, w, &g, &pl)) return NAN;
+    st_render_prior pr = {w, g_end_weight};
+    if (st_render_backward_ex_d(&in, drgb, &pr, &g, &pl)) return NAN;
     L += pl;
   }
   return L;
@@ -206,7 +210,8 @@ static double gradcheck(batch *b, st_rng *rng, double w, const char *label) {
   st_render_input_d in = as_input(b);
   st_render_grads_d g = {gs, gc[0], gc[1], gc[2], b->has_med ? gm : NULL};
   double pl;
-  CHECK_OK(st_render_backward_d(&in, drgb, w, &g, &pl));
+  st_render_prior pr = {w, g_end_weight};
+  CHECK_OK(st_render_backward_ex_d(&in, drgb, &pr, &g, &pl));
   /* scale for the absolute tolerance: the size of the loss terms */
   double scale = 1e-9;
   double worst = 0.0;
@@ -487,6 +492,16 @@ ST_TEST(prior_loss_is_weighted_mean_over_all_samples) {
   CHECK_CLOSE(pl, 0.25 * sum / (double)b->rs[b->nrays], 1e-13, 0);
   CHECK_OK(st_render_backward_d(&in, NULL, 0.0, &gr, &pl0));
   CHECK(pl0 == 0.0);
+  /* the end prior: end_weight times the mean over rays of P(T_n) */
+  double esum = 0.0;
+  for (size_t r = 0; r < b->nrays; r++) {
+    double S = 0.0;
+    for (int64_t k = b->rs[r]; k < b->rs[r + 1]; k++) S += b->sigma[k] * (b->t1[k] - b->t0[k]);
+    esum += st_prior_value(exp(-S), NULL);
+  }
+  st_render_prior pr = {0.25, 0.5};
+  CHECK_OK(st_render_backward_ex_d(&in, NULL, &pr, &gr, &pl));
+  CHECK_CLOSE(pl, 0.25 * sum / (double)b->rs[b->nrays] + 0.5 * esum / (double)b->nrays, 1e-13, 0);
   free(b);
 }
 
@@ -511,14 +526,17 @@ ST_TEST(gradcheck_regimes) {
       {"s large, strong medium", {1, 4, 1e4, 0.1, 5.0, -1, 0.5, 6, 0.5, 1.5, 2}},
       {"sigma_bs tiny", {1, 8, 1.0, 0.01, 0.5, -1, 1, 6, 0.0, 1e-8, 1}},
   };
-  const double weights[] = {0.0, 0.3};
+  /* (per-sample prior, end-of-ray prior) */
+  const double weights[][2] = {{0.0, 0.0}, {0.3, 0.0}, {0.3, 0.7}};
   for (size_t ci = 0; ci < sizeof cases / sizeof cases[0]; ci++) {
-    for (int wi = 0; wi < 2; wi++) {
+    for (int wi = 0; wi < 3; wi++) {
       batch *b = batch_new(5);
       gen_batch(b, &rng, &cases[ci].g);
       char label[128];
-      snprintf(label, sizeof label, "%s, prior %g", cases[ci].name, weights[wi]);
-      double worst = gradcheck(b, &rng, weights[wi], label);
+      snprintf(label, sizeof label, "%s, prior %g end %g", cases[ci].name, weights[wi][0], weights[wi][1]);
+      g_end_weight = weights[wi][1];
+      double worst = gradcheck(b, &rng, weights[wi][0], label);
+      g_end_weight = 0.0;
       printf("  gradcheck %-36s worst rel err %.2e\n", label, worst);
       free(b);
     }

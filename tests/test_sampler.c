@@ -533,6 +533,7 @@ typedef struct {
   size_t max_batch;
   int hit_hidden;       /* a point landed in a cell the test marked invisible (x half g < 0.5) */
   int check_hidden;
+  int ramp;             /* density value * (0.5 + gx) */
 } dens_ctx;
 
 static int dens_fn(void *ctx, size_t n, const float *gx, const float *gy, const float *gz, float *sigma) {
@@ -546,6 +547,8 @@ static int dens_fn(void *ctx, size_t n, const float *gx, const float *gy, const 
       /* inverse contraction inside the unit box: x = 4 g - 2 */
       double x = 4.0 * gx[i] - 2, y = 4.0 * gy[i] - 2, z = 4.0 * gz[i] - 2;
       sigma[i] = (float)(sqrt(x * x + y * y + z * z) < d->radius ? d->value : 0.0);
+    } else if (d->ramp) {
+      sigma[i] = (float)(d->value * (0.5 + gx[i]));
     } else {
       sigma[i] = (float)d->value;
     }
@@ -585,20 +588,40 @@ ST_TEST(occ_update_ema_rule) {
   size_t inner = ((size_t)8 * res + 8) * res + 8, shell = ((size_t)8 * res + 8) * res + 0;
   CHECK_NEAR(st_occ_cell_step(o, inner), c.dt_min, 1e-9);
   CHECK_CLOSE(st_occ_cell_step(o, shell), 0.5 * 4.0 / res * 64.0, 1e-6, 0);
-  /* mean clamp: a faint uniform field, sigma * step below the threshold
-   * everywhere; the threshold drops to the mean optical thickness and the
-   * cells with the larger steps (the shell) stay occupied */
+  /* mean clamp: a faint field, sigma * step below the threshold everywhere,
+   * rising along x.  The threshold drops to the mean optical thickness of
+   * the unit box's cells (instant-ngp takes it over its finest cascade), so
+   * the denser part of the box stays occupied; the shell's up to m^2 longer
+   * steps must not enter the mean (with them the whole box was pruned at the
+   * first update and the field could only paint the scene on the shell). */
   d.value = 1e-4;
+  d.ramp = 1;
   CHECK_OK(st_occ_update_fn(o, dens_fn, &d, &g, 0.0f, 0.5f, 1.0));
+  d.ramp = 0;
   double mean = 0;
-  size_t nabove = 0;
-  for (size_t i = 0; i < n; i++) mean += 1e-4 * (double)st_occ_cell_step(o, i);
-  mean /= (double)n;
-  for (size_t i = 0; i < n; i++) nabove += (float)1e-4 * st_occ_cell_step(o, i) > (float)mean;
+  size_t ninner = 0, nabove = 0, nocc_inner = 0, nshell = 0, nocc_shell = 0;
+  for (size_t i = 0; i < n; i++) {
+    int ix = (int)(i % (size_t)res), iy = (int)((i / (size_t)res) % (size_t)res), iz = (int)(i / ((size_t)res * res));
+    double m = fmax(fabs(4.0 * (ix + 0.5) / res - 2.0), fmax(fabs(4.0 * (iy + 0.5) / res - 2.0), fabs(4.0 * (iz + 0.5) / res - 2.0)));
+    if (m <= 1.0) mean += (double)den[i] * c.dt_min, ninner++;
+  }
+  mean /= (double)ninner;
+  for (size_t i = 0; i < n; i++) {
+    int ix = (int)(i % (size_t)res), iy = (int)((i / (size_t)res) % (size_t)res), iz = (int)(i / ((size_t)res * res));
+    double m = fmax(fabs(4.0 * (ix + 0.5) / res - 2.0), fmax(fabs(4.0 * (iy + 0.5) / res - 2.0), fabs(4.0 * (iz + 0.5) / res - 2.0)));
+    int occ = st_occ_cell_occupied(o, ix, iy, iz);
+    if (m <= 1.0) {
+      nabove += (double)den[i] * c.dt_min > mean;
+      nocc_inner += occ;
+    } else {
+      nshell++;
+      nocc_shell += occ;
+    }
+  }
   CHECK_CLOSE(st_occ_last_threshold(o), mean, 1e-5, 0);
-  CHECK_NEAR(st_occ_fraction(o), (double)nabove / (double)n, 1.5 / (double)n);
-  CHECK(st_occ_fraction(o) > 0.05 && st_occ_fraction(o) < 0.9);
-  CHECK(!st_occ_cell_occupied(o, 8, 8, 8));
+  CHECK_NEAR((double)nocc_inner, (double)nabove, 1.5);
+  CHECK((double)nocc_inner > 0.3 * (double)ninner && (double)nocc_inner < 0.7 * (double)ninner);
+  CHECK(nocc_shell == nshell);
   CHECK(st_occ_cell_occupied(o, 0, 8, 8));
   /* NaN from the field is an error */
   d.value = NAN;

@@ -60,8 +60,8 @@ int st_cmd_train(int argc, char **argv) {
   const char *cmd = "train";
   const char *workspace = NULL, *output = NULL, *image_path = NULL, *linear_path = NULL, *input_path = NULL;
   const char *test_list = NULL, *medium = "auto", *encoding = "auto", *loss = "auto";
-  double dt_min = -1, max_time = 0, lr_init = -1, lr_final = -1, prior_weight = -1;
-  double density_bias = NAN, medium_sigma = -1;
+  double dt_min = -1, max_time = 0, lr_init = -1, lr_final = -1, prior_weight = -1, end_prior_weight = -1;
+  double density_bias = NAN, medium_sigma = -1, object_radius = 0, t_min = -1;
   int64_t max_iter = -1, num_threads = 0, seed = 0, batch = -1, ckpt_every = -1, log_every = -1, stop_at = 0;
   int64_t occ_res = -1, hash_log2 = -1;
   int resume = 0, quiet = 0, view_dep = 0, refine_poses = 0;
@@ -84,7 +84,14 @@ int st_cmd_train(int argc, char **argv) {
       {"lr_init", ST_OPT_DOUBLE, &lr_init, 0, "initial learning rate (1e-2)", 0},
       {"lr_final", ST_OPT_DOUBLE, &lr_final, 0, "final learning rate (1e-4)", 0},
       {"prior_weight", ST_OPT_DOUBLE, &prior_weight, 0, "transmittance prior weight (1e-4)", 0},
+      {"end_prior_weight", ST_OPT_DOUBLE, &end_prior_weight, 0,
+       "weight of the same prior on each ray's final object transmittance (1e-2)", 0},
       {"occupancy_resolution", ST_OPT_INT, &occ_res, 0, "occupancy grid cells per axis (64)", 0},
+      {"object_radius", ST_OPT_DOUBLE, &object_radius, 0,
+       "contracted radius (L-inf, 1 = the normalised box, 2 = infinity) beyond which the object field is empty (0: auto, "
+       "2 in air, 1.5 in water)",
+       0},
+      {"t_min", ST_OPT_DOUBLE, &t_min, 0, "early ray termination transmittance in training (1e-4; 0: off)", 0},
       {"dt_min", ST_OPT_DOUBLE, &dt_min, 0, "smallest march step, normalised units (0.0034)", 0},
       {"hash_table_log2", ST_OPT_INT, &hash_log2, 0, "log2 of the hash table rows per level (19)", 0},
       {"density_bias_init", ST_OPT_DOUBLE, &density_bias, 0,
@@ -134,11 +141,14 @@ int st_cmd_train(int argc, char **argv) {
   if (lr_init > 0) tc.lr_init = lr_init;
   if (lr_final > 0) tc.lr_final = lr_final;
   if (prior_weight >= 0) tc.prior_weight = prior_weight;
+  if (end_prior_weight >= 0) tc.end_prior_weight = end_prior_weight;
   if (ckpt_every >= 0) tc.checkpoint_every = ckpt_every;
   if (log_every > 0) tc.log_every = log_every;
   if (occ_res > 0) tc.occ_resolution = (int)occ_res;
   tc.field.view_dependent = view_dep;
   if (dt_min > 0) tc.march.dt_min = (float)dt_min;
+  if (object_radius > 0) tc.object_radius = object_radius;
+  if (t_min >= 0) tc.t_min = t_min;
   if (hash_log2 > 0) tc.field.log2_table_size = (int)hash_log2;
   if (!isnan(density_bias)) tc.field.density_bias_init = (float)density_bias;
   if (medium_sigma > 0) tc.field.medium_sigma_init = (float)medium_sigma;
