@@ -22,6 +22,7 @@ struct st_dataset {
   st_pixels *pixels;            /* the loaded images */
   size_t *store_idx;            /* per model image: index in pixels, SIZE_MAX when not loaded */
   float *near, *far;            /* per model image */
+  double scene_depth;           /* median over images of sqrt(near * far) of the SfM depths (normalised) */
   uint64_t signature;
 };
 
@@ -329,6 +330,18 @@ static int compute_bounds(st_dataset *d, const char *input_path) {
   int have = st_bounds_images(m, NULL, b) == ST_OK;
   if (have) st_bounds_normalize(&d->norm, b, ni);
   else st_error_clear();
+  /* typical viewing distance: the geometric mean of each image's SfM depth
+   * range, median over images (1 normalised unit when there are no points) */
+  d->scene_depth = 1.0;
+  if (have) {
+    double *gm = malloc(ni * sizeof *gm);
+    size_t ng = 0;
+    for (size_t i = 0; gm && i < ni; i++)
+      if (isfinite(b[i].near_norm) && isfinite(b[i].far_norm) && b[i].near_norm > 0 && b[i].far_norm > 0)
+        gm[ng++] = sqrt(b[i].near_norm * b[i].far_norm);
+    if (ng) d->scene_depth = st_percentile(gm, ng, 50.0);
+    free(gm);
+  }
   for (size_t i = 0; i < ni; i++) {
     /* near is a z-depth (<= the distance along any ray of the view), so it is
      * a safe start for the march; the medium integral runs to infinity so an
@@ -488,6 +501,7 @@ void st_dataset_set_norm(st_dataset *d, const st_dataset_norm *n) {
     d->near[i] = (float)(d->near[i] * f);
     d->far[i] = (float)(d->far[i] * f);
   }
+  d->scene_depth *= f;
   d->norm = *n;
 }
 int st_dataset_encoding(const st_dataset *d) { return d->encoding; }
@@ -502,6 +516,7 @@ void st_dataset_near_far(const st_dataset *d, size_t i, float *near, float *far)
   *far = d->far[i];
 }
 uint64_t st_dataset_signature(const st_dataset *d) { return d->signature; }
+double st_dataset_scene_depth(const st_dataset *d) { return d->scene_depth; }
 size_t st_dataset_bytes_per_pixel(const st_dataset *d) {
   int64_t tot = d->pixels ? st_pixels_total(d->pixels) : 0;
   return tot > 0 ? st_pixels_bytes(d->pixels) / (size_t)tot : 0;

@@ -67,6 +67,9 @@ int st_dataset_is_test(const st_dataset *d, size_t image_index);
 uint64_t st_dataset_num_train_pixels(const st_dataset *d);
 /* Per model image near/far (normalised units); far may be INFINITY. */
 void st_dataset_near_far(const st_dataset *d, size_t image_index, float *near, float *far);
+/* Typical viewing distance (normalised units): median over the images of the
+ * geometric mean of their SfM near/far depths; 1 without points. */
+double st_dataset_scene_depth(const st_dataset *d);
 /* 64-bit signature of what training depends on (image names and sizes,
  * cameras, poses, which are test views, encoding): a resumed run must match. */
 uint64_t st_dataset_signature(const st_dataset *d);

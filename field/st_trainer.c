@@ -63,7 +63,7 @@ void st_train_config_default(st_train_config *c) {
   c->lr_init = 1e-2;
   c->lr_final = 1e-4;
   c->lr_warmup = 100;
-  c->prior_weight = 1e-4;
+  c->prior_weight = 1e-3;
   c->end_prior_weight = 1e-2;
   c->grad_clip = 0;
   c->occ_resolution = 64;
@@ -77,6 +77,7 @@ void st_train_config_default(st_train_config *c) {
   c->log_every = 100;
   c->progress = 1;
   st_field_config_default(&c->field);
+  c->field.medium_sigma_init = 0.0f; /* auto: 1 / st_dataset_scene_depth */
   st_march_config_default(&c->march);
 }
 
@@ -270,6 +271,14 @@ int st_trainer_create(st_trainer **out, const st_dataset *ds, const st_train_con
   fc.seed = cfg->seed;
   int rc;
   size_t B = (size_t)cfg->batch_rays;
+  /* Medium coefficients start where the water matters at the scene's own
+   * distance, sigma = 1 / typical depth (e^{-1} of the direct signal left):
+   * a medium 20x too weak at the start lets object fog take over the water
+   * before the medium network has moved (docs/training.md). */
+  if (!(fc.medium_sigma_init > 0)) {
+    double sd = st_dataset_scene_depth(ds);
+    fc.medium_sigma_init = (float)fmin(fmax(1.0 / (sd > 0 ? sd : 1.0), 1e-3), 1e3);
+  }
   if ((rc = st_field_create(&t->field, &fc))) goto fail;
   if ((rc = st_field_ws_create(&t->ws, t->field, (size_t)t->cfg.sample_budget, B))) goto fail;
   if ((rc = st_occ_create(&t->occ, cfg->occ_resolution))) goto fail;
