@@ -660,6 +660,47 @@ int st_march_rays(const st_occupancy *o, const st_march_config *c, size_t nrays,
   return ST_OK;
 }
 
+int st_samples_append(st_samples *dst, float **dst_sigma, size_t *sigma_cap, const st_samples *src,
+                      const float *src_sigma, size_t nrays, uint32_t ray_offset) {
+  if (nrays > src->nrays) return st_error_set(ST_ERR_ARG, "samples append: %zu rays of %zu", nrays, src->nrays);
+  size_t add = (size_t)(src->ray_start[nrays] - src->ray_start[0]);
+  size_t nr = dst->nrays + nrays, ns = dst->nsamples + add;
+  if (dst->cap_rays < nr + 1) {
+    size_t cap = nr + 1 + nr / 2;
+    if (grow((void **)&dst->ray_start, sizeof *dst->ray_start, cap))
+      return st_error_set(ST_ERR_NOMEM, "samples append: out of memory for %zu rays", nr);
+    dst->cap_rays = cap;
+  }
+  if (dst->cap_samples < ns) {
+    size_t cap = ns + ns / 4 + 1024;
+    if (grow((void **)&dst->t0, sizeof(float), cap) || grow((void **)&dst->t1, sizeof(float), cap) ||
+        grow((void **)&dst->gx, sizeof(float), cap) || grow((void **)&dst->gy, sizeof(float), cap) ||
+        grow((void **)&dst->gz, sizeof(float), cap) || grow((void **)&dst->ray_index, sizeof(uint32_t), cap))
+      return st_error_set(ST_ERR_NOMEM, "samples append: out of memory for %zu samples", ns);
+    dst->cap_samples = cap;
+  }
+  if (dst_sigma && *sigma_cap < ns) {
+    size_t cap = ns + ns / 4 + 1024;
+    if (grow((void **)dst_sigma, sizeof(float), cap))
+      return st_error_set(ST_ERR_NOMEM, "samples append: out of memory for %zu samples", ns);
+    *sigma_cap = cap;
+  }
+  if (dst->nrays == 0) dst->ray_start[0] = 0;
+  size_t o = dst->nsamples, s0 = (size_t)src->ray_start[0];
+  memcpy(dst->t0 + o, src->t0 + s0, add * sizeof(float));
+  memcpy(dst->t1 + o, src->t1 + s0, add * sizeof(float));
+  memcpy(dst->gx + o, src->gx + s0, add * sizeof(float));
+  memcpy(dst->gy + o, src->gy + s0, add * sizeof(float));
+  memcpy(dst->gz + o, src->gz + s0, add * sizeof(float));
+  if (dst_sigma) memcpy(*dst_sigma + o, src_sigma + s0, add * sizeof(float));
+  for (size_t k = 0; k < add; k++) dst->ray_index[o + k] = src->ray_index[s0 + k] + ray_offset;
+  for (size_t r = 0; r < nrays; r++)
+    dst->ray_start[dst->nrays + r + 1] = (int64_t)o + (src->ray_start[r + 1] - (int64_t)s0);
+  dst->nrays = nr;
+  dst->nsamples = ns;
+  return ST_OK;
+}
+
 void st_samples_truncate(st_samples *s, float *sigma, float t_min) {
   int64_t w = 0, start = s->nrays ? s->ray_start[0] : 0;
   for (size_t r = 0; r < s->nrays; r++) {

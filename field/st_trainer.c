@@ -2,6 +2,8 @@
 
 /* Iterations the medium is fitted before `--medium auto` may decide. */
 #define ST_AUTO_MIN_ITERATIONS 500
+/* rays marched per early-termination chunk (st_trainer_step) */
+#define MARCH_CHUNK ((size_t)256)
 
 #include "core/st_error.h"
 #include "core/st_fs.h"
@@ -125,7 +127,8 @@ struct st_trainer {
   st_ray_batch batch;
   st_samples samples;
   size_t sample_cap;
-  float *sigma_pre; /* density pre-pass over all marched samples (early termination) */
+  float *sigma_pre; /* density pre-pass over one chunk of marched samples (early termination) */
+  st_samples chunk; /* one chunk of marched rays before truncation */
   size_t pre_cap;
   /* per-iteration buffers */
   float *sdx, *sdy, *sdz;               /* per-sample directions (view-dependent colour) */
@@ -156,6 +159,7 @@ void st_trainer_free(st_trainer *t) {
   st_occ_free(t->occ);
   st_ray_batch_free(&t->batch);
   st_samples_free(&t->samples);
+  st_samples_free(&t->chunk);
   float *bufs[] = {t->sdx, t->sdy, t->sdz, t->sigma, t->r, t->g, t->b, t->d_sigma, t->d_r, t->d_g, t->d_b,
                    t->med, t->d_med, t->pred, t->target, t->d_pred};
   for (size_t i = 0; i < sizeof bufs / sizeof bufs[0]; i++) free(bufs[i]);
@@ -289,6 +293,7 @@ int st_trainer_create(st_trainer **out, const st_dataset *ds, const st_train_con
   for (int i = 0; i < NRNG; i++) st_rng_seed(&t->rng[i], cfg->seed, (uint64_t)i + 1);
   st_ray_batch_init(&t->batch);
   st_samples_init(&t->samples);
+  st_samples_init(&t->chunk);
   if ((rc = st_ray_batch_reserve(&t->batch, B))) goto fail;
   if ((rc = alloc_f(&t->med, ST_MED_NCH * B)) || (rc = alloc_f(&t->d_med, ST_MED_NCH * B)) ||
       (rc = alloc_f(&t->pred, 3 * B)) || (rc = alloc_f(&t->target, 3 * B)) || (rc = alloc_f(&t->d_pred, 3 * B)))
@@ -319,36 +324,51 @@ int st_trainer_step(st_trainer *t, st_train_stats *st) {
   int rc;
   st_ray_batch *rb = &t->batch;
   if ((rc = st_dataset_sample_batch(t->ds, &t->rng[RNG_BATCH], B, rb))) return rc;
-  if ((rc = st_march_rays(t->occ, &t->mcfg, B, rb->ox, rb->oy, rb->oz, rb->dx, rb->dy, rb->dz, rb->near, rb->far,
-                          &t->rng[RNG_MARCH], &t->samples)))
-    return st_error_wrap(rc, "iteration %lld: ray marching", (long long)t->iteration + 1);
   st_samples *s = &t->samples;
-  /* Early ray termination as in instant-ngp's training: a density-only pass
-   * (no colour MLP, no activations kept) over every marched sample, then
-   * each ray is cut where its object transmittance fell below t_min.  Behind
-   * an opaque surface nothing (object or medium) reaches the camera, so the
-   * cut changes the render by < t_min while the samples that remain go to
-   * more rays of the fixed budget. */
-  if (t->cfg.t_min > 0 && s->nsamples) {
-    if ((rc = ensure_pre_cap(t, s->nsamples))) return rc;
-    size_t chunk = (size_t)t->cfg.sample_budget;
-    for (size_t k = 0; k < s->nsamples; k += chunk) {
-      size_t m = s->nsamples - k < chunk ? s->nsamples - k : chunk;
-      if ((rc = st_field_density(t->field, t->ws, m, s->gx + k, s->gy + k, s->gz + k, t->sigma_pre + k)))
-        return rc;
+  size_t nr;
+  if (t->cfg.t_min > 0) {
+    /* Early ray termination as in instant-ngp's training: rays are marched
+     * in chunks, the density alone (no colour MLP, no activations kept) runs
+     * on each chunk's samples, each ray is cut where its object
+     * transmittance fell below t_min, and chunks are appended until the
+     * sample budget is full (rays are in random order, so the rest of the
+     * batch is a random subset dropped unmarched).  Behind an opaque surface
+     * nothing (object or medium) reaches the camera, so the cut changes the
+     * render by < t_min while the budget goes to more rays. */
+    s->nrays = s->nsamples = 0;
+    size_t budget = (size_t)t->cfg.sample_budget, full = 0;
+    for (size_t r0 = 0; r0 < B && !full; r0 += MARCH_CHUNK) {
+      size_t m = B - r0 < MARCH_CHUNK ? B - r0 : MARCH_CHUNK;
+      st_samples *c = &t->chunk;
+      if ((rc = st_march_rays(t->occ, &t->mcfg, m, rb->ox + r0, rb->oy + r0, rb->oz + r0, rb->dx + r0, rb->dy + r0,
+                              rb->dz + r0, rb->near + r0, rb->far + r0, &t->rng[RNG_MARCH], c)))
+        return st_error_wrap(rc, "iteration %lld: ray marching", (long long)t->iteration + 1);
+      if ((rc = ensure_pre_cap(t, c->nsamples))) return rc;
+      for (size_t k = 0; k < c->nsamples; k += budget) {
+        size_t q = c->nsamples - k < budget ? c->nsamples - k : budget;
+        if ((rc = st_field_density(t->field, t->ws, q, c->gx + k, c->gy + k, c->gz + k, t->sigma_pre + k))) return rc;
+      }
+      st_samples_truncate(c, t->sigma_pre, (float)t->cfg.t_min);
+      /* the longest prefix of this chunk that still fits */
+      size_t take = c->nrays;
+      while (take > 0 && s->nsamples + (size_t)c->ray_start[take] > budget) take--;
+      if (take < c->nrays) full = 1;
+      if ((rc = st_samples_append(s, NULL, NULL, c, NULL, take, (uint32_t)r0))) return rc;
     }
-    st_samples_truncate(s, t->sigma_pre, (float)t->cfg.t_min);
+    nr = s->nrays;
+  } else {
+    if ((rc = st_march_rays(t->occ, &t->mcfg, B, rb->ox, rb->oy, rb->oz, rb->dx, rb->dy, rb->dz, rb->near, rb->far,
+                            &t->rng[RNG_MARCH], s)))
+      return st_error_wrap(rc, "iteration %lld: ray marching", (long long)t->iteration + 1);
+    /* fixed sample budget: keep the longest prefix of rays that fits */
+    nr = s->nrays;
+    while (nr > 0 && (size_t)s->ray_start[nr] > (size_t)t->cfg.sample_budget) nr--;
   }
-  /* fixed sample budget: keep the longest prefix of rays that fits (rays are
-   * in random order, so this drops a random subset) */
-  size_t nr = s->nrays;
-  while (nr > 0 && (size_t)s->ray_start[nr] > (size_t)t->cfg.sample_budget) nr--;
-  if (nr == 0) nr = 0;
+  if (nr == 0) return st_error_set(ST_ERR_STATE, "iteration %lld: no ray fits the sample budget %lld",
+                                   (long long)t->iteration + 1, (long long)t->cfg.sample_budget);
   size_t ns = (size_t)s->ray_start[nr];
   s->nrays = nr;
   s->nsamples = ns;
-  if (nr == 0) return st_error_set(ST_ERR_STATE, "iteration %lld: no ray fits the sample budget %lld",
-                                   (long long)t->iteration + 1, (long long)t->cfg.sample_budget);
   if ((rc = ensure_sample_cap(t, ns))) return rc;
 
   const int view_dep = st_field_get_config(t->field)->view_dependent;

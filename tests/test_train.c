@@ -122,12 +122,11 @@ ST_TEST(train_loss_falls_and_test_view_psnr) {
   CHECK(last < 0.5 * first);
   CHECK(psnr > psnr0 + 3);
   CHECK(psnr > 24.0);
-  /* medium, in 1/m (the true cameras are in metres): in this budget the
-   * attenuation beta_D moves from its initial 0.1 per normalised unit
-   * (0.015 1/m here) to the right order of magnitude with the true channel
-   * order (red attenuates most); beta_B and B_inf are NOT yet recovered in
-   * 160 iterations (the object field first explains the water colour), so
-   * they are printed, not asserted. */
+  /* medium, in 1/m (the true cameras are in metres): in this budget beta_D
+   * and beta_B reach the right order of magnitude with red attenuating most;
+   * B_inf's blue channel is still low after 160 iterations, so only its
+   * range is asserted.  Before the occupancy and prior fixes (docs/training.md)
+   * beta_B fell to ~0.001 and fails the bound below. */
   st_medium_summary ms;
   CHECK_OK(st_trainer_medium_summary(t, &ms));
   double s = st_dataset_get_norm(ds)->scale;
@@ -137,6 +136,8 @@ ST_TEST(train_loss_falls_and_test_view_psnr) {
          ms.beta_B[0] * s, ms.beta_B[1] * s, ms.beta_B[2] * s);
   CHECK(ms.beta_D[0] * s > 0.1 && ms.beta_D[0] * s < 1.2); /* gt 0.4 */
   CHECK(ms.beta_D[0] > ms.beta_D[1] && ms.beta_D[0] > ms.beta_D[2]);
+  CHECK(ms.beta_B[0] * s > 0.1 && ms.beta_B[0] * s < 0.9); /* gt 0.3 */
+  CHECK(ms.B_inf[1] > 0.06 && ms.B_inf[1] < 0.54);        /* gt 0.18 */
   for (int k = 0; k < 3; k++) CHECK(isfinite(ms.B_inf[k]) && ms.B_inf[k] >= 0 && ms.B_inf[k] <= 1);
   st_trainer_free(t);
   st_dataset_free(ds);
