@@ -66,7 +66,7 @@ void st_train_config_default(st_train_config *c) {
   c->lr_final = 1e-4;
   c->lr_warmup = 100;
   c->prior_weight = 1e-3;
-  c->end_prior_weight = 1e-2;
+  c->end_prior_weight = 1e-1;
   c->grad_clip = 0;
   c->occ_resolution = 64;
   c->occ_update_every = 16;

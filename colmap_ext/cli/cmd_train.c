@@ -85,7 +85,7 @@ int st_cmd_train(int argc, char **argv) {
       {"lr_final", ST_OPT_DOUBLE, &lr_final, 0, "final learning rate (1e-4)", 0},
       {"prior_weight", ST_OPT_DOUBLE, &prior_weight, 0, "transmittance prior weight, mean over samples (1e-3; the official code 1e-4)", 0},
       {"end_prior_weight", ST_OPT_DOUBLE, &end_prior_weight, 0,
-       "weight of the same prior on each ray's final object transmittance (1e-2)", 0},
+       "weight of the same prior on each ray's final object transmittance (1e-1)", 0},
       {"occupancy_resolution", ST_OPT_INT, &occ_res, 0, "occupancy grid cells per axis (64)", 0},
       {"object_radius", ST_OPT_DOUBLE, &object_radius, 0,
        "contracted radius (L-inf, 1 = the normalised box, 2 = infinity) beyond which the object field is empty (0: auto, "
