@@ -133,22 +133,18 @@ static void rebuild_coarse(st_occupancy *o) {
   }
 }
 
-/* Whether a cell's centre lies in the unit box |c|_inf <= 1 (contracted
- * frame [-2,2]^3), where the marcher steps by dt_min. */
-static int cell_in_box(int res, size_t cell) {
+/* |c|_inf of a cell centre in the contracted frame [-2,2]^3 (<= 1: the unit
+ * box, where the marcher steps by dt_min). */
+static double cell_cinf(int res, size_t cell) {
   int ix = (int)(cell % (size_t)res), iy = (int)((cell / (size_t)res) % (size_t)res);
   int iz = (int)(cell / ((size_t)res * (size_t)res));
   double cx = 4.0 * (ix + 0.5) / res - 2.0, cy = 4.0 * (iy + 0.5) / res - 2.0, cz = 4.0 * (iz + 0.5) / res - 2.0;
-  return fmax(fabs(cx), fmax(fabs(cy), fabs(cz))) <= 1.0;
+  return fmax(fabs(cx), fmax(fabs(cy), fabs(cz)));
 }
 
 float st_occ_cell_step(const st_occupancy *o, size_t cell) {
   int res = o->res;
-  int ix = (int)(cell % (size_t)res), iy = (int)((cell / (size_t)res) % (size_t)res);
-  int iz = (int)(cell / ((size_t)res * (size_t)res));
-  /* |c|_inf of the cell centre (contracted frame [-2,2]^3) */
-  double cx = 4.0 * (ix + 0.5) / res - 2.0, cy = 4.0 * (iy + 0.5) / res - 2.0, cz = 4.0 * (iz + 0.5) / res - 2.0;
-  double mc = fmax(fabs(cx), fmax(fabs(cy), fabs(cz)));
+  double mc = cell_cinf(res, cell);
   if (mc <= 1.0) return o->dt_min;
   /* shell: c = 2 - 1/m radially, so dc/dm = 1/m^2; half a contracted cell
    * (2/res in c units) covers 2/res * m^2 of ray along a radial ray. */
@@ -171,10 +167,9 @@ void st_occ_rebuild_bits(st_occupancy *o, float threshold) {
   size_t nvis = 0, nall = 0;
   for (size_t i = 0; i < n; i++) {
     if (bit_get(o->hidden, i)) continue;
-    float step = st_occ_cell_step(o, i);
-    double tau = (double)o->density[i] * (double)step;
+    double tau = (double)o->density[i] * (double)st_occ_cell_step(o, i);
     sum_all += tau, nall++;
-    if (step == o->dt_min && cell_in_box(o->res, i)) sum += tau, nvis++;
+    if (cell_cinf(o->res, i) <= 1.0) sum += tau, nvis++;
   }
   double mean = nvis ? sum / (double)nvis : nall ? sum_all / (double)nall : 0.0;
   double th = o->no_mean_clamp ? (double)threshold : fmin((double)threshold, mean);
@@ -588,6 +583,19 @@ static int grow(void **p, size_t elem, size_t n) {
   return 0;
 }
 
+/* Sample arrays for at least ns samples; the arrays that did grow stay owned
+ * by s on failure (-1). */
+static int reserve_samples(st_samples *s, size_t ns) {
+  if (s->cap_samples >= ns) return 0;
+  size_t cap = ns + ns / 4 + 1024;
+  if (grow((void **)&s->t0, sizeof(float), cap) || grow((void **)&s->t1, sizeof(float), cap) ||
+      grow((void **)&s->gx, sizeof(float), cap) || grow((void **)&s->gy, sizeof(float), cap) ||
+      grow((void **)&s->gz, sizeof(float), cap) || grow((void **)&s->ray_index, sizeof(uint32_t), cap))
+    return -1;
+  s->cap_samples = cap;
+  return 0;
+}
+
 int st_march_rays(const st_occupancy *o, const st_march_config *c, size_t nrays, const float *ox, const float *oy,
                   const float *oz, const float *dx, const float *dy, const float *dz, const float *near,
                   const float *far, st_rng *rng, st_samples *out) {
@@ -628,16 +636,9 @@ int st_march_rays(const st_occupancy *o, const st_march_config *c, size_t nrays,
   }
   for (size_t i = 0; i < nrays; i++) rs[i + 1] += rs[i];
   size_t ns = (size_t)rs[nrays];
-  if (out->cap_samples < ns) {
-    size_t cap = ns + ns / 4 + 1024;
-    if (grow((void **)&out->t0, sizeof(float), cap) || grow((void **)&out->t1, sizeof(float), cap) ||
-        grow((void **)&out->gx, sizeof(float), cap) || grow((void **)&out->gy, sizeof(float), cap) ||
-        grow((void **)&out->gz, sizeof(float), cap) || grow((void **)&out->ray_index, sizeof(uint32_t), cap)) {
-      /* the arrays that did grow are still owned by out */
-      free(tf);
-      return st_error_set(ST_ERR_NOMEM, "march: out of memory for %zu samples", ns);
-    }
-    out->cap_samples = cap;
+  if (reserve_samples(out, ns)) {
+    free(tf);
+    return st_error_set(ST_ERR_NOMEM, "march: out of memory for %zu samples", ns);
   }
   sink_t sink = {out->t0, out->t1, out->gx, out->gy, out->gz, out->ray_index};
 #pragma omp parallel for schedule(dynamic, 64)
@@ -660,8 +661,7 @@ int st_march_rays(const st_occupancy *o, const st_march_config *c, size_t nrays,
   return ST_OK;
 }
 
-int st_samples_append(st_samples *dst, float **dst_sigma, size_t *sigma_cap, const st_samples *src,
-                      const float *src_sigma, size_t nrays, uint32_t ray_offset) {
+int st_samples_append(st_samples *dst, const st_samples *src, size_t nrays, uint32_t ray_offset) {
   if (nrays > src->nrays) return st_error_set(ST_ERR_ARG, "samples append: %zu rays of %zu", nrays, src->nrays);
   size_t add = (size_t)(src->ray_start[nrays] - src->ray_start[0]);
   size_t nr = dst->nrays + nrays, ns = dst->nsamples + add;
@@ -671,20 +671,7 @@ int st_samples_append(st_samples *dst, float **dst_sigma, size_t *sigma_cap, con
       return st_error_set(ST_ERR_NOMEM, "samples append: out of memory for %zu rays", nr);
     dst->cap_rays = cap;
   }
-  if (dst->cap_samples < ns) {
-    size_t cap = ns + ns / 4 + 1024;
-    if (grow((void **)&dst->t0, sizeof(float), cap) || grow((void **)&dst->t1, sizeof(float), cap) ||
-        grow((void **)&dst->gx, sizeof(float), cap) || grow((void **)&dst->gy, sizeof(float), cap) ||
-        grow((void **)&dst->gz, sizeof(float), cap) || grow((void **)&dst->ray_index, sizeof(uint32_t), cap))
-      return st_error_set(ST_ERR_NOMEM, "samples append: out of memory for %zu samples", ns);
-    dst->cap_samples = cap;
-  }
-  if (dst_sigma && *sigma_cap < ns) {
-    size_t cap = ns + ns / 4 + 1024;
-    if (grow((void **)dst_sigma, sizeof(float), cap))
-      return st_error_set(ST_ERR_NOMEM, "samples append: out of memory for %zu samples", ns);
-    *sigma_cap = cap;
-  }
+  if (reserve_samples(dst, ns)) return st_error_set(ST_ERR_NOMEM, "samples append: out of memory for %zu samples", ns);
   if (dst->nrays == 0) dst->ray_start[0] = 0;
   size_t o = dst->nsamples, s0 = (size_t)src->ray_start[0];
   memcpy(dst->t0 + o, src->t0 + s0, add * sizeof(float));
@@ -692,7 +679,6 @@ int st_samples_append(st_samples *dst, float **dst_sigma, size_t *sigma_cap, con
   memcpy(dst->gx + o, src->gx + s0, add * sizeof(float));
   memcpy(dst->gy + o, src->gy + s0, add * sizeof(float));
   memcpy(dst->gz + o, src->gz + s0, add * sizeof(float));
-  if (dst_sigma) memcpy(*dst_sigma + o, src_sigma + s0, add * sizeof(float));
   for (size_t k = 0; k < add; k++) dst->ray_index[o + k] = src->ray_index[s0 + k] + ray_offset;
   for (size_t r = 0; r < nrays; r++)
     dst->ray_start[dst->nrays + r + 1] = (int64_t)o + (src->ray_start[r + 1] - (int64_t)s0);

@@ -120,10 +120,8 @@ int st_march_rays(const st_occupancy *o, const st_march_config *c, size_t nrays,
 void st_samples_truncate(st_samples *s, float *sigma, float t_min);
 
 /* Appends the first nrays rays of src to dst, adding ray_offset to their ray
- * indices; with dst_sigma (grown as needed, capacity in *sigma_cap) the
- * per-sample src_sigma is appended alongside. */
-int st_samples_append(st_samples *dst, float **dst_sigma, size_t *sigma_cap, const st_samples *src,
-                      const float *src_sigma, size_t nrays, uint32_t ray_offset);
+ * indices (the trainer's chunked march). */
+int st_samples_append(st_samples *dst, const st_samples *src, size_t nrays, uint32_t ray_offset);
 
 #ifdef __cplusplus
 }

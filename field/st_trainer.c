@@ -181,9 +181,6 @@ static void uncontract(const double g[3], double x[3]) {
   for (int k = 0; k < 3; k++) x[k] = y[k] / m * r;
 }
 
-/* A cell is visible if its centre projects inside some training image in
- * front of the camera: the field stays empty where no camera could have
- * constrained it (floaters behind the cameras cost samples and nothing else). */
 static double object_radius(const st_trainer *t) {
   if (t->cfg.object_radius > 0) return fmin(t->cfg.object_radius, 2.0);
   /* In water the far shell is open water: an object there would be a
@@ -195,6 +192,9 @@ static double object_radius(const st_trainer *t) {
   return t->medium_kind == ST_MEDIUM_NONE ? 2.0 : 1.5;
 }
 
+/* A cell is visible if its centre projects inside some training image in
+ * front of the camera: the field stays empty where no camera could have
+ * constrained it (floaters behind the cameras cost samples and nothing else). */
 static int compute_visibility(st_trainer *t) {
   int res = st_occ_resolution(t->occ);
   const double rad = object_radius(t);
@@ -209,8 +209,8 @@ static int compute_visibility(st_trainer *t) {
   for (int64_t c = 0; c < (int64_t)nc; c++) {
     int ix = (int)(c % res), iy = (int)((c / res) % res), iz = (int)(c / ((int64_t)res * res));
     double g[3] = {(ix + 0.5) / res, (iy + 0.5) / res, (iz + 0.5) / res}, xn[3], xw[3];
-    double rc = fmax(fabs(4.0 * g[0] - 2.0), fmax(fabs(4.0 * g[1] - 2.0), fabs(4.0 * g[2] - 2.0)));
-    if (rc > rad) continue;
+    double cinf = fmax(fabs(4.0 * g[0] - 2.0), fmax(fabs(4.0 * g[1] - 2.0), fabs(4.0 * g[2] - 2.0)));
+    if (cinf > rad) continue;
     uncontract(g, xn);
     st_norm_invert_point(nm, xn, xw);
     for (size_t v = 0; v < ntr && !t->visible[c]; v++) {
@@ -353,7 +353,7 @@ int st_trainer_step(st_trainer *t, st_train_stats *st) {
       size_t take = c->nrays;
       while (take > 0 && s->nsamples + (size_t)c->ray_start[take] > budget) take--;
       if (take < c->nrays) full = 1;
-      if ((rc = st_samples_append(s, NULL, NULL, c, NULL, take, (uint32_t)r0))) return rc;
+      if ((rc = st_samples_append(s, c, take, (uint32_t)r0))) return rc;
     }
     nr = s->nrays;
   } else {

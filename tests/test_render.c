@@ -140,10 +140,11 @@ static int render_d(const batch *b, outs *o) {
   return st_render_forward_d(&in, &out);
 }
 
-/* L = sum d_rgb . rgb + w mean P(T_i), from the production forward (and the
- * production prior value). */
 /* weight of the end-of-ray prior in loss_d and gradcheck (st_render_prior) */
 static double g_end_weight = 0.0;
+
+/* L = sum d_rgb . rgb + w mean P(T_i) + g_end_weight mean_rays P(T_n), from
+ * the production forward (and the production prior value). */
 
 static double loss_d(const batch *b, const double *drgb, double w) {
   outs o;
