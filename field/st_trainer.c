@@ -67,6 +67,7 @@ void st_train_config_default(st_train_config *c) {
   c->lr_warmup = 100;
   c->prior_weight = 1e-3;
   c->end_prior_weight = 1e-1;
+  c->unseen_weight = 0.0;
   c->grad_clip = 0;
   c->occ_resolution = 64;
   c->occ_update_every = 16;
@@ -412,7 +413,7 @@ int st_trainer_step(st_trainer *t, st_train_stats *st) {
   st_render_grads gr = {.d_sigma = t->d_sigma, .d_r = t->d_r, .d_g = t->d_g, .d_b = t->d_b,
                         .d_med = has_med ? t->d_med : NULL};
   double prior = 0;
-  st_render_prior rp = {t->cfg.prior_weight, t->cfg.end_prior_weight};
+  st_render_prior rp = {t->cfg.prior_weight, t->cfg.end_prior_weight, t->cfg.unseen_weight};
   if ((rc = st_render_backward_ex(&in, t->d_pred, &rp, &gr, &prior))) return rc;
   if (ns && (rc = st_field_backward(t->field, t->ws, ns, t->d_sigma, t->d_r, t->d_g, t->d_b))) return rc;
   if (has_med && (rc = st_medium_backward(t->field, t->ws, nr, t->d_med))) return rc;

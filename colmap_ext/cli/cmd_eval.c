@@ -208,8 +208,8 @@ int st_cmd_eval(int argc, char **argv) {
     rc = st_error_set(ST_ERR_ARG, "%s: no test views", test_list);
     goto fail;
   }
-  double sp = 0, ss = 0, scp = 0, sar = 0, srm = 0;
-  size_t ncp = 0, nd = 0;
+  double sp = 0, ss = 0, scp = 0, scs = 0, sar = 0, srm = 0;
+  size_t ncp = 0, ncs = 0, nd = 0;
   st_jw_begin_object(&w);
   st_jw_kv_string(&w, "encoding", srgb ? "srgb" : "linear");
   st_jw_key(&w, "views");
@@ -238,24 +238,12 @@ int st_cmd_eval(int argc, char **argv) {
     if (isfinite(s)) st_jw_kv_number(&w, "ssim", s);
     char stem[1024], gp[4096], name[1100];
     st_path_stem(stem, sizeof stem, im->name);
-    snprintf(name, sizeof name, "%s.clean.exr", stem);
     st_image gi;
-    if (!st_path_join(gp, sizeof gp, gtdir, name) && st_path_exists(gp)) {
-      if ((rc = load_gt(gp, 3, tw, th, &gi))) {
-        st_view_image_free(&v);
-        goto fail;
-      }
-      float *pl = malloc(3 * n * sizeof *pl);
-      if (pl) {
-        for (size_t i = 0; i < n; i++)
-          for (int c = 0; c < 3; c++) pl[c * n + i] = gi.pixels[3 * i + c];
-        double cp = psnr_planes(v.clean, pl, n, srgb, NULL);
-        st_jw_kv_number(&w, "clean_psnr", cp);
-        scp += cp, ncp++;
-        free(pl);
-      }
-      st_image_free(&gi);
-    }
+    /* Ground-truth depth first: its surface mask splits the clean PSNR into
+     * the surface (what restoration can recover) and open water (where the
+     * truth is black and any colour is a spurious backdrop). */
+    uint8_t *surf = NULL;
+    size_t nsurf = 0;
     snprintf(name, sizeof name, "%s.depth.exr", stem);
     if (!st_path_join(gp, sizeof gp, gtdir, name) && st_path_exists(gp)) {
       if ((rc = load_gt(gp, 1, tw, th, &gi))) {
@@ -263,10 +251,21 @@ int st_cmd_eval(int argc, char **argv) {
         goto fail;
       }
       double ar = 0, se = 0;
-      size_t cnt = 0;
+      size_t cnt = 0, holes = 0, ghosts = 0, nwater = 0;
+      surf = malloc(n);
       for (size_t i = 0; i < n; i++) {
         double gt = gi.pixels[i], pr = v.depth[i] * dscale;
-        if (!(gt > 0) || !(pr > 0)) continue;
+        if (surf) surf[i] = gt > 0;
+        nsurf += gt > 0;
+        if (!(gt > 0)) {
+          nwater++;
+          ghosts += pr > 0;
+          continue;
+        }
+        if (!(pr > 0)) {
+          holes++;
+          continue;
+        }
         ar += fabs(pr - gt) / gt;
         se += (pr - gt) * (pr - gt);
         cnt++;
@@ -277,8 +276,36 @@ int st_cmd_eval(int argc, char **argv) {
         st_jw_kv_number(&w, "depth_coverage", (double)cnt / (double)n);
         sar += ar / (double)cnt, srm += sqrt(se / (double)cnt), nd++;
       }
+      /* Fraction of true-surface pixels left without depth, and of
+       * open-water pixels given a surface that is not there. */
+      if (nsurf) st_jw_kv_number(&w, "depth_holes", (double)holes / (double)nsurf);
+      if (nwater) st_jw_kv_number(&w, "depth_false_surface", (double)ghosts / (double)nwater);
       st_image_free(&gi);
     }
+    snprintf(name, sizeof name, "%s.clean.exr", stem);
+    if (!st_path_join(gp, sizeof gp, gtdir, name) && st_path_exists(gp)) {
+      if ((rc = load_gt(gp, 3, tw, th, &gi))) {
+        free(surf);
+        st_view_image_free(&v);
+        goto fail;
+      }
+      float *pl = malloc(3 * n * sizeof *pl);
+      if (pl) {
+        for (size_t i = 0; i < n; i++)
+          for (int c = 0; c < 3; c++) pl[c * n + i] = gi.pixels[3 * i + c];
+        double cp = psnr_planes(v.clean, pl, n, srgb, NULL);
+        st_jw_kv_number(&w, "clean_psnr", cp);
+        scp += cp, ncp++;
+        if (surf && nsurf && nsurf < n) {
+          double cs = psnr_planes(v.clean, pl, n, srgb, surf);
+          st_jw_kv_number(&w, "clean_psnr_surface", cs);
+          scs += cs, ncs++;
+        }
+        free(pl);
+      }
+      st_image_free(&gi);
+    }
+    free(surf);
     st_jw_end_object(&w);
     st_view_image_free(&v);
     if (!quiet) fprintf(stderr, "seathru eval: %s  PSNR %.2f dB  SSIM %.4f\n", im->name, p, s);
@@ -288,6 +315,7 @@ int st_cmd_eval(int argc, char **argv) {
   st_jw_kv_number(&w, "psnr", sp / (double)nt);
   if (isfinite(ss)) st_jw_kv_number(&w, "ssim", ss / (double)nt);
   if (ncp) st_jw_kv_number(&w, "clean_psnr", scp / (double)ncp);
+  if (ncs) st_jw_kv_number(&w, "clean_psnr_surface", scs / (double)ncs);
   if (nd) {
     st_jw_kv_number(&w, "depth_absrel", sar / (double)nd);
     st_jw_kv_number(&w, "depth_rmse", srm / (double)nd);
