@@ -391,8 +391,50 @@ int st_field_density(const st_field *f, st_field_ws *ws, size_t n, const float *
   return ST_OK;
 }
 
-int st_field_forward(const st_field *f, st_field_ws *ws, size_t n, const float *gx, const float *gy, const float *gz,
-                     const float *dx, const float *dy, const float *dz, float *sigma, float *r, float *g, float *b) {
+size_t st_field_enc_dim(const st_field *f) { return (size_t)f->enc_dim; }
+
+float *st_field_ws_encoding(st_field_ws *ws, size_t n) { return ws && n <= ws->max_samples ? ws->enc : NULL; }
+
+int st_field_encode(const st_field *f, st_field_ws *ws, size_t n, const float *gx, const float *gy, const float *gz,
+                    float *enc, size_t ld) {
+  if (n == 0) return ST_OK;
+  if (ws_check(f, ws, "field encode")) return ST_ERR_ARG;
+  if (ld < n) return st_error_set(ST_ERR_ARG, "field encode: leading dimension %zu < %zu samples", ld, n);
+  size_t ntiles = (n + ST_TILE - 1) / ST_TILE;
+#pragma omp parallel for schedule(dynamic, 4) num_threads(ws->nthreads)
+  for (size_t k = 0; k < ntiles; k++) {
+    size_t n0 = k * ST_TILE, ns = n - n0 < ST_TILE ? n - n0 : ST_TILE;
+    st_hashgrid_encode(&f->hg, f->p[0], gx, gy, gz, n0, n0 + ns, enc, ld);
+  }
+  return ST_OK;
+}
+
+int st_field_density_encoded(const st_field *f, st_field_ws *ws, size_t n, const float *enc, size_t ld, float *sigma) {
+  if (n == 0) return ST_OK;
+  if (ws_check(f, ws, "field density")) return ST_ERR_ARG;
+  const st_field_config *c = &f->cfg;
+  const int E = f->enc_dim, H = c->density_hidden;
+  size_t ntiles = (n + ST_TILE - 1) / ST_TILE;
+#pragma omp parallel num_threads(ws->nthreads)
+  {
+    int t = omp_get_thread_num();
+    float *A = ws->scratch + (size_t)t * 2 * ws->maxdim * ST_TILE, *B = A + (size_t)ws->maxdim * ST_TILE;
+#pragma omp for schedule(dynamic, 4)
+    for (size_t k = 0; k < ntiles; k++) {
+      size_t n0 = k * ST_TILE, ns = n - n0 < ST_TILE ? n - n0 : ST_TILE;
+      /* same layers and order as st_field_density: identical values */
+      st_layer_fwd(f->simd, H, E, LW(f, 0), LB(f, 0), enc + n0, ld, B, ST_TILE, ns);
+      relu_rows(B, ST_TILE, H, ns);
+      st_layer_fwd(f->simd, 1, H, LW(f, 1), LB(f, 1), B, ST_TILE, A, ST_TILE, ns);
+      for (size_t s = 0; s < ns; s++) sigma[n0 + s] = st_trunc_expf(A[s]);
+    }
+  }
+  return ST_OK;
+}
+
+static int forward_impl(const st_field *f, st_field_ws *ws, size_t n, const float *gx, const float *gy, const float *gz,
+                        const float *dx, const float *dy, const float *dz, float *sigma, float *r, float *g, float *b,
+                        int encoded) {
   const st_field_config *c = &f->cfg;
   if (ws_check(f, ws, "field forward")) return ST_ERR_ARG;
   if (n > ws->max_samples)
@@ -416,7 +458,7 @@ int st_field_forward(const st_field *f, st_field_ws *ws, size_t n, const float *
     thread_range(n, t, nt, &a, &e);
     for (size_t n0 = a; n0 < e; n0 += ST_TILE) {
       size_t ns = e - n0 < ST_TILE ? e - n0 : ST_TILE;
-      st_hashgrid_encode(&f->hg, f->p[0], gx, gy, gz, n0, n0 + ns, ws->enc, ld);
+      if (!encoded) st_hashgrid_encode(&f->hg, f->p[0], gx, gy, gz, n0, n0 + ns, ws->enc, ld);
       st_layer_fwd(f->simd, H, E, LW(f, 0), LB(f, 0), ws->enc + n0, ld, ws->h1 + n0, ld, ns);
       relu_rows(ws->h1 + n0, ld, H, ns);
       st_layer_fwd(f->simd, D, H, LW(f, 1), LB(f, 1), ws->h1 + n0, ld, ws->dout + n0, ld, ns);
@@ -442,6 +484,17 @@ int st_field_forward(const st_field *f, st_field_ws *ws, size_t n, const float *
     }
   }
   return ST_OK;
+}
+
+int st_field_forward(const st_field *f, st_field_ws *ws, size_t n, const float *gx, const float *gy, const float *gz,
+                     const float *dx, const float *dy, const float *dz, float *sigma, float *r, float *g, float *b) {
+  return forward_impl(f, ws, n, gx, gy, gz, dx, dy, dz, sigma, r, g, b, 0);
+}
+
+int st_field_forward_encoded(const st_field *f, st_field_ws *ws, size_t n, const float *gx, const float *gy,
+                             const float *gz, const float *dx, const float *dy, const float *dz, float *sigma, float *r,
+                             float *g, float *b) {
+  return forward_impl(f, ws, n, gx, gy, gz, dx, dy, dz, sigma, r, g, b, 1);
 }
 
 /* ------------------------------------------------------------------ object backward */

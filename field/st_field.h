@@ -94,6 +94,23 @@ int st_field_density(const st_field *f, st_field_ws *ws, size_t n, const float *
  * the colour is not view dependent.  Keeps activations in ws for backward. */
 int st_field_forward(const st_field *f, st_field_ws *ws, size_t n, const float *gx, const float *gy, const float *gz,
                      const float *dx, const float *dy, const float *dz, float *sigma, float *r, float *g, float *b);
+/* The same forward split in two, so that an encoding computed once serves
+ * both a density pre-pass and the forward (the trainer's early ray
+ * termination): st_field_encode writes the hash-grid features of n samples
+ * to enc ([st_field_enc_dim][ld], ld >= n), st_field_density_encoded is
+ * st_field_density from such features (bit-identical values), and
+ * st_field_forward_encoded is st_field_forward with the features already in
+ * st_field_ws_encoding(ws, n) ([enc_dim][n]; NULL when n exceeds the
+ * workspace) instead of computed.  gx/gy/gz must be the samples the features
+ * came from (backward scatters to their cells). */
+size_t st_field_enc_dim(const st_field *f);
+float *st_field_ws_encoding(st_field_ws *ws, size_t n);
+int st_field_encode(const st_field *f, st_field_ws *ws, size_t n, const float *gx, const float *gy, const float *gz,
+                    float *enc, size_t ld);
+int st_field_density_encoded(const st_field *f, st_field_ws *ws, size_t n, const float *enc, size_t ld, float *sigma);
+int st_field_forward_encoded(const st_field *f, st_field_ws *ws, size_t n, const float *gx, const float *gy,
+                             const float *gz, const float *dx, const float *dy, const float *dz, float *sigma, float *r,
+                             float *g, float *b);
 /* Accumulates parameter gradients from dL/dsigma and dL/drgb of the last
  * st_field_forward on ws. */
 int st_field_backward(st_field *f, st_field_ws *ws, size_t n, const float *d_sigma, const float *d_r, const float *d_g,

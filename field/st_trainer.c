@@ -131,6 +131,11 @@ struct st_trainer {
   float *sigma_pre; /* density pre-pass over one chunk of marched samples (early termination) */
   st_samples chunk; /* one chunk of marched rays before truncation */
   size_t pre_cap;
+  /* hash-grid features of the chunk's samples ([enc_dim][pre_cap]) and of
+   * the kept samples of the whole batch ([enc_dim][sample_budget]): encoded
+   * once for the pre-pass, reused by the forward */
+  float *enc_pre, *enc_keep;
+  int64_t chunk_start[MARCH_CHUNK + 1]; /* the chunk's ray_start before truncation */
   /* per-iteration buffers */
   float *sdx, *sdy, *sdz;               /* per-sample directions (view-dependent colour) */
   float *sigma, *r, *g, *b;             /* per sample */
@@ -166,6 +171,8 @@ void st_trainer_free(st_trainer *t) {
   for (size_t i = 0; i < sizeof bufs / sizeof bufs[0]; i++) free(bufs[i]);
   free(t->visible);
   free(t->sigma_pre);
+  free(t->enc_pre);
+  free(t->enc_keep);
   free(t);
 }
 
@@ -235,6 +242,7 @@ static int ensure_pre_cap(st_trainer *t, size_t ns) {
   if (ns <= t->pre_cap) return ST_OK;
   size_t cap = ns + ns / 4;
   int rc = alloc_f(&t->sigma_pre, cap);
+  if (!rc) rc = alloc_f(&t->enc_pre, cap * st_field_enc_dim(t->field));
   if (rc) return rc;
   t->pre_cap = cap;
   return ST_OK;
@@ -300,6 +308,9 @@ int st_trainer_create(st_trainer **out, const st_dataset *ds, const st_train_con
       (rc = alloc_f(&t->pred, 3 * B)) || (rc = alloc_f(&t->target, 3 * B)) || (rc = alloc_f(&t->d_pred, 3 * B)))
     goto fail;
   if ((rc = ensure_sample_cap(t, (size_t)t->cfg.sample_budget))) goto fail;
+  if (t->cfg.t_min > 0 &&
+      (rc = alloc_f(&t->enc_keep, (size_t)t->cfg.sample_budget * st_field_enc_dim(t->field))))
+    goto fail;
   if ((rc = compute_visibility(t))) goto fail;
   t->t_start = now_s();
   *out = t;
@@ -345,15 +356,21 @@ int st_trainer_step(st_trainer *t, st_train_stats *st) {
                               rb->dz + r0, rb->near + r0, rb->far + r0, &t->rng[RNG_MARCH], c)))
         return st_error_wrap(rc, "iteration %lld: ray marching", (long long)t->iteration + 1);
       if ((rc = ensure_pre_cap(t, c->nsamples))) return rc;
-      for (size_t k = 0; k < c->nsamples; k += budget) {
-        size_t q = c->nsamples - k < budget ? c->nsamples - k : budget;
-        if ((rc = st_field_density(t->field, t->ws, q, c->gx + k, c->gy + k, c->gz + k, t->sigma_pre + k))) return rc;
-      }
+      const size_t E = st_field_enc_dim(t->field), ldc = c->nsamples;
+      if ((rc = st_field_encode(t->field, t->ws, ldc, c->gx, c->gy, c->gz, t->enc_pre, ldc))) return rc;
+      if ((rc = st_field_density_encoded(t->field, t->ws, ldc, t->enc_pre, ldc, t->sigma_pre))) return rc;
+      memcpy(t->chunk_start, c->ray_start, (c->nrays + 1) * sizeof *c->ray_start);
       st_samples_truncate(c, t->sigma_pre, (float)t->cfg.t_min);
       /* the longest prefix of this chunk that still fits */
       size_t take = c->nrays;
       while (take > 0 && s->nsamples + (size_t)c->ray_start[take] > budget) take--;
       if (take < c->nrays) full = 1;
+      /* each kept ray's samples are a prefix of its marched ones */
+      for (size_t q = 0; q < take; q++) {
+        size_t len = (size_t)(c->ray_start[q + 1] - c->ray_start[q]), dst = s->nsamples + (size_t)c->ray_start[q];
+        for (size_t e = 0; e < E; e++)
+          memcpy(t->enc_keep + e * budget + dst, t->enc_pre + e * ldc + (size_t)t->chunk_start[q], len * sizeof(float));
+      }
       if ((rc = st_samples_append(s, c, take, (uint32_t)r0))) return rc;
     }
     nr = s->nrays;
@@ -380,8 +397,20 @@ int st_trainer_step(st_trainer *t, st_train_stats *st) {
     }
   const int has_med = t->medium_kind != ST_MEDIUM_NONE;
   if (has_med && (rc = st_medium_forward(t->field, t->ws, nr, rb->dx, rb->dy, rb->dz, t->med))) return rc;
-  if (ns && (rc = st_field_forward(t->field, t->ws, ns, s->gx, s->gy, s->gz, view_dep ? t->sdx : NULL,
-                                   view_dep ? t->sdy : NULL, view_dep ? t->sdz : NULL, t->sigma, t->r, t->g, t->b)))
+  if (ns && t->cfg.t_min > 0) {
+    /* the kept samples' features, from [E][budget] to the forward's [E][ns] */
+    const size_t E = st_field_enc_dim(t->field), budget = (size_t)t->cfg.sample_budget;
+    float *enc = st_field_ws_encoding(t->ws, ns);
+    if (!enc) return st_error_set(ST_ERR_STATE, "iteration %lld: %zu samples exceed the field workspace",
+                                  (long long)t->iteration + 1, ns);
+    for (size_t e = 0; e < E; e++) memcpy(enc + e * ns, t->enc_keep + e * budget, ns * sizeof(float));
+    if ((rc = st_field_forward_encoded(t->field, t->ws, ns, s->gx, s->gy, s->gz, view_dep ? t->sdx : NULL,
+                                       view_dep ? t->sdy : NULL, view_dep ? t->sdz : NULL, t->sigma, t->r, t->g,
+                                       t->b)))
+      return rc;
+  } else if (ns && (rc = st_field_forward(t->field, t->ws, ns, s->gx, s->gy, s->gz, view_dep ? t->sdx : NULL,
+                                          view_dep ? t->sdy : NULL, view_dep ? t->sdz : NULL, t->sigma, t->r, t->g,
+                                          t->b)))
     return rc;
   st_render_input in = {.nrays = nr,
                         .ray_start = s->ray_start,
@@ -669,6 +698,11 @@ int st_trainer_resume(st_trainer *t, const char *path) {
   t->field = f;
   t->ws = ws;
   f = NULL;
+  /* the checkpoint's encoding width may differ from the config's */
+  t->pre_cap = 0;
+  if (t->cfg.t_min > 0 &&
+      (rc = alloc_f(&t->enc_keep, (size_t)t->cfg.sample_budget * st_field_enc_dim(t->field))))
+    goto done;
   t->iteration = h.iteration;
   for (int i = 0; i < NRNG; i++) t->rng[i].state = h.rng[2 * i], t->rng[i].inc = h.rng[2 * i + 1];
   t->medium_kind = h.medium_kind;

@@ -517,6 +517,54 @@ ST_TEST(trunc_exp_bound_and_density) {
   st_field_free(f);
 }
 
+ST_TEST(encode_once_paths_match) {
+  /* the trainer's split path (encode once, density pre-pass, forward from
+   * the features) must give bit-identical values and gradients to the plain
+   * calls: the gradient check above covers only the plain ones */
+  st_field_config c;
+  small_config(&c, 1);
+  st_field *f;
+  CHECK_OK(st_field_create(&f, &c));
+  st_field_ws *ws;
+  CHECK_OK(st_field_ws_create(&ws, f, NB, NR));
+  batch B;
+  make_batch(&B, 5);
+  size_t E = st_field_enc_dim(f), ld = NB + 7;
+  float *enc = malloc(E * ld * sizeof *enc);
+  float s0[NB], s1[NB], s2[NB], r0[NB], g0[NB], b0[NB], r1[NB], g1[NB], b1[NB];
+  CHECK(enc != NULL);
+  CHECK_OK(st_field_density(f, ws, NB, B.x, B.y, B.z, s0));
+  CHECK_OK(st_field_encode(f, ws, NB, B.x, B.y, B.z, enc, ld));
+  CHECK_OK(st_field_density_encoded(f, ws, NB, enc, ld, s1));
+  for (int k = 0; k < NB; k++) CHECK(s0[k] == s1[k]);
+  CHECK(st_field_encode(f, ws, NB, B.x, B.y, B.z, enc, NB - 1) == ST_ERR_ARG);
+  CHECK(st_field_ws_encoding(ws, NB + 1) == NULL);
+  size_t ng = st_field_param_count(f, 0);
+  float *g_plain = malloc(ng * sizeof *g_plain);
+  CHECK(g_plain != NULL);
+  CHECK_OK(st_field_forward(f, ws, NB, B.x, B.y, B.z, B.dx, B.dy, B.dz, s0, r0, g0, b0));
+  CHECK_OK(st_field_backward(f, ws, NB, B.ws, B.wr, B.wg, B.wb));
+  memcpy(g_plain, st_field_grads(f, 0), ng * sizeof *g_plain);
+  st_field_zero_grad(f);
+  float *we = st_field_ws_encoding(ws, NB);
+  CHECK(we != NULL);
+  for (size_t e = 0; e < E; e++) memcpy(we + e * NB, enc + e * ld, NB * sizeof(float));
+  CHECK_OK(st_field_forward_encoded(f, ws, NB, B.x, B.y, B.z, B.dx, B.dy, B.dz, s2, r1, g1, b1));
+  for (int k = 0; k < NB; k++) CHECK(s0[k] == s2[k] && r0[k] == r1[k] && g0[k] == g1[k] && b0[k] == b1[k]);
+  CHECK_OK(st_field_backward(f, ws, NB, B.ws, B.wr, B.wg, B.wb));
+  CHECK(memcmp(g_plain, st_field_grads(f, 0), ng * sizeof *g_plain) == 0);
+  /* features from other samples give other outputs (the check can fail) */
+  for (size_t e = 0; e < E; e++) memcpy(we + e * NB, enc + e * ld + 1, (NB - 1) * sizeof(float));
+  CHECK_OK(st_field_forward_encoded(f, ws, NB, B.x, B.y, B.z, B.dx, B.dy, B.dz, s2, r1, g1, b1));
+  int differ = 0;
+  for (int k = 0; k < NB - 1; k++) differ |= s0[k] != s2[k];
+  CHECK(differ);
+  free(g_plain);
+  free(enc);
+  st_field_ws_free(ws);
+  st_field_free(f);
+}
+
 ST_TEST(adam_step_sparse_clip_and_nan) {
   st_field_config c;
   small_config(&c, 0);
