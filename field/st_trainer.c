@@ -68,6 +68,7 @@ void st_train_config_default(st_train_config *c) {
   c->prior_weight = 1e-3;
   c->end_prior_weight = 1e-1;
   c->unseen_weight = 0.0;
+  c->unseen_start = 0.5;
   c->grad_clip = 0;
   c->occ_resolution = 64;
   c->occ_update_every = 16;
@@ -442,17 +443,20 @@ int st_trainer_step(st_trainer *t, st_train_stats *st) {
   st_render_grads gr = {.d_sigma = t->d_sigma, .d_r = t->d_r, .d_g = t->d_g, .d_b = t->d_b,
                         .d_med = has_med ? t->d_med : NULL};
   double prior = 0;
-  st_render_prior rp = {t->cfg.prior_weight, t->cfg.end_prior_weight, t->cfg.unseen_weight};
+  /* A time budget is a length too: the schedules follow whichever of the
+   * iteration count and the wall clock is further along, so a run stopped by
+   * --max_time_s still ends at lr_final instead of mid-schedule. */
+  double progress = t->cfg.max_iterations > 0 ? (double)t->iteration / (double)t->cfg.max_iterations : 0.0;
+  if (t->cfg.max_time_s > 0) progress = fmax(progress, (t->elapsed_before + now_s() - t->t_start) / t->cfg.max_time_s);
+  /* the unseen-object penalty ramps in over a fifth of the run from
+   * unseen_start: from the first step it erases the surfaces still forming */
+  double uw = t->cfg.unseen_weight * fmin(fmax((progress - t->cfg.unseen_start) / 0.2, 0.0), 1.0);
+  st_render_prior rp = {t->cfg.prior_weight, t->cfg.end_prior_weight, uw};
   if ((rc = st_render_backward_ex(&in, t->d_pred, &rp, &gr, &prior))) return rc;
   if (ns && (rc = st_field_backward(t->field, t->ws, ns, t->d_sigma, t->d_r, t->d_g, t->d_b))) return rc;
   if (has_med && (rc = st_medium_backward(t->field, t->ws, nr, t->d_med))) return rc;
   st_adam_config ac;
   st_adam_config_default(&ac);
-  /* A time budget is a length too: the decay follows whichever of the
-   * iteration count and the wall clock is further along, so a run stopped by
-   * --max_time_s still ends at lr_final instead of mid-schedule. */
-  double progress = t->cfg.max_iterations > 0 ? (double)t->iteration / (double)t->cfg.max_iterations : 0.0;
-  if (t->cfg.max_time_s > 0) progress = fmax(progress, (t->elapsed_before + now_s() - t->t_start) / t->cfg.max_time_s);
   double lr = st_train_lr_progress(&t->cfg, t->iteration, progress);
   ac.lr = (float)lr;
   ac.clip_norm = (float)t->cfg.grad_clip;

@@ -365,11 +365,15 @@ done:
 }
 
 static int write_test_list(const st_sim_config *cfg, const char *path) {
-  /* Official SeaThru-NeRF / LLFF hold-out: sorted index % 8 == 0. */
+  /* Every 8th view as in the official SeaThru-NeRF / LLFF hold-out, but
+   * starting mid-block (index % 8 == min(4, (N-1)/2)), not at index 0: the
+   * views form a forward transect, and its first view sees a foreground no
+   * training view covers, so holding it out measures extrapolation. */
   size_t cap = (size_t)cfg->num_images * 16 + 1, len = 0;
   char *buf = malloc(cap);
   if (!buf) return st_error_set(ST_ERR_NOMEM, "out of memory");
-  for (int i = 0; i < cfg->num_images; i += 8) {
+  int first = (cfg->num_images - 1) / 2 < 4 ? (cfg->num_images - 1) / 2 : 4;
+  for (int i = first; i < cfg->num_images; i += 8) {
     char name[32];
     st_sim_image_name(i, name, sizeof name);
     len += (size_t)snprintf(buf + len, cap - len, "%s\n", name);

@@ -356,11 +356,11 @@ ST_TEST(test_determinism_and_noise) {
   CHECK_NEAR(mean, 0, 0.0005);
   CHECK_NEAR(sd, 0.01, 0.0005);
   st_image_free(&a), st_image_free(&b);
-  /* test_images.txt: every 8th sorted name starting with the first. */
+  /* test_images.txt: every 8th sorted name, from index min(4, (N-1)/2) (8 views: 3). */
   uint8_t *txt = NULL;
   size_t len = 0;
   CHECK_OK(st_read_file(mkpath(w1, "test_images.txt"), &txt, &len));
-  CHECK(txt && !strcmp((char *)txt, "img_001.png\n"));
+  CHECK(txt && !strcmp((char *)txt, "img_004.png\n"));
   free(txt);
 }
 
@@ -376,7 +376,7 @@ ST_TEST(test_test_images_every_8th) {
   uint8_t *txt = NULL;
   size_t len = 0;
   CHECK_OK(st_read_file(mkpath(ws, "test_images.txt"), &txt, &len));
-  CHECK(txt && !strcmp((char *)txt, "img_001.png\nimg_009.png\nimg_017.png\n"));
+  CHECK(txt && !strcmp((char *)txt, "img_005.png\nimg_013.png\n"));
   free(txt);
 }
 

@@ -60,7 +60,7 @@ int st_cmd_train(int argc, char **argv) {
   const char *cmd = "train";
   const char *workspace = NULL, *output = NULL, *image_path = NULL, *linear_path = NULL, *input_path = NULL;
   const char *test_list = NULL, *medium = "auto", *encoding = "auto", *loss = "auto";
-  double dt_min = -1, max_time = 0, lr_init = -1, lr_final = -1, prior_weight = -1, end_prior_weight = -1, unseen_weight = -1;
+  double dt_min = -1, max_time = 0, lr_init = -1, lr_final = -1, prior_weight = -1, end_prior_weight = -1, unseen_weight = -1, unseen_start = -1;
   double density_bias = NAN, medium_sigma = -1, object_radius = 0, t_min = -1;
   int64_t max_iter = -1, num_threads = 0, seed = 0, batch = -1, ckpt_every = -1, log_every = -1, stop_at = 0;
   int64_t occ_res = -1, hash_log2 = -1;
@@ -88,6 +88,8 @@ int st_cmd_train(int argc, char **argv) {
        "weight of the same prior on each ray's final object transmittance (1e-1)", 0},
       {"unseen_weight", ST_OPT_DOUBLE, &unseen_weight, 0,
        "penalty on object weight times the share of its direct signal the water removes, mean over rays (0)", 0},
+      {"unseen_start", ST_OPT_DOUBLE, &unseen_start, 0,
+       "fraction of the run after which --unseen_weight ramps in over a fifth of it (0.5)", 0},
       {"occupancy_resolution", ST_OPT_INT, &occ_res, 0, "occupancy grid cells per axis (64)", 0},
       {"object_radius", ST_OPT_DOUBLE, &object_radius, 0,
        "contracted radius (L-inf, 1 = the normalised box, 2 = infinity) beyond which the object field is empty (0: auto, "
@@ -145,6 +147,7 @@ int st_cmd_train(int argc, char **argv) {
   if (prior_weight >= 0) tc.prior_weight = prior_weight;
   if (end_prior_weight >= 0) tc.end_prior_weight = end_prior_weight;
   if (unseen_weight >= 0) tc.unseen_weight = unseen_weight;
+  if (unseen_start >= 0) tc.unseen_start = unseen_start;
   if (ckpt_every >= 0) tc.checkpoint_every = ckpt_every;
   if (log_every > 0) tc.log_every = log_every;
   if (occ_res > 0) tc.occ_resolution = (int)occ_res;
