@@ -9,7 +9,11 @@
 #include <stdlib.h>
 #include <string.h>
 
+#include "colmap_ext/st_pixel_cache.h"
 #include "colmap_ext/st_pixels.h"
+
+#include <errno.h>
+#include <sys/stat.h>
 
 struct st_dataset {
   st_model model;
@@ -19,7 +23,10 @@ struct st_dataset {
   size_t *train_idx, *test_idx; /* model image indices */
   uint8_t *is_test;             /* per model image */
   uint64_t *pix_offset;         /* n_train + 1 cumulative pixel counts of the training views */
-  st_pixels *pixels;            /* the loaded images */
+  st_pixels *pixels;            /* the loaded images held in memory */
+  st_pixel_cache *cache;        /* training views on disk (cache image v = training view v), or NULL */
+  int cache_reused;             /* the cache was a kept file, not built by this load */
+  size_t rays_per_tile;         /* disk-backed batches: rays drawn inside each chosen tile */
   size_t *store_idx;            /* per model image: index in pixels, SIZE_MAX when not loaded */
   float *near, *far;            /* per model image */
   double scene_depth;           /* median over images of sqrt(near * far) of the SfM depths (normalised) */
@@ -171,11 +178,85 @@ int st_rays_for_view(const st_camera *cam, const st_image_rec *im, const st_data
   return ST_OK;
 }
 
+/* A tile a disk-backed batch draws: the uniform global pixel id that chose
+ * it, and how many rays it gets. */
+typedef struct {
+  uint64_t id;
+  uint32_t rays;
+} tile_draw;
+
+static int cmp_tile_draw(const void *a, const void *b) {
+  uint64_t x = ((const tile_draw *)a)->id, y = ((const tile_draw *)b)->id;
+  return x < y ? -1 : x > y;
+}
+
+static uint64_t draw_pixel_id(st_rng *rng, uint64_t total) {
+  uint64_t r = ((uint64_t)st_rng_u32(rng) << 32) | st_rng_u32(rng);
+  /* multiply-shift on 64 bits: (r * total) >> 64, bias < total / 2^64 */
+  return (uint64_t)(((unsigned __int128)r * total) >> 64);
+}
+
+/* Disk-backed batches.  A tile is chosen by a uniform pixel id in a tile-
+ * major numbering (st_pixel_tile_of_index), i.e. with probability
+ * valid(t) / total, and its rays are uniform over its valid(t) pixels, so
+ * every ray is uniform over all training pixels.  The remainder of n goes
+ * to the last tile drawn, which is a random one (not the last in sorted
+ * order, which would shortchange high ids).  Tiles are sorted by id, so
+ * rays of one view are generated together and the file is read in order. */
+static int sample_tiles(const st_dataset *d, st_rng *rng, size_t n, st_ray_batch *out) {
+  const uint64_t total = d->pix_offset[d->n_train];
+  const size_t per = d->rays_per_tile, nt = (n + per - 1) / per;
+  tile_draw *td = malloc((nt ? nt : 1) * sizeof *td);
+  uint32_t *pix = malloc((n ? n : 1) * 4 * sizeof *pix); /* pixel | x | y | view */
+  if (!td || !pix) {
+    free(td), free(pix);
+    return st_error_set(ST_ERR_NOMEM, "ray batch: out of memory");
+  }
+  uint32_t *xs = pix + n, *ys = pix + 2 * n, *vs = pix + 3 * n;
+  for (size_t j = 0; j < nt; j++) {
+    td[j].id = draw_pixel_id(rng, total);
+    td[j].rays = (uint32_t)(j + 1 < nt ? per : n - (nt - 1) * per);
+  }
+  qsort(td, nt, sizeof *td, cmp_tile_draw);
+  int rc = ST_OK;
+  size_t k = 0, v = 0;
+  for (size_t j = 0; j < nt && !rc;) {
+    while (td[j].id >= d->pix_offset[v + 1]) v++;
+    size_t mi = d->train_idx[v];
+    const st_image_rec *im = &d->model.images[mi];
+    const st_camera *cam = st_model_find_camera(&d->model, im->camera_id);
+    const size_t k0 = k;
+    for (; j < nt && td[j].id < d->pix_offset[v + 1]; j++) {
+      uint32_t x0, y0, tw, th;
+      st_pixel_tile_of_index((int64_t)cam->width, (int64_t)cam->height, td[j].id - d->pix_offset[v], &x0, &y0, &tw,
+                             &th);
+      for (uint32_t r = 0; r < td[j].rays; r++, k++) {
+        uint32_t q = st_rng_below(rng, tw * th);
+        xs[k] = x0 + q % tw;
+        ys[k] = y0 + q / tw;
+        pix[k] = ys[k] * (uint32_t)cam->width + xs[k];
+        out->image[k] = (uint32_t)mi;
+      }
+    }
+    view_rays(cam, im, &d->norm, k - k0, pix + k0, 0, d->near[mi], d->far[mi], out, k0);
+    /* the cache numbers training views as the dataset does: image v is view v */
+    for (size_t i = k0; i < k; i++) vs[i] = (uint32_t)v;
+    rc = st_pixel_cache_gather(d->cache, k - k0, vs + k0, xs + k0, ys + k0, out->rgb + k0, out->rgb + out->cap + k0,
+                               out->rgb + 2 * out->cap + k0);
+  }
+  free(td);
+  free(pix);
+  if (rc) return rc;
+  out->n = n;
+  return ST_OK;
+}
+
 int st_dataset_sample_batch(const st_dataset *d, st_rng *rng, size_t n, st_ray_batch *out) {
   if (d->n_train == 0 || !d->pix_offset[d->n_train])
     return st_error_set(ST_ERR_STATE, "dataset: no training pixels");
   int rc = st_ray_batch_reserve(out, n);
   if (rc) return rc;
+  if (d->cache) return sample_tiles(d, rng, n, out);
   uint64_t total = d->pix_offset[d->n_train];
   /* Draw pixel ids in the global training-pixel index space (uniform over
    * pixels, so a larger image gets proportionally more rays), then sort them
@@ -228,6 +309,7 @@ static uint64_t fnv(uint64_t h, const void *p, size_t n) {
 void st_dataset_free(st_dataset *d) {
   if (!d) return;
   st_pixels_free(d->pixels);
+  st_pixel_cache_free(d->cache);
   free(d->store_idx);
   free(d->train_idx), free(d->test_idx), free(d->is_test), free(d->pix_offset), free(d->near), free(d->far);
   st_model_free(&d->model);
@@ -238,70 +320,171 @@ static int cmp_name(const void *a, const void *b) {
   return strcmp(*(const char *const *)a, *(const char *const *)b);
 }
 
+/* Source file of model image i: the linear image or the one in image_path. */
+static int source_path(const st_dataset_config *cfg, const char *image_path, const st_image_rec *im, char *path,
+                       size_t cap) {
+  if (cfg->linear_image_path) return st_image_resolve_linear(cfg->linear_image_path, im->name, path, cap);
+  return st_path_join(path, cap, image_path, im->name);
+}
+
+/* What training depends on (checkpoints and kept pixel caches carry it):
+ * views in name order with their names, poses, cameras, test flags, and the
+ * encoding. */
+static uint64_t compute_signature(const st_dataset *d) {
+  const st_model *m = &d->model;
+  uint64_t h = 1469598103934665603ULL;
+  for (size_t v = 0; v < m->num_images; v++) {
+    size_t i = v < d->n_train ? d->train_idx[v] : d->test_idx[v - d->n_train];
+    const st_image_rec *im = &m->images[i];
+    const st_camera *cam = st_model_find_camera(m, im->camera_id);
+    h = fnv(h, im->name, strlen(im->name) + 1);
+    h = fnv(h, im->qvec, sizeof im->qvec);
+    h = fnv(h, im->tvec, sizeof im->tvec);
+    h = fnv(h, &cam->model_id, sizeof cam->model_id);
+    h = fnv(h, &cam->width, sizeof cam->width);
+    h = fnv(h, &cam->height, sizeof cam->height);
+    h = fnv(h, cam->params, sizeof cam->params);
+    uint8_t t = d->is_test[i];
+    h = fnv(h, &t, 1);
+  }
+  return fnv(h, &d->encoding, sizeof d->encoding);
+}
+
+/* Key of a kept pixel cache: the signature plus each training source file's
+ * path, size and modification time, so replaced images rebuild the cache. */
+static int cache_key(const st_dataset *d, const st_dataset_config *cfg, const char *image_path, uint64_t *key) {
+  uint64_t h = d->signature;
+  char path[4096];
+  for (size_t v = 0; v < d->n_train; v++) {
+    const st_image_rec *im = &d->model.images[d->train_idx[v]];
+    int rc = source_path(cfg, image_path, im, path, sizeof path);
+    if (rc) return rc;
+    struct stat st;
+    if (stat(path, &st)) return st_error_set(ST_ERR_IO, "%s: cannot stat: %s", path, strerror(errno));
+    int64_t stamp[3] = {(int64_t)st.st_size, (int64_t)st.st_mtim.tv_sec, (int64_t)st.st_mtim.tv_nsec};
+    h = fnv(fnv(h, path, strlen(path) + 1), stamp, sizeof stamp);
+  }
+  *key = h;
+  return ST_OK;
+}
+
+/* Decodes model image i (RGB, checked against its camera) into *img. */
+static int decode_image(const st_dataset *d, const st_dataset_config *cfg, const char *image_path, size_t i,
+                        st_image *img) {
+  const st_model *m = &d->model;
+  const st_image_rec *im = &m->images[i];
+  const st_camera *cam = st_model_find_camera(m, im->camera_id);
+  char path[4096];
+  int rc = source_path(cfg, image_path, im, path, sizeof path);
+  if (rc) return rc;
+  memset(img, 0, sizeof *img);
+  st_image_info info;
+  /* the configured encoding, not d->encoding: under AUTO each file is
+   * decoded by its own type, as it always was */
+  if ((rc = st_image_load(path, (st_encoding)cfg->image_encoding, 3, img, &info))) return rc;
+  if ((rc = st_image_check_size(path, img->width, img->height, cam))) {
+    st_image_free(img);
+    return rc;
+  }
+  return ST_OK;
+}
+
+/* Training views into the disk-backed tile cache, one image decoded at a
+ * time (cache image v is training view v), unless a kept file matches. */
+static int build_cache(st_dataset *d, const st_dataset_config *cfg, const char *image_path) {
+  const st_model *m = &d->model;
+  if (!cfg->pixel_cache_dir)
+    return st_error_set(ST_ERR_ARG,
+                        "dataset: %llu training pixels need %.2f GB as half RGB, over the %.2f GB cap: give a pixel "
+                        "cache directory (--pixel_cache_path) or raise the cap (--max_pixel_memory_mb)",
+                        (unsigned long long)d->pix_offset[d->n_train], (double)d->pix_offset[d->n_train] * 6 / 1e9,
+                        (double)(cfg->max_pixel_bytes ? cfg->max_pixel_bytes : ST_DATASET_MAX_PIXEL_BYTES) / 1e9);
+  int64_t *wh = malloc(2 * d->n_train * sizeof *wh);
+  if (!wh) return st_error_set(ST_ERR_NOMEM, "dataset: out of memory");
+  for (size_t v = 0; v < d->n_train; v++) {
+    const st_camera *cam = st_model_find_camera(m, m->images[d->train_idx[v]].camera_id);
+    wh[v] = (int64_t)cam->width;
+    wh[d->n_train + v] = (int64_t)cam->height;
+  }
+  st_pixel_cache_config pc;
+  memset(&pc, 0, sizeof pc);
+  pc.dir = cfg->pixel_cache_dir;
+  pc.keep = cfg->keep_pixel_cache;
+  /* the mapping's resident pages are held to the same cap as in-memory pixels */
+  pc.resident_bytes = (size_t)(cfg->max_pixel_bytes ? cfg->max_pixel_bytes : ST_DATASET_MAX_PIXEL_BYTES);
+  int rc = pc.keep ? cache_key(d, cfg, image_path, &pc.key) : ST_OK;
+  if (!rc) rc = st_pixel_cache_open(&d->cache, &pc, d->n_train, wh, wh + d->n_train, &d->cache_reused);
+  free(wh);
+  for (size_t v = 0; !rc && !d->cache_reused && v < d->n_train; v++) {
+    st_image img;
+    if ((rc = decode_image(d, cfg, image_path, d->train_idx[v], &img))) break;
+    rc = st_pixel_cache_put_image(d->cache, v, &img);
+    st_image_free(&img);
+    if (rc) rc = st_error_wrap(rc, "%s", m->images[d->train_idx[v]].name);
+  }
+  if (!rc && !d->cache_reused) rc = st_pixel_cache_finish(d->cache);
+  return rc;
+}
+
 static int load_pixels(st_dataset *d, const st_dataset_config *cfg, const char *image_path) {
   const st_model *m = &d->model;
-  size_t ni = m->num_images, nl = 0;
+  size_t ni = m->num_images;
+  int rc = ST_OK;
+  d->encoding = cfg->image_encoding;
+  /* files are checked before any is decoded, so a wrong size or a missing
+   * image is reported at once, not after minutes of loading; the first one
+   * also fixes an automatic encoding, which the signature needs */
+  char path[4096];
+  uint64_t train_px = 0;
+  for (size_t i = 0; i < ni && !rc; i++) {
+    if (!(d->is_test[i] ? cfg->load_test : cfg->load_train)) continue;
+    const st_image_rec *im = &m->images[i];
+    const st_camera *cam = st_model_find_camera(m, im->camera_id);
+    if ((rc = source_path(cfg, image_path, im, path, sizeof path))) break;
+    st_image_info info;
+    if (!st_path_exists(path)) {
+      rc = st_error_set(ST_ERR_IO, "%s: image file missing (image %u '%s' of the model)", path, im->image_id, im->name);
+      break;
+    }
+    if ((rc = st_image_probe(path, &info))) break;
+    if ((rc = st_image_check_size(path, info.width, info.height, cam))) break;
+    if (d->encoding == ST_ENC_AUTO) d->encoding = info.decoded_as;
+    if (!d->is_test[i]) train_px += cam->width * cam->height;
+  }
+  if (rc) return rc;
+  if (d->encoding == ST_ENC_AUTO) d->encoding = cfg->linear_image_path ? ST_ENC_LINEAR : ST_ENC_SRGB;
+  d->signature = compute_signature(d);
+
+  uint64_t cap = cfg->max_pixel_bytes ? cfg->max_pixel_bytes : ST_DATASET_MAX_PIXEL_BYTES;
+  int on_disk = cfg->load_train && train_px > cap / 6;
+  if (on_disk && (rc = build_cache(d, cfg, image_path))) return rc;
+
   int64_t *ws = malloc(ni * sizeof *ws), *hs = malloc(ni * sizeof *hs);
   if (!ws || !hs) {
     free(ws), free(hs);
     return st_error_set(ST_ERR_NOMEM, "dataset: out of memory");
   }
+  size_t nl = 0;
   for (size_t i = 0; i < ni; i++) {
     d->store_idx[i] = SIZE_MAX;
-    int want = d->is_test[i] ? cfg->load_test : cfg->load_train;
+    int want = d->is_test[i] ? cfg->load_test : cfg->load_train && !on_disk;
     if (!want) continue;
     const st_camera *cam = st_model_find_camera(m, m->images[i].camera_id);
     ws[nl] = (int64_t)cam->width;
     hs[nl] = (int64_t)cam->height;
     d->store_idx[i] = nl++;
   }
-  int rc = ST_OK;
-  d->encoding = cfg->image_encoding;
   if (nl) rc = st_pixels_create(&d->pixels, nl, ws, hs);
   free(ws), free(hs);
-  if (rc) return rc;
-  /* files are checked before any is decoded, so a wrong size or a missing
-   * image is reported at once, not after minutes of loading */
-  char path[4096];
-  for (int pass = 0; pass < 2 && !rc; pass++) {
-    for (size_t i = 0; i < ni && !rc; i++) {
-      if (d->store_idx[i] == SIZE_MAX) continue;
-      const st_image_rec *im = &m->images[i];
-      const st_camera *cam = st_model_find_camera(m, im->camera_id);
-      if (cfg->linear_image_path)
-        rc = st_image_resolve_linear(cfg->linear_image_path, im->name, path, sizeof path);
-      else
-        rc = st_path_join(path, sizeof path, image_path, im->name);
-      if (rc) break;
-      if (pass == 0) {
-        st_image_info info;
-        if (!st_path_exists(path)) {
-          rc = st_error_set(ST_ERR_IO, "%s: image file missing (image %u '%s' of the model)", path, im->image_id,
-                            im->name);
-          break;
-        }
-        if ((rc = st_image_probe(path, &info))) break;
-        rc = st_image_check_size(path, info.width, info.height, cam);
-        continue;
-      }
-      st_image img;
-      st_image_info info;
-      memset(&img, 0, sizeof img);
-      if ((rc = st_image_load(path, (st_encoding)cfg->image_encoding, 3, &img, &info))) break;
-      if ((rc = st_image_check_size(path, img.width, img.height, cam))) {
-        st_image_free(&img);
-        break;
-      }
-      rc = st_pixels_set_image(d->pixels, d->store_idx[i], &img);
-      st_image_free(&img);
-      if (rc) {
-        rc = st_error_wrap(rc, "%s", path);
-        break;
-      }
-      if (d->encoding == ST_ENC_AUTO) d->encoding = info.decoded_as;
-    }
+  for (size_t i = 0; i < ni && !rc; i++) {
+    if (d->store_idx[i] == SIZE_MAX) continue;
+    st_image img;
+    if ((rc = decode_image(d, cfg, image_path, i, &img))) break;
+    rc = st_pixels_set_image(d->pixels, d->store_idx[i], &img);
+    st_image_free(&img);
+    if (rc && source_path(cfg, image_path, &m->images[i], path, sizeof path) == ST_OK)
+      rc = st_error_wrap(rc, "%s", path);
   }
-  if (d->encoding == ST_ENC_AUTO) d->encoding = cfg->linear_image_path ? ST_ENC_LINEAR : ST_ENC_SRGB;
   return rc;
 }
 
@@ -461,30 +644,14 @@ int st_dataset_load(st_dataset **out, const st_dataset_config *cfg) {
     goto fail;
   }
 
-  if ((rc = load_pixels(d, cfg, image_path))) goto fail;
   for (size_t v = 0; v < d->n_train; v++) {
     const st_camera *cam = st_model_find_camera(m, m->images[d->train_idx[v]].camera_id);
     d->pix_offset[v + 1] = d->pix_offset[v] + cam->width * cam->height;
   }
+  d->rays_per_tile = cfg->rays_per_tile > 0 ? (size_t)cfg->rays_per_tile : 16;
+  if ((rc = load_pixels(d, cfg, image_path))) goto fail;
   if ((rc = compute_bounds(d, input_path))) goto fail;
 
-  uint64_t h = 1469598103934665603ULL;
-  for (size_t v = 0; v < ni; v++) {
-    size_t i = v < d->n_train ? d->train_idx[v] : d->test_idx[v - d->n_train];
-    const st_image_rec *im = &m->images[i];
-    const st_camera *cam = st_model_find_camera(m, im->camera_id);
-    h = fnv(h, im->name, strlen(im->name) + 1);
-    h = fnv(h, im->qvec, sizeof im->qvec);
-    h = fnv(h, im->tvec, sizeof im->tvec);
-    h = fnv(h, &cam->model_id, sizeof cam->model_id);
-    h = fnv(h, &cam->width, sizeof cam->width);
-    h = fnv(h, &cam->height, sizeof cam->height);
-    h = fnv(h, cam->params, sizeof cam->params);
-    uint8_t t = d->is_test[i];
-    h = fnv(h, &t, 1);
-  }
-  h = fnv(h, &d->encoding, sizeof d->encoding);
-  d->signature = h;
   *out = d;
   return ST_OK;
 fail:
@@ -517,14 +684,24 @@ void st_dataset_near_far(const st_dataset *d, size_t i, float *near, float *far)
 }
 uint64_t st_dataset_signature(const st_dataset *d) { return d->signature; }
 double st_dataset_scene_depth(const st_dataset *d) { return d->scene_depth; }
+const char *st_dataset_pixel_cache(const st_dataset *d, int *reused) {
+  if (reused) *reused = d->cache ? d->cache_reused : 0;
+  return d->cache ? st_pixel_cache_path(d->cache) : NULL;
+}
+
 size_t st_dataset_bytes_per_pixel(const st_dataset *d) {
+  if (d->cache) return 6; /* half RGB in the tiles, resident only while touched */
   int64_t tot = d->pixels ? st_pixels_total(d->pixels) : 0;
   return tot > 0 ? st_pixels_bytes(d->pixels) / (size_t)tot : 0;
 }
 
 int st_dataset_image_pixels(const st_dataset *d, size_t i, float **out, int *w, int *h) {
   *out = NULL;
-  if (i >= d->model.num_images || d->store_idx[i] == SIZE_MAX)
+  /* a training view on disk: cache image v is training view v */
+  size_t view = SIZE_MAX;
+  for (size_t v = 0; d->cache && i < d->model.num_images && !d->is_test[i] && v < d->n_train; v++)
+    if (d->train_idx[v] == i) view = v;
+  if (i >= d->model.num_images || (d->store_idx[i] == SIZE_MAX && view == SIZE_MAX))
     return st_error_set(ST_ERR_STATE, "dataset: pixels of image %zu not loaded", i);
   const st_camera *cam = st_model_find_camera(&d->model, d->model.images[i].camera_id);
   size_t n = cam->width * cam->height;
@@ -532,7 +709,8 @@ int st_dataset_image_pixels(const st_dataset *d, size_t i, float **out, int *w, 
   if (!p) return st_error_set(ST_ERR_NOMEM, "dataset: out of memory");
   st_image img;
   memset(&img, 0, sizeof img);
-  int rc = st_pixels_get_image(d->pixels, d->store_idx[i], &img);
+  int rc = view != SIZE_MAX ? st_pixel_cache_get_image(d->cache, view, &img)
+                            : st_pixels_get_image(d->pixels, d->store_idx[i], &img);
   if (rc) {
     free(p);
     return rc;

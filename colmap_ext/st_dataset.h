@@ -35,7 +35,21 @@ typedef struct {
   int image_encoding;               /* st_encoding; AUTO: 8-bit files sRGB, 16-bit/float linear */
   int load_train;                   /* load the training images' pixels (train) */
   int load_test;                    /* load the test images' pixels too (eval) */
+  /* Training pixels whose half RGB would exceed max_pixel_bytes (0: 4 GiB)
+   * go to a disk-backed tile cache (colmap_ext/st_pixel_cache.h) in
+   * pixel_cache_dir, removed when the dataset is freed; with
+   * keep_pixel_cache the file DIR/seathru_pixels.tiles is kept and reused
+   * by a later load of the same dataset.  No directory: such a dataset is
+   * an error (ST_ERR_ARG).  Test views always stay in memory. */
+  uint64_t max_pixel_bytes;
+  const char *pixel_cache_dir;
+  int keep_pixel_cache;
+  /* Rays drawn inside each tile a disk-backed batch picks (0: 16). */
+  int rays_per_tile;
 } st_dataset_config;
+
+/* Default max_pixel_bytes: 4 GiB of half RGB, about 715 Mpx. */
+#define ST_DATASET_MAX_PIXEL_BYTES ((uint64_t)4 << 30)
 
 void st_dataset_config_default(st_dataset_config *c);
 
@@ -75,6 +89,10 @@ double st_dataset_scene_depth(const st_dataset *d);
 uint64_t st_dataset_signature(const st_dataset *d);
 /* Bytes per stored pixel (<= 8). */
 size_t st_dataset_bytes_per_pixel(const st_dataset *d);
+/* Path of the disk-backed tile cache holding the training pixels, or NULL
+ * when they are in memory; *reused (may be NULL) says whether a kept file
+ * was reused rather than built. */
+const char *st_dataset_pixel_cache(const st_dataset *d, int *reused);
 
 /* Linear RGB of one loaded image, [3][w*h] planes in *out (malloc'ed);
  * ST_ERR_STATE if its pixels were not loaded. */
@@ -95,7 +113,11 @@ void st_ray_batch_free(st_ray_batch *b);
 int st_ray_batch_reserve(st_ray_batch *b, size_t n);
 
 /* n rays uniform over all training pixels (each pixel equally likely),
- * deterministic in rng. Fills targets. */
+ * deterministic in rng. Fills targets.  Pixels in memory: n independent
+ * draws.  Pixels on disk: ceil(n / rays_per_tile) tiles, each chosen with
+ * probability proportional to its valid pixels, and rays uniform inside
+ * them, so each ray is still uniform over all pixels while a batch reads
+ * a few hundred tiles (rays of one tile are correlated, not biased). */
 int st_dataset_sample_batch(const st_dataset *d, st_rng *rng, size_t n, st_ray_batch *out);
 
 /* Rays of pixels [pix0, pix0 + n) (row-major) of a camera/pose under a

@@ -61,7 +61,8 @@ int st_cmd_train(int argc, char **argv) {
   const char *workspace = NULL, *output = NULL, *image_path = NULL, *linear_path = NULL, *input_path = NULL;
   const char *test_list = NULL, *medium = "auto", *encoding = "auto", *loss = "auto";
   double dt_min = -1, max_time = 0, lr_init = -1, lr_final = -1, prior_weight = -1, end_prior_weight = -1, unseen_weight = -1, unseen_start = -1;
-  double density_bias = NAN, medium_sigma = -1, object_radius = 0, t_min = -1;
+  double density_bias = NAN, medium_sigma = -1, object_radius = 0, t_min = -1, max_pixel_mb = 0;
+  const char *pixel_cache = NULL;
   int64_t max_iter = -1, num_threads = 0, seed = 0, batch = -1, ckpt_every = -1, log_every = -1, stop_at = 0;
   int64_t occ_res = -1, hash_log2 = -1;
   int resume = 0, quiet = 0, view_dep = 0, refine_poses = 0;
@@ -77,6 +78,10 @@ int st_cmd_train(int argc, char **argv) {
       {"medium", ST_OPT_STRING, &medium, 0, "auto | none | 1 | 3 | 6 (auto)", 0},
       {"loss", ST_OPT_STRING, &loss, 0, "auto | rawnerf | mse | mse_srgb (auto)", 0},
       {"num_threads", ST_OPT_INT, &num_threads, 0, "OpenMP threads (0 = all cores)", 0},
+      {"max_pixel_memory_mb", ST_OPT_DOUBLE, &max_pixel_mb, 0,
+       "training pixels beyond this many MiB as half RGB go to disk-backed tiles (0 = 4096)", 0},
+      {"pixel_cache_path", ST_OPT_STRING, &pixel_cache, 0,
+       "directory for the tile cache, kept and reused (default: M, removed after the run)", 0},
       {"seed", ST_OPT_INT, &seed, 0, "random seed (0)", 0},
       {"resume", ST_OPT_BOOL, &resume, 0, "continue from M/field.ckpt (0)", 0},
       {"image_encoding", ST_OPT_STRING, &encoding, 0, "auto | srgb | linear: how to decode the images (auto)", 0},
@@ -132,8 +137,10 @@ int st_cmd_train(int argc, char **argv) {
     st_error_set(ST_ERR_ARG, "--image_encoding: '%s' is not auto|srgb|linear", encoding);
     return st_cli_fail(cmd) + 1;
   }
-  if (max_iter == 0 || max_iter < -1 || batch == 0 || batch < -1 || max_time < 0 || num_threads < 0) {
-    st_error_set(ST_ERR_ARG, "--max_iterations, --batch_rays must be positive; --max_time_s, --num_threads >= 0");
+  if (max_iter == 0 || max_iter < -1 || batch == 0 || batch < -1 || max_time < 0 || num_threads < 0 ||
+      !(max_pixel_mb >= 0 && max_pixel_mb < 1e12)) {
+    st_error_set(ST_ERR_ARG,
+                 "--max_iterations, --batch_rays must be positive; --max_time_s, --num_threads, --max_pixel_memory_mb >= 0");
     return st_cli_fail(cmd) + 1;
   }
   if (!workspace && (!image_path && !linear_path)) {
@@ -172,17 +179,30 @@ int st_cmd_train(int argc, char **argv) {
   dc.input_path = input_path;
   dc.test_image_list_path = test_list;
   dc.image_encoding = enc;
+  if (max_pixel_mb > 0) {
+    double b = max_pixel_mb * 1048576.0;
+    dc.max_pixel_bytes = b < 1 ? 1 : (uint64_t)b;
+  }
+  /* an anonymous cache in M is unlinked as soon as it is made; a named one
+   * is kept for the next run */
+  dc.pixel_cache_dir = pixel_cache ? pixel_cache : output;
+  dc.keep_pixel_cache = pixel_cache != NULL;
   st_dataset *ds = NULL;
   st_trainer *tr = NULL;
   FILE *csv = NULL;
-  int created = 0, rc;
+  int rc, reused = 0;
+  /* decided before the load, which may create M for its pixel cache */
+  int created = !st_path_exists(output);
   char ckpt[4096], path[4096];
-  if ((rc = st_dataset_load(&ds, &dc))) return st_cli_fail(cmd);
-  if (!quiet)
-    fprintf(stderr, "seathru train: %zu training views, %zu test views, %llu pixels (%s, %zu bytes/pixel), scale %.6g\n",
+  if ((rc = st_dataset_load(&ds, &dc))) goto fail;
+  if (!quiet) {
+    const char *cache = st_dataset_pixel_cache(ds, &reused);
+    fprintf(stderr, "seathru train: %zu training views, %zu test views, %llu pixels (%s, %zu bytes/pixel, %s%s), scale %.6g\n",
             st_dataset_num_train(ds), st_dataset_num_test(ds), (unsigned long long)st_dataset_num_train_pixels(ds),
             st_encoding_name((st_encoding)st_dataset_encoding(ds)), st_dataset_bytes_per_pixel(ds),
+            cache ? (reused ? "tiles reused from " : "tiles on disk in ") : "in memory", cache ? cache : "",
             st_dataset_get_norm(ds)->scale);
+  }
   if ((rc = st_trainer_create(&tr, ds, &tc))) goto fail;
   if ((rc = st_path_join(ckpt, sizeof ckpt, output, "field.ckpt"))) goto fail;
   int resumed = 0;
@@ -194,10 +214,7 @@ int st_cmd_train(int argc, char **argv) {
   } else if (resume && !quiet) {
     fprintf(stderr, "seathru train: --resume 1 but no %s: starting fresh\n", ckpt);
   }
-  if (!st_is_dir(output)) {
-    if ((rc = st_mkdirs(output))) goto fail;
-    created = 1;
-  }
+  if ((rc = st_mkdirs(output))) goto fail;
   if ((rc = st_path_join(path, sizeof path, output, "train_log.csv"))) goto fail;
   csv = fopen(path, resumed ? "a" : "w");
   if (!csv) {
