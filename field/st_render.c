@@ -284,8 +284,7 @@ int st_render_forward_d(const st_render_input_d *in, st_render_output_d *out) {
  * A forward sweep stores X_i = T_i (alpha_i D_i + M_i), Y_i = T_{i+1} D_i and
  * Z_i = P'(T_i) T_i; a backward sweep forms the suffix sums. */
 static void backward_ray(const gin *in, const double *d_rgb_d, const float *d_rgb_f, double pscale, int prior_on,
-                         double escale, double kscale, const ggrad *gr, double *scratch, size_t r,
-                         double *prior_sum) {
+                         double escale, const ggrad *gr, double *scratch, size_t r, double *prior_sum) {
   int dbl = in->dbl;
   int64_t s0 = in->ray_start[r], n = in->ray_start[r + 1] - s0;
   int64_t nr = (int64_t)in->nrays, ri = (int64_t)r;
@@ -304,7 +303,7 @@ static void backward_ray(const gin *in, const double *d_rgb_d, const float *d_rg
     double tau = tau_of(sg, b - a);
     double T = exp(-S), Tnext = exp(-(S + tau));
     double w = T * -expm1(-tau);
-    double D = 0.0, M = 0.0, Asum = 0.0;
+    double D = 0.0, M = 0.0;
     for (int c = 0; c < 3; c++) {
       double col = ld(in->c[c], k, dbl);
       double A = 1.0;
@@ -317,16 +316,7 @@ static void backward_ray(const gin *in, const double *d_rgb_d, const float *d_rg
         g_at[c] -= w * col * a * A;
       }
       D += d[c] * A * col;
-      Asum += A;
       if (gr->d_c[c]) st(gr->d_c[c], k, d[c] * w * A, dbl);
-    }
-    /* unseen-object penalty: kscale * w_i * (1 - V_i) enters L exactly like
-     * a colour term of the object (linear in w_i), so it rides on D; V_i is
-     * not differentiated (g_at above has no share of it) */
-    if (kscale != 0.0 && m.on) {
-      double pen = kscale * (1.0 - Asum / 3.0);
-      D += pen;
-      psum += w * pen;
     }
     X[i] = w * D + T * M;
     Y[i] = Tnext * D;
@@ -382,8 +372,7 @@ static int backward_gen(const gin *in, const double *d_rgb_d, const float *d_rgb
                         const ggrad *gr, double *prior_loss, const char *fn) {
   if (prior_loss) *prior_loss = 0.0;
   double prior_weight = prior ? prior->sample_weight : 0.0, end_weight = prior ? prior->end_weight : 0.0;
-  double unseen_weight = prior ? prior->unseen_weight : 0.0;
-  if (isnan(prior_weight) || isnan(end_weight) || isnan(unseen_weight))
+  if (isnan(prior_weight) || isnan(end_weight))
     return st_error_set(ST_ERR_ARG, "%s: a prior weight is NaN", fn);
   int rc = validate_all(in, fn);
   if (rc) return rc;
@@ -396,11 +385,11 @@ static int backward_gen(const gin *in, const double *d_rgb_d, const float *d_rgb
   }
   int prior_on = prior_weight != 0.0 && ntot > 0;
   double pscale = prior_on ? prior_weight / (double)ntot : 0.0;
-  double escale = end_weight / (double)nr, kscale = unseen_weight / (double)nr;
+  double escale = end_weight / (double)nr;
   /* per-ray prior sums, reduced afterwards in ray order: independent of the
    * thread count */
   double *psum = NULL;
-  if (prior_on || escale != 0.0 || kscale != 0.0) {
+  if (prior_on || escale != 0.0) {
     psum = malloc(nr * sizeof *psum);
     if (!psum) return st_error_set(ST_ERR_NOMEM, "%s: %zu rays", fn, nr);
   }
@@ -415,7 +404,7 @@ static int backward_gen(const gin *in, const double *d_rgb_d, const float *d_rgb
 #pragma omp for schedule(dynamic, 64)
     for (size_t r = 0; r < nr; r++) {
       double ps = 0.0;
-      if (scratch) backward_ray(in, d_rgb_d, d_rgb_f, pscale, prior_on, escale, kscale, gr, scratch, r, &ps);
+      if (scratch) backward_ray(in, d_rgb_d, d_rgb_f, pscale, prior_on, escale, gr, scratch, r, &ps);
       if (psum) psum[r] = ps;
     }
     free(scratch);
@@ -443,7 +432,7 @@ int st_render_backward_ex(const st_render_input *in, const float *d_rgb, const s
 
 int st_render_backward(const st_render_input *in, const float *d_rgb, float prior_weight, st_render_grads *grads,
                        double *prior_loss) {
-  st_render_prior p = {(double)prior_weight, 0.0, 0.0};
+  st_render_prior p = {(double)prior_weight, 0.0};
   return st_render_backward_ex(in, d_rgb, &p, grads, prior_loss);
 }
 
@@ -457,6 +446,6 @@ int st_render_backward_ex_d(const st_render_input_d *in, const double *d_rgb, co
 
 int st_render_backward_d(const st_render_input_d *in, const double *d_rgb, double prior_weight, st_render_grads_d *grads,
                          double *prior_loss) {
-  st_render_prior p = {prior_weight, 0.0, 0.0};
+  st_render_prior p = {prior_weight, 0.0};
   return st_render_backward_ex_d(in, d_rgb, &p, grads, prior_loss);
 }

@@ -71,19 +71,9 @@ int st_render_backward(const st_render_input *in, const float *d_rgb, float prio
  * lie behind the surface and its per-sample prior acts on T_n too; the
  * occupancy marcher puts none there, so without the end term nothing keeps a
  * surface from staying semi-transparent and showing B_inf through it (which
- * mimics the attenuation e^{-beta z} and lets the medium collapse).
- *
- * unseen_weight: unseen_weight / nrays * sum_i w_i (1 - V_i), w_i the object
- * weight T_i alpha_i and V_i = mean_c e^{-sigma_attn,c s_i} the share of the
- * direct signal the water lets through from s_i.  Where V_i is small the
- * image cannot tell an object from open water (a wall at s with colour
- * B_inf e^{(beta_D - beta_B) s} renders the same water colour), so nothing
- * else removes such a wall once the initial density has made one; this
- * prefers open water there and costs a visible surface almost nothing.  V_i
- * is held constant (no gradient to sigma_attn: the prior must not bend the
- * medium to escape it).  Only rays with a medium. */
+ * mimics the attenuation e^{-beta z} and lets the medium collapse). */
 typedef struct {
-  double sample_weight, end_weight, unseen_weight;
+  double sample_weight, end_weight;
 } st_render_prior;
 int st_render_backward_ex(const st_render_input *in, const float *d_rgb, const st_render_prior *prior,
                           st_render_grads *grads, double *prior_loss);

@@ -67,8 +67,6 @@ void st_train_config_default(st_train_config *c) {
   c->lr_warmup = 100;
   c->prior_weight = 1e-3;
   c->end_prior_weight = 1e-1;
-  c->unseen_weight = 0.0;
-  c->unseen_start = 0.5;
   c->grad_clip = 0;
   c->occ_resolution = 64;
   c->occ_update_every = 16;
@@ -448,10 +446,7 @@ int st_trainer_step(st_trainer *t, st_train_stats *st) {
    * --max_time_s still ends at lr_final instead of mid-schedule. */
   double progress = t->cfg.max_iterations > 0 ? (double)t->iteration / (double)t->cfg.max_iterations : 0.0;
   if (t->cfg.max_time_s > 0) progress = fmax(progress, (t->elapsed_before + now_s() - t->t_start) / t->cfg.max_time_s);
-  /* the unseen-object penalty ramps in over a fifth of the run from
-   * unseen_start: from the first step it erases the surfaces still forming */
-  double uw = t->cfg.unseen_weight * fmin(fmax((progress - t->cfg.unseen_start) / 0.2, 0.0), 1.0);
-  st_render_prior rp = {t->cfg.prior_weight, t->cfg.end_prior_weight, uw};
+  st_render_prior rp = {t->cfg.prior_weight, t->cfg.end_prior_weight};
   if ((rc = st_render_backward_ex(&in, t->d_pred, &rp, &gr, &prior))) return rc;
   if (ns && (rc = st_field_backward(t->field, t->ws, ns, t->d_sigma, t->d_r, t->d_g, t->d_b))) return rc;
   if (has_med && (rc = st_medium_backward(t->field, t->ws, nr, t->d_med))) return rc;

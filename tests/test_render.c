@@ -142,34 +142,6 @@ static int render_d(const batch *b, outs *o) {
 
 /* weight of the end-of-ray prior in loss_d and gradcheck (st_render_prior) */
 static double g_end_weight = 0.0;
-/* weight of the unseen-object penalty, and the sigma_attn it is evaluated
- * with: frozen at the gradcheck's start, since the penalty's V_i is not
- * differentiated (st_render_prior.unseen_weight) */
-static double g_unseen_weight = 0.0;
-static double g_attn_frozen[3 * MAXR];
-
-static void freeze_attn(const batch *b) {
-  for (size_t r = 0; r < b->nrays; r++)
-    for (int c = 0; c < 3; c++)
-      g_attn_frozen[c * MAXR + r] = b->has_med ? b->med[(size_t)(ST_MED_ATTN_R + c) * b->nrays + r] : 0.0;
-}
-
-/* mean over rays of sum_i w_i (1 - mean_c e^{-attn_c s_i}), product-form T */
-static double ref_unseen(const batch *b) {
-  if (!b->has_med) return 0.0;
-  double tot = 0.0;
-  for (size_t r = 0; r < b->nrays; r++) {
-    double T = 1.0;
-    for (int64_t k = b->rs[r]; k < b->rs[r + 1]; k++) {
-      double a = 1.0 - exp(-b->sigma[k] * (b->t1[k] - b->t0[k])), V = 0.0;
-      for (int c = 0; c < 3; c++) V += exp(-g_attn_frozen[c * MAXR + r] * b->t0[k]) / 3.0;
-      tot += T * a * (1.0 - V);
-      T *= exp(-b->sigma[k] * (b->t1[k] - b->t0[k]));
-    }
-  }
-  return tot / (double)b->nrays;
-}
-
 /* L = sum d_rgb . rgb + w mean P(T_i) + g_end_weight mean_rays P(T_n), from
  * the production forward (and the production prior value). */
 
@@ -182,11 +154,10 @@ static double loss_d(const batch *b, const double *drgb, double w) {
     st_render_input_d in = as_input(b);
     st_render_grads_d g = {0};
     double pl = NAN;
-    st_render_prior pr = {w, g_end_weight, 0.0};
+    st_render_prior pr = {w, g_end_weight};
     if (st_render_backward_ex_d(&in, drgb, &pr, &g, &pl)) return NAN;
     L += pl;
   }
-  if (g_unseen_weight != 0.0) L += g_unseen_weight * ref_unseen(b);
   return L;
 }
 
@@ -239,8 +210,7 @@ static double gradcheck(batch *b, st_rng *rng, double w, const char *label) {
   st_render_input_d in = as_input(b);
   st_render_grads_d g = {gs, gc[0], gc[1], gc[2], b->has_med ? gm : NULL};
   double pl;
-  st_render_prior pr = {w, g_end_weight, g_unseen_weight};
-  freeze_attn(b);
+  st_render_prior pr = {w, g_end_weight};
   CHECK_OK(st_render_backward_ex_d(&in, drgb, &pr, &g, &pl));
   /* scale for the absolute tolerance: the size of the loss terms */
   double scale = 1e-9;
@@ -530,19 +500,9 @@ ST_TEST(prior_loss_is_weighted_mean_over_all_samples) {
     for (int64_t k = b->rs[r]; k < b->rs[r + 1]; k++) S += b->sigma[k] * (b->t1[k] - b->t0[k]);
     esum += st_prior_value(exp(-S), NULL);
   }
-  st_render_prior pr = {0.25, 0.5, 0.0};
+  st_render_prior pr = {0.25, 0.5};
   CHECK_OK(st_render_backward_ex_d(&in, NULL, &pr, &gr, &pl));
   CHECK_CLOSE(pl, 0.25 * sum / (double)b->rs[b->nrays] + 0.5 * esum / (double)b->nrays, 1e-13, 0);
-  /* the unseen-object penalty on its own, and zero without a medium */
-  freeze_attn(b);
-  st_render_prior pu = {0.0, 0.0, 0.6};
-  CHECK_OK(st_render_backward_ex_d(&in, NULL, &pu, &gr, &pl));
-  double want = 0.6 * ref_unseen(b);
-  CHECK(want > 1e-3);
-  CHECK_CLOSE(pl, want, 1e-13, 0);
-  in.med = NULL;
-  CHECK_OK(st_render_backward_ex_d(&in, NULL, &pu, &gr, &pl));
-  CHECK(pl == 0.0);
   free(b);
 }
 
@@ -567,19 +527,17 @@ ST_TEST(gradcheck_regimes) {
       {"s large, strong medium", {1, 4, 1e4, 0.1, 5.0, -1, 0.5, 6, 0.5, 1.5, 2}},
       {"sigma_bs tiny", {1, 8, 1.0, 0.01, 0.5, -1, 1, 6, 0.0, 1e-8, 1}},
   };
-  /* (per-sample prior, end-of-ray prior, unseen-object penalty) */
-  const double weights[][3] = {{0.0, 0.0, 0.0}, {0.3, 0.0, 0.0}, {0.3, 0.7, 0.0}, {0.3, 0.7, 0.9}};
+  /* (per-sample prior, end-of-ray prior) */
+  const double weights[][2] = {{0.0, 0.0}, {0.3, 0.0}, {0.3, 0.7}};
   for (size_t ci = 0; ci < sizeof cases / sizeof cases[0]; ci++) {
-    for (int wi = 0; wi < 4; wi++) {
+    for (int wi = 0; wi < 3; wi++) {
       batch *b = batch_new(5);
       gen_batch(b, &rng, &cases[ci].g);
       char label[128];
-      snprintf(label, sizeof label, "%s, prior %g end %g unseen %g", cases[ci].name, weights[wi][0], weights[wi][1],
-               weights[wi][2]);
+      snprintf(label, sizeof label, "%s, prior %g end %g", cases[ci].name, weights[wi][0], weights[wi][1]);
       g_end_weight = weights[wi][1];
-      g_unseen_weight = weights[wi][2];
       double worst = gradcheck(b, &rng, weights[wi][0], label);
-      g_end_weight = g_unseen_weight = 0.0;
+      g_end_weight = 0.0;
       printf("  gradcheck %-36s worst rel err %.2e\n", label, worst);
       free(b);
     }
