@@ -15,9 +15,9 @@
  * depth gets half its opacity.  Open water (nothing hit, O < threshold) is
  * depth 0 -- never a far wall: the medium is not part of the object density.
  *
- * The spread is computed here from the densities rather than by the renderer
- * (field/st_render.h) so the renderer's output struct stays as its tests
- * know it. */
+ * The pixels come from the view renderer (st_render_view, field/st_trainer.h:
+ * depth, opacity and, through st_depth_ray_stats, the spread); this module
+ * adds the confidence. */
 #ifndef ST_DEPTH_H
 #define ST_DEPTH_H
 

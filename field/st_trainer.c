@@ -7,6 +7,7 @@
 
 #include "core/st_error.h"
 #include "core/st_fs.h"
+#include "field/st_depth.h"
 #include "field/st_loss.h"
 #include "field/st_render.h"
 
@@ -446,7 +447,9 @@ int st_trainer_step(st_trainer *t, st_train_stats *st) {
    * --max_time_s still ends at lr_final instead of mid-schedule. */
   double progress = t->cfg.max_iterations > 0 ? (double)t->iteration / (double)t->cfg.max_iterations : 0.0;
   if (t->cfg.max_time_s > 0) progress = fmax(progress, (t->elapsed_before + now_s() - t->t_start) / t->cfg.max_time_s);
-  st_render_prior rp = {t->cfg.prior_weight, t->cfg.end_prior_weight};
+  double ew = t->cfg.end_prior_weight;
+  if (t->cfg.end_prior_ramp > 0) ew *= fmin(progress / t->cfg.end_prior_ramp, 1.0);
+  st_render_prior rp = {t->cfg.prior_weight, ew};
   if ((rc = st_render_backward_ex(&in, t->d_pred, &rp, &gr, &prior))) return rc;
   if (ns && (rc = st_field_backward(t->field, t->ws, ns, t->d_sigma, t->d_r, t->d_g, t->d_b))) return rc;
   if (has_med && (rc = st_medium_backward(t->field, t->ws, nr, t->d_med))) return rc;
@@ -845,6 +848,7 @@ void st_view_config_default(st_view_config *c) {
 
 void st_view_image_free(st_view_image *v) {
   free(v->rgb), free(v->clean), free(v->direct), free(v->backscatter), free(v->depth), free(v->opacity);
+  free(v->spread);
   memset(v, 0, sizeof *v);
 }
 
@@ -860,6 +864,7 @@ int st_render_view(const st_field *f, const st_occupancy *occ, const st_dataset_
   out->backscatter = malloc(3 * npx * sizeof(float));
   out->depth = malloc(npx * sizeof(float));
   out->opacity = malloc(npx * sizeof(float));
+  out->spread = malloc(npx * sizeof(float));
   size_t tile = vc->tile_rays ? vc->tile_rays : 1024;
   st_march_config mc;
   st_march_config_default(&mc);
@@ -873,7 +878,8 @@ int st_render_view(const st_field *f, const st_occupancy *occ, const st_dataset_
   st_samples_init(&s);
   float *buf = NULL, *sd = NULL;
   int rc = ST_OK;
-  if (!out->rgb || !out->clean || !out->direct || !out->backscatter || !out->depth || !out->opacity) {
+  if (!out->rgb || !out->clean || !out->direct || !out->backscatter || !out->depth || !out->opacity ||
+      !out->spread) {
     rc = st_error_set(ST_ERR_NOMEM, "render %s: out of memory", im->name);
     goto done;
   }
@@ -954,9 +960,13 @@ int st_render_view(const st_field *f, const st_occupancy *occ, const st_dataset_
         out->backscatter[c * npx + p] = o_bs[c * n + i];
       }
       out->opacity[p] = o_op[i];
-      out->depth[p] = o_op[i] >= vc->opacity_threshold && o_dm[i] > 0
-                          ? (float)((double)o_dm[i] * rb.cam_z[i] / norm->scale)
-                          : 0.0f;
+      /* distance along the unit ray (normalised units) -> z in COLMAP units */
+      double zf = (double)rb.cam_z[i] / norm->scale;
+      out->depth[p] = o_op[i] >= vc->opacity_threshold && o_dm[i] > 0 ? (float)((double)o_dm[i] * zf) : 0.0f;
+      int64_t a = s.ray_start[i], b = s.ray_start[i + 1];
+      double op = 0, tmed = 0, sp = 0;
+      if (b > a) st_depth_ray_stats((size_t)(b - a), s.t0 + a, s.t1 + a, sig + a, &op, &tmed, &sp);
+      out->spread[p] = (float)(sp * zf);
     }
     pix += n;
     n = tile;
