@@ -410,8 +410,6 @@ static int build_cache(st_dataset *d, const st_dataset_config *cfg, const char *
   memset(&pc, 0, sizeof pc);
   pc.dir = cfg->pixel_cache_dir;
   pc.keep = cfg->keep_pixel_cache;
-  /* the mapping's resident pages are held to the same cap as in-memory pixels */
-  pc.resident_bytes = (size_t)(cfg->max_pixel_bytes ? cfg->max_pixel_bytes : ST_DATASET_MAX_PIXEL_BYTES);
   int rc = pc.keep ? cache_key(d, cfg, image_path, &pc.key) : ST_OK;
   if (!rc) rc = st_pixel_cache_open(&d->cache, &pc, d->n_train, wh, wh + d->n_train, &d->cache_reused);
   free(wh);
@@ -690,7 +688,7 @@ const char *st_dataset_pixel_cache(const st_dataset *d, int *reused) {
 }
 
 size_t st_dataset_bytes_per_pixel(const st_dataset *d) {
-  if (d->cache) return 6; /* half RGB in the tiles, resident only while touched */
+  if (d->cache) return 6; /* half RGB in the tiles on disk; none of it held by the process */
   int64_t tot = d->pixels ? st_pixels_total(d->pixels) : 0;
   return tot > 0 ? st_pixels_bytes(d->pixels) / (size_t)tot : 0;
 }

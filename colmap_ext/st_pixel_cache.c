@@ -9,11 +9,9 @@
 #include <errno.h>
 #include <fcntl.h>
 #include <math.h>
-#include <stdatomic.h>
 #include <stdio.h>
 #include <stdlib.h>
 #include <string.h>
-#include <sys/mman.h>
 #include <sys/stat.h>
 #include <unistd.h>
 
@@ -60,9 +58,7 @@ struct st_pixel_cache {
   int fd;            /* the file being written (-1 when none) */
   uint16_t *row;     /* one tile row of the widest image */
   /* reading */
-  const uint8_t *map;
-  size_t resident;
-  atomic_size_t touched; /* tile bytes read since the mapping's pages were last dropped */
+  int rfd;           /* the finished file, read with pread (-1 before) */
 };
 
 static uint64_t fnv(uint64_t h, const void *p, size_t n) {
@@ -94,7 +90,7 @@ void st_pixel_tile_of_index(int64_t w, int64_t h, uint64_t l, uint32_t *x0, uint
 
 void st_pixel_cache_free(st_pixel_cache *c) {
   if (!c) return;
-  if (c->map) munmap((void *)c->map, c->file_bytes);
+  if (c->rfd >= 0) close(c->rfd);
   if (c->af) st_afile_abort(c->af); /* closes fd too */
   else if (c->fd >= 0) close(c->fd);
   free(c->row);
@@ -103,15 +99,15 @@ void st_pixel_cache_free(st_pixel_cache *c) {
   free(c);
 }
 
-static int map_file(st_pixel_cache *c, int fd) {
-  void *m = mmap(NULL, c->file_bytes, PROT_READ, MAP_SHARED, fd, 0);
-  if (m == MAP_FAILED)
-    return st_error_set(ST_ERR_IO, "%s: cannot map %llu bytes: %s", c->path, (unsigned long long)c->file_bytes,
-                        strerror(errno));
+/* Keeps fd for reading.  Reads are pread calls, not a memory mapping: on
+ * kernels with large page-cache folios a fault maps a whole folio (up to
+ * 2 MB) into the process, so a mapping's RSS grew by ~100 KB per 6 KB tile
+ * touched (measured, docs/benchmarks.md); pread copies just the tile, and
+ * the page cache alone keeps what was read. */
+static void use_for_reading(st_pixel_cache *c, int fd) {
   /* tiles are drawn at random: read-ahead would fetch neighbours never used */
-  madvise(m, c->file_bytes, MADV_RANDOM);
-  c->map = m;
-  return ST_OK;
+  posix_fadvise(fd, 0, 0, POSIX_FADV_RANDOM);
+  c->rfd = fd;
 }
 
 /* 1: the kept file matches and is mapped; 0: stale, rebuild it; <0: error. */
@@ -172,11 +168,12 @@ static int try_reuse(st_pixel_cache *c) {
   for (size_t i = 0; same && i < c->num_images; i++)
     same = tab[i].width == c->im[i].w && tab[i].height == c->im[i].h;
   if (!same) goto done; /* another dataset or changed images: rebuild */
-  if ((rc = map_file(c, fd))) goto done;
+  use_for_reading(c, fd);
+  fd = -1;
   rc = 1;
 done:
   free(tab);
-  close(fd);
+  if (fd >= 0) close(fd);
   return rc;
 }
 
@@ -229,12 +226,10 @@ int st_pixel_cache_open(st_pixel_cache **out, const st_pixel_cache_config *cfg, 
     return st_error_set(ST_ERR_ARG, "pixel cache: %zu images (1 to 2^32-1)", num_images);
   st_pixel_cache *c = calloc(1, sizeof *c);
   if (!c) return st_error_set(ST_ERR_NOMEM, "pixel cache: out of memory");
-  c->fd = -1;
+  c->fd = c->rfd = -1;
   c->keep = cfg->keep;
   c->key = cfg->key;
-  c->resident = cfg->resident_bytes;
   c->num_images = num_images;
-  atomic_init(&c->touched, 0);
   size_t plen = strlen(cfg->dir) + sizeof ST_PIXEL_CACHE_NAME + 16;
   c->path = malloc(plen);
   c->im = malloc(num_images * sizeof *c->im);
@@ -262,8 +257,8 @@ int st_pixel_cache_open(st_pixel_cache **out, const st_pixel_cache_config *cfg, 
   c->num_tiles = tiles;
   uint64_t head = sizeof(file_header) + num_images * sizeof(file_image);
   c->data_offset = (head + DATA_ALIGN - 1) / DATA_ALIGN * DATA_ALIGN;
-  if (tiles > (UINT64_MAX / 2 - c->data_offset) / TILE_BYTES || c->data_offset + tiles * TILE_BYTES > SIZE_MAX) {
-    rc = st_error_set(ST_ERR_NOMEM, "pixel cache: %llu tiles do not fit in the address space", (unsigned long long)tiles);
+  if (tiles > (uint64_t)(INT64_MAX / 2 - (int64_t)c->data_offset) / TILE_BYTES) {
+    rc = st_error_set(ST_ERR_NOMEM, "pixel cache: %llu tiles do not fit in a file", (unsigned long long)tiles);
     goto fail;
   }
   c->file_bytes = c->data_offset + tiles * TILE_BYTES;
@@ -295,7 +290,7 @@ fail:
 }
 
 int st_pixel_cache_put_image(st_pixel_cache *c, size_t i, const st_image *img) {
-  if (c->fd < 0 || c->map) return st_error_set(ST_ERR_STATE, "%s: pixel cache is not being built", c->path);
+  if (c->fd < 0 || c->rfd >= 0) return st_error_set(ST_ERR_STATE, "%s: pixel cache is not being built", c->path);
   if (i >= c->num_images)
     return st_error_set(ST_ERR_RANGE, "%s: image %zu out of range (%zu images)", c->path, i, c->num_images);
   const image_geom *g = &c->im[i];
@@ -331,7 +326,7 @@ int st_pixel_cache_put_image(st_pixel_cache *c, size_t i, const st_image *img) {
 }
 
 int st_pixel_cache_finish(st_pixel_cache *c) {
-  if (c->fd < 0 || c->map) return st_error_set(ST_ERR_STATE, "%s: pixel cache is not being built", c->path);
+  if (c->fd < 0 || c->rfd >= 0) return st_error_set(ST_ERR_STATE, "%s: pixel cache is not being built", c->path);
   size_t hb = sizeof(file_header) + c->num_images * sizeof(file_image);
   uint8_t *head = calloc(1, hb);
   if (!head) return st_error_set(ST_ERR_NOMEM, "%s: out of memory", c->path);
@@ -362,14 +357,13 @@ int st_pixel_cache_finish(st_pixel_cache *c) {
     if ((rc = st_afile_commit(af))) return st_error_wrap(rc, "pixel cache");
     int fd = open(c->path, O_RDONLY | O_CLOEXEC);
     if (fd < 0) return st_error_set(ST_ERR_IO, "%s: cannot open the pixel cache: %s", c->path, strerror(errno));
-    rc = map_file(c, fd);
-    close(fd);
-    return rc;
+    use_for_reading(c, fd);
+    return ST_OK;
   }
-  rc = map_file(c, c->fd);
-  close(c->fd);
+  /* the anonymous file's only name is gone: its descriptor is the file */
+  use_for_reading(c, c->fd);
   c->fd = -1;
-  return rc;
+  return ST_OK;
 }
 
 size_t st_pixel_cache_num_images(const st_pixel_cache *c) { return c->num_images; }
@@ -378,54 +372,68 @@ int64_t st_pixel_cache_height(const st_pixel_cache *c, size_t i) { return i < c-
 uint64_t st_pixel_cache_file_bytes(const st_pixel_cache *c) { return c->file_bytes; }
 const char *st_pixel_cache_path(const st_pixel_cache *c) { return c->path; }
 
-/* Counts bytes read from the mapping and, past the bound, drops its pages
- * from this process (they stay in the page cache).  Reads racing with the
- * drop simply fault the page in again: the mapping is read-only. */
-static void account(const st_pixel_cache *c, size_t bytes) {
-  st_pixel_cache *m = (st_pixel_cache *)c; /* the counter is not part of the logical state */
-  if (!c->resident) return;
-  if (atomic_fetch_add(&m->touched, bytes) + bytes <= c->resident) return;
-  if (atomic_exchange(&m->touched, 0) > c->resident) madvise((void *)c->map, c->file_bytes, MADV_DONTNEED);
+/* Byte offset of a tile in the file. */
+static inline uint64_t tile_offset(const st_pixel_cache *c, const image_geom *g, uint32_t tx, uint32_t ty) {
+  return c->data_offset + (g->tile0 + (uint64_t)ty * g->tiles_x + tx) * TILE_BYTES;
 }
 
-static inline const uint16_t *tile_ptr(const st_pixel_cache *c, const image_geom *g, uint32_t tx, uint32_t ty) {
-  return (const uint16_t *)(const void *)(c->map + c->data_offset +
-                                          (g->tile0 + (uint64_t)ty * g->tiles_x + tx) * TILE_BYTES);
+static int read_all(const st_pixel_cache *c, void *buf, size_t n, uint64_t off) {
+  uint8_t *p = buf;
+  while (n) {
+    ssize_t r = pread(c->rfd, p, n, (off_t)off);
+    if (r < 0 && errno == EINTR) continue;
+    if (r <= 0)
+      return st_error_set(ST_ERR_IO, "%s: reading the pixel cache failed: %s", c->path,
+                          r < 0 ? strerror(errno) : "unexpected end of file");
+    p += r, n -= (size_t)r, off += (uint64_t)r;
+  }
+  return ST_OK;
 }
 
 int st_pixel_cache_gather(const st_pixel_cache *c, size_t n, const uint32_t *image, const uint32_t *x,
                           const uint32_t *y, float *r, float *g, float *b) {
-  if (!c->map) return st_error_set(ST_ERR_STATE, "%s: pixel cache not finished", c->path);
-  const uint16_t *last = NULL;
-  size_t bytes = 0;
+  if (c->rfd < 0) return st_error_set(ST_ERR_STATE, "%s: pixel cache not finished", c->path);
+  /* samples of one tile come together (the sampler's order): one read each */
+  uint16_t tile[TILE_HALVES];
+  uint64_t have = UINT64_MAX;
   for (size_t k = 0; k < n; k++) {
     if (image[k] >= c->num_images || x[k] >= c->im[image[k]].w || y[k] >= c->im[image[k]].h)
       return st_error_set(ST_ERR_RANGE, "%s: gather sample %zu: pixel (%u, %u) of image %u out of range (%zu images)",
                           c->path, k, x[k], y[k], image[k], c->num_images);
-    const uint16_t *t = tile_ptr(c, &c->im[image[k]], x[k] / T, y[k] / T);
-    if (t != last) bytes += TILE_BYTES, last = t;
-    const uint16_t *h = t + ((size_t)(y[k] % T) * T + x[k] % T) * 3;
+    uint64_t off = tile_offset(c, &c->im[image[k]], x[k] / T, y[k] / T);
+    if (off != have) {
+      int rc = read_all(c, tile, TILE_BYTES, off);
+      if (rc) return rc;
+      have = off;
+    }
+    const uint16_t *h = tile + ((size_t)(y[k] % T) * T + x[k] % T) * 3;
     r[k] = st_f16_to_f32(h[0]);
     g[k] = st_f16_to_f32(h[1]);
     b[k] = st_f16_to_f32(h[2]);
   }
-  account(c, bytes);
   return ST_OK;
 }
 
 int st_pixel_cache_get_image(const st_pixel_cache *c, size_t i, st_image *out) {
-  if (!c->map) return st_error_set(ST_ERR_STATE, "%s: pixel cache not finished", c->path);
+  if (c->rfd < 0) return st_error_set(ST_ERR_STATE, "%s: pixel cache not finished", c->path);
   if (i >= c->num_images)
     return st_error_set(ST_ERR_RANGE, "%s: image %zu out of range (%zu images)", c->path, i, c->num_images);
   const image_geom *g = &c->im[i];
+  uint16_t *row = malloc((size_t)g->tiles_x * TILE_BYTES); /* one tile row: contiguous in the file */
+  if (!row) return st_error_set(ST_ERR_NOMEM, "%s: out of memory", c->path);
   int rc = st_image_alloc(out, g->w, g->h, 3);
-  if (rc) return rc;
-  for (int64_t y = 0; y < g->h; y++)
-    for (uint32_t tx = 0; tx < g->tiles_x; tx++) {
-      int64_t x0 = (int64_t)tx * T, tw = g->w - x0 < T ? g->w - x0 : T;
-      const uint16_t *src = tile_ptr(c, g, tx, (uint32_t)(y / T)) + (size_t)(y % T) * T * 3;
-      st_half_to_float(out->pixels + ((size_t)y * (size_t)g->w + (size_t)x0) * 3, src, (size_t)tw * 3, ST_HALF_AUTO);
-    }
-  account(c, (size_t)g->tiles_x * g->tiles_y * TILE_BYTES);
-  return ST_OK;
+  for (uint32_t ty = 0; !rc && ty < g->tiles_y; ty++) {
+    if ((rc = read_all(c, row, (size_t)g->tiles_x * TILE_BYTES, tile_offset(c, g, 0, ty)))) break;
+    int64_t y0 = (int64_t)ty * T, y1 = y0 + T < g->h ? y0 + T : g->h;
+    for (int64_t y = y0; y < y1; y++)
+      for (uint32_t tx = 0; tx < g->tiles_x; tx++) {
+        int64_t x0 = (int64_t)tx * T, tw = g->w - x0 < T ? g->w - x0 : T;
+        const uint16_t *src = row + (size_t)tx * TILE_HALVES + (size_t)(y - y0) * T * 3;
+        st_half_to_float(out->pixels + ((size_t)y * (size_t)g->w + (size_t)x0) * 3, src, (size_t)tw * 3,
+                         ST_HALF_AUTO);
+      }
+  }
+  free(row);
+  if (rc) st_image_free(out);
+  return rc;
 }

@@ -1,22 +1,20 @@
 /* Disk-backed tiled pixel store (docs/images.md "Disk-backed tiles"): the
  * training pixels of a survey too large for memory, as IEEE half RGB in
  * ST_PIXEL_TILE x ST_PIXEL_TILE tiles, each tile contiguous in one cache file
- * that is memory-mapped read-only.  A random ray batch then touches a few
- * hundred tiles of a few KB each instead of pixels scattered over gigabytes,
- * and the kernel's page cache, not the process, holds what was read.
+ * read with pread.  A random ray batch then reads a few hundred tiles of 6 KB
+ * each instead of pixels scattered over gigabytes, and the kernel's page
+ * cache, not the process, holds what was read: the process keeps no pixel
+ * memory at all (a read-only mapping was tried first; see st_pixel_cache.c
+ * for why it is not used).
  *
  * The file is built one image at a time (st_pixel_cache_put_image, any
  * order), then st_pixel_cache_finish writes the header last and maps it.
  *   - kept (a path the user named): DIR/seathru_pixels.tiles, written
  *     through core/st_fs.h (temp file, fsync, rename) and reused by a later
  *     run whose key and image sizes match its header;
- *   - not kept: an anonymous file in DIR, unlinked as soon as it is created,
- *     so nothing is left behind even when the run is killed.
- *
- * Resident memory is bounded: reads count the tile bytes they touch and,
- * past `resident_bytes`, drop the mapping's pages from the process
- * (madvise MADV_DONTNEED; the page cache keeps them, a later touch is a
- * minor fault, not disk I/O).
+ *   - not kept: an anonymous file in DIR, unlinked as soon as it is created
+ *     (its descriptor keeps it), so nothing is left behind even when the
+ *     run is killed.
  *
  * Reads (gather, get_image) are thread-safe; building is single-threaded. */
 #ifndef ST_PIXEL_CACHE_H
@@ -42,7 +40,6 @@ typedef struct {
   const char *dir;       /* directory of the file (created if missing) */
   int keep;              /* 1: DIR/seathru_pixels.tiles, kept and reused; 0: anonymous, gone when freed */
   uint64_t key;          /* what the pixels depend on; a kept file is reused only when it matches */
-  size_t resident_bytes; /* bound on the mapping's pages held by the process (0: no bound) */
 } st_pixel_cache_config;
 
 /* Opens a matching kept file (*reused = 1: ready to read) or starts a new
@@ -56,9 +53,9 @@ int st_pixel_cache_open(st_pixel_cache **out, const st_pixel_cache_config *cfg, 
 /* Converts one 3-channel float image of exactly its size into half tiles and
  * writes them.  Values must be finite with |v| <= 65504: ST_ERR_RANGE. */
 int st_pixel_cache_put_image(st_pixel_cache *c, size_t image, const st_image *img);
-/* Writes the header, commits a kept file, maps the file read-only. */
+/* Writes the header, commits a kept file, opens it for reading. */
 int st_pixel_cache_finish(st_pixel_cache *c);
-/* Unmaps; an unfinished kept file's temp file is removed. */
+/* Closes; an unfinished kept file's temp file is removed. */
 void st_pixel_cache_free(st_pixel_cache *c);
 
 size_t st_pixel_cache_num_images(const st_pixel_cache *c);
