@@ -32,7 +32,7 @@ static int small_scale(void) {
 static const char *make_scene(const char *name, const char *opts) {
   static char dir[4096];
   snprintf(dir, sizeof dir, "%s/ws", st_test_tmpdir(name));
-  int w = small_scale() ? 32 : 48, h = small_scale() ? 24 : 36;
+  int w = small_scale() ? 24 : 48, h = small_scale() ? 18 : 36;
   int rc = st_test_system("%s simulate --output_path %s --num_images 4 --width %d --height %d --num_threads 1 "
                           "--quiet 1 %s",
                           st_test_cli(), dir, w, h, opts);
@@ -117,7 +117,7 @@ static void tiny_config(st_train_config *tc) {
   tc->checkpoint_every = 0;
   tc->progress = 0;
   tc->seed = 3;
-  tc->field.n_levels = 6;
+  tc->field.n_levels = small_scale() ? 4 : 6;
   tc->field.log2_table_size = small_scale() ? 12 : 14;
   tc->field.max_resolution = 128;
 }
@@ -429,7 +429,7 @@ ST_TEST(stress_render_extremes) {
   float d_rgb[3 * R], ds[R * S], dr[R * S], dg[R * S], db[R * S], dm[ST_MED_NCH * R];
   for (int i = 0; i < 3 * R; i++) d_rgb[i] = (i % 3) ? 1.0f : -1.0f;
   st_render_grads gr = {.d_sigma = ds, .d_r = dr, .d_g = dg, .d_b = db, .d_med = dm};
-  st_render_prior pr = {1e-3, 1e-1, 1e-2};
+  st_render_prior pr = {.sample_weight = 1e-3, .end_weight = 1e-1};
   double prior = NAN;
   CHECK_OK(st_render_backward_ex(&in, d_rgb, &pr, &gr, &prior));
   CHECK(isfinite(prior));
