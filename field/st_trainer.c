@@ -442,14 +442,12 @@ int st_trainer_step(st_trainer *t, st_train_stats *st) {
   st_render_grads gr = {.d_sigma = t->d_sigma, .d_r = t->d_r, .d_g = t->d_g, .d_b = t->d_b,
                         .d_med = has_med ? t->d_med : NULL};
   double prior = 0;
-  /* A time budget is a length too: the schedules follow whichever of the
+  /* A time budget is a length too: the decay follows whichever of the
    * iteration count and the wall clock is further along, so a run stopped by
    * --max_time_s still ends at lr_final instead of mid-schedule. */
   double progress = t->cfg.max_iterations > 0 ? (double)t->iteration / (double)t->cfg.max_iterations : 0.0;
   if (t->cfg.max_time_s > 0) progress = fmax(progress, (t->elapsed_before + now_s() - t->t_start) / t->cfg.max_time_s);
-  double ew = t->cfg.end_prior_weight;
-  if (t->cfg.end_prior_ramp > 0) ew *= fmin(progress / t->cfg.end_prior_ramp, 1.0);
-  st_render_prior rp = {t->cfg.prior_weight, ew};
+  st_render_prior rp = {t->cfg.prior_weight, t->cfg.end_prior_weight};
   if ((rc = st_render_backward_ex(&in, t->d_pred, &rp, &gr, &prior))) return rc;
   if (ns && (rc = st_field_backward(t->field, t->ws, ns, t->d_sigma, t->d_r, t->d_g, t->d_b))) return rc;
   if (has_med && (rc = st_medium_backward(t->field, t->ws, nr, t->d_med))) return rc;

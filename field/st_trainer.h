@@ -48,7 +48,6 @@ typedef struct {
   int64_t lr_warmup;        /* 100 (capped at max_iterations / 8) */
   double prior_weight;      /* 1e-3 (eq. 24 lambda; the official 1e-4 averages over samples spread through empty space too) */
   double end_prior_weight;  /* 1e-1: the same prior on each ray's final object transmittance (st_render_prior) */
-  double end_prior_ramp;    /* 0: off; else the end prior ramps from 0 over this fraction of the run */
   double grad_clip;         /* global-norm clip, 0: off */
   int occ_resolution;       /* 64 */
   int occ_update_every;     /* 16 */
