@@ -2,6 +2,7 @@
 #include "tests/st_test.h"
 #include "core/st_error.h"
 #include "core/st_fs.h"
+#include "colmap_ext/st_dataset.h"
 
 #include <stdarg.h>
 #include <stdlib.h>
@@ -85,4 +86,19 @@ int main(int argc, char **argv) {
   }
   printf("%s: %d passed, %d failed\n", g_prog, passed, failed);
   return failed ? 1 : (passed ? 0 : 1);
+}
+
+int st_test_load_sim(st_dataset **ds, const char *ws, int load_test) {
+  char sp[4200], lin[4200], tl[4200];
+  snprintf(sp, sizeof sp, "%s/sparse_gt/0", ws);
+  snprintf(lin, sizeof lin, "%s/linear", ws);
+  snprintf(tl, sizeof tl, "%s/test_images.txt", ws);
+  st_dataset_config c;
+  st_dataset_config_default(&c);
+  c.workspace_path = ws;
+  c.input_path = sp;
+  c.linear_image_path = lin;
+  c.test_image_list_path = tl;
+  c.load_test = load_test;
+  return st_dataset_load(ds, &c);
 }

@@ -14,6 +14,11 @@ int st_test_failed_now(void);
 const char *st_test_tmpdir(const char *name);
 /* Path of the seathru CLI under test ($SEATHRU_BIN). */
 const char *st_test_cli(void);
+/* Loads a `seathru simulate` workspace as training data: its true cameras
+ * (ws/sparse_gt/0), linear images and test list; load_test also loads the
+ * test views' pixels.  Returns st_dataset_load's code. */
+struct st_dataset;
+int st_test_load_sim(struct st_dataset **ds, const char *ws, int load_test);
 /* Runs a shell command, returns its exit status (-1 if it could not run). */
 int st_test_system(const char *fmt, ...) __attribute__((format(printf, 1, 2)));
 

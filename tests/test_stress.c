@@ -89,20 +89,7 @@ static void expose_scene(const char *ws, double k) {
   CHECK(n == 4);
 }
 
-static int load(st_dataset **ds, const char *ws) {
-  char sp[4200], lin[4200], tl[4200];
-  snprintf(sp, sizeof sp, "%s/sparse_gt/0", ws);
-  snprintf(lin, sizeof lin, "%s/linear", ws);
-  snprintf(tl, sizeof tl, "%s/test_images.txt", ws);
-  st_dataset_config c;
-  st_dataset_config_default(&c);
-  c.workspace_path = ws;
-  c.input_path = sp;
-  c.linear_image_path = lin;
-  c.test_image_list_path = tl;
-  c.load_test = 1;
-  return st_dataset_load(ds, &c);
-}
+static int load(st_dataset **ds, const char *ws) { return st_test_load_sim(ds, ws, 1); }
 
 static void tiny_config(st_train_config *tc) {
   st_train_config_default(tc);

@@ -26,21 +26,7 @@ static const char *scene(void) {
   return dir;
 }
 
-static int load_scene(st_dataset **ds, int load_test) {
-  const char *w = scene();
-  char sp[4200], lin[4200], tl[4200];
-  snprintf(sp, sizeof sp, "%s/sparse_gt/0", w);
-  snprintf(lin, sizeof lin, "%s/linear", w);
-  snprintf(tl, sizeof tl, "%s/test_images.txt", w);
-  st_dataset_config c;
-  st_dataset_config_default(&c);
-  c.workspace_path = w;
-  c.input_path = sp;
-  c.linear_image_path = lin;
-  c.test_image_list_path = tl;
-  c.load_test = load_test;
-  return st_dataset_load(ds, &c);
-}
+static int load_scene(st_dataset **ds, int load_test) { return st_test_load_sim(ds, scene(), load_test); }
 
 /* Small but real: 8 hash levels of 2^15 rows, coarse steps, 32^3 grid. */
 static void small_config(st_train_config *tc, int64_t iters) {
