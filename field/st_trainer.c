@@ -331,6 +331,19 @@ static int check_finite(const float *v, size_t n) {
   return 1;
 }
 
+/* After st_samples_truncate each ray keeps a prefix of its samples: copies
+ * the kept samples' features (E rows) from src ([E][ld_src], the layout
+ * before the cut, ray r starting at before[r]) to dst ([E][ld_dst]) at
+ * dst_off + after[r], for rays 0..nrays-1. */
+static void copy_kept_features(size_t E, size_t nrays, const int64_t *before, const int64_t *after, const float *src,
+                               size_t ld_src, float *dst, size_t ld_dst, size_t dst_off) {
+  for (size_t r = 0; r < nrays; r++) {
+    size_t len = (size_t)(after[r + 1] - after[r]), d = dst_off + (size_t)after[r];
+    for (size_t e = 0; e < E; e++)
+      memcpy(dst + e * ld_dst + d, src + e * ld_src + (size_t)before[r], len * sizeof(float));
+  }
+}
+
 int st_trainer_step(st_trainer *t, st_train_stats *st) {
   const size_t B = (size_t)t->cfg.batch_rays;
   int rc;
@@ -365,12 +378,7 @@ int st_trainer_step(st_trainer *t, st_train_stats *st) {
       size_t take = c->nrays;
       while (take > 0 && s->nsamples + (size_t)c->ray_start[take] > budget) take--;
       if (take < c->nrays) full = 1;
-      /* each kept ray's samples are a prefix of its marched ones */
-      for (size_t q = 0; q < take; q++) {
-        size_t len = (size_t)(c->ray_start[q + 1] - c->ray_start[q]), dst = s->nsamples + (size_t)c->ray_start[q];
-        for (size_t e = 0; e < E; e++)
-          memcpy(t->enc_keep + e * budget + dst, t->enc_pre + e * ldc + (size_t)t->chunk_start[q], len * sizeof(float));
-      }
+      copy_kept_features(E, take, t->chunk_start, c->ray_start, t->enc_pre, ldc, t->enc_keep, budget, s->nsamples);
       if ((rc = st_samples_append(s, c, take, (uint32_t)r0))) return rc;
     }
     nr = s->nrays;
@@ -874,7 +882,8 @@ int st_render_view(const st_field *f, const st_occupancy *occ, const st_dataset_
   st_ray_batch_init(&rb);
   st_samples s;
   st_samples_init(&s);
-  float *buf = NULL, *sd = NULL;
+  float *buf = NULL, *sd = NULL, *encm = NULL;
+  int64_t *start0 = NULL;
   int rc = ST_OK;
   if (!out->rgb || !out->clean || !out->direct || !out->backscatter || !out->depth || !out->opacity ||
       !out->spread) {
@@ -884,8 +893,13 @@ int st_render_view(const st_field *f, const st_occupancy *occ, const st_dataset_
   if ((rc = st_field_ws_create(&ws, f, cap_samples, tile))) goto done;
   /* per-tile scratch: sigma r g b (cap_samples each), med [NCH][tile], outputs */
   size_t nbuf = 4 * cap_samples + ST_MED_NCH * tile + 4 * 3 * tile + 3 * tile;
+  /* each sample is encoded once: features of the marched samples ([E][ns]),
+   * and the rays' sample offsets before the early-termination cut */
+  const size_t E = st_field_enc_dim(f);
   buf = malloc(nbuf * sizeof(float));
-  if (!buf) {
+  encm = malloc(E * cap_samples * sizeof *encm);
+  start0 = malloc((tile + 1) * sizeof *start0);
+  if (!buf || !encm || !start0) {
     rc = st_error_set(ST_ERR_NOMEM, "render %s: out of memory", im->name);
     goto done;
   }
@@ -917,10 +931,19 @@ int st_render_view(const st_field *f, const st_occupancy *occ, const st_dataset_
     /* a ray whose distortion cannot be inverted has d = 0: no samples */
     size_t ns = s.nsamples;
     if (ns) {
-      if ((rc = st_field_density(f, ws, ns, s.gx, s.gy, s.gz, sig))) goto done;
+      if ((rc = st_field_encode(f, ws, ns, s.gx, s.gy, s.gz, encm, ns))) goto done;
+      if ((rc = st_field_density_encoded(f, ws, ns, encm, ns, sig))) goto done;
       /* early ray termination: nothing behind T < t_min is evaluated again */
+      size_t ns0 = ns;
+      memcpy(start0, s.ray_start, (n + 1) * sizeof *start0);
       st_samples_truncate(&s, sig, vc->t_min);
       ns = s.nsamples;
+      float *enc = st_field_ws_encoding(ws, ns);
+      if (!enc) {
+        rc = st_error_set(ST_ERR_STATE, "render %s: %zu samples exceed the workspace", im->name, ns);
+        goto done;
+      }
+      copy_kept_features(E, n, start0, s.ray_start, encm, ns0, enc, ns, 0);
     }
     if (ns && view_dep) {
       float *nsd = realloc(sd, 3 * ns * sizeof(float));
@@ -934,8 +957,9 @@ int st_render_view(const st_field *f, const st_occupancy *occ, const st_dataset_
         sd[i] = rb.dx[ri], sd[ns + i] = rb.dy[ri], sd[2 * ns + i] = rb.dz[ri];
       }
     }
-    if (ns && (rc = st_field_forward(f, ws, ns, s.gx, s.gy, s.gz, view_dep ? sd : NULL, view_dep ? sd + ns : NULL,
-                                     view_dep ? sd + 2 * ns : NULL, sig, cr, cg, cb)))
+    if (ns && (rc = st_field_forward_encoded(f, ws, ns, s.gx, s.gy, s.gz, view_dep ? sd : NULL,
+                                             view_dep ? sd + ns : NULL, view_dep ? sd + 2 * ns : NULL, sig, cr, cg,
+                                             cb)))
       goto done;
     if (has_med) {
       if (vc->medium_const)
@@ -981,6 +1005,8 @@ int st_render_view(const st_field *f, const st_occupancy *occ, const st_dataset_
 done:
   free(sd);
   free(buf);
+  free(encm);
+  free(start0);
   st_samples_free(&s);
   st_ray_batch_free(&rb);
   st_field_ws_free(ws);
