@@ -361,17 +361,27 @@ static void relu_rows(float *x, size_t ld, int rows, size_t ns) {
 static const float *LW(const st_field *f, int k) { return f->p[f->layer[k].group] + f->layer[k].w; }
 static const float *LB(const st_field *f, int k) { return f->p[f->layer[k].group] + f->layer[k].b; }
 
+/* The density MLP on one tile of features (enc, leading dimension ld): B
+ * holds the hidden layer, A the output (it may be the features' own buffer:
+ * the first layer has read them by then).  Only the density row of the
+ * second layer is computed. */
+static void density_tile(const st_field *f, const float *enc, size_t ld, float *A, float *B, size_t ns,
+                         float *sigma) {
+  const int E = f->enc_dim, H = f->cfg.density_hidden;
+  st_layer_fwd(f->simd, H, E, LW(f, 0), LB(f, 0), enc, ld, B, ST_TILE, ns);
+  relu_rows(B, ST_TILE, H, ns);
+  st_layer_fwd(f->simd, 1, H, LW(f, 1), LB(f, 1), B, ST_TILE, A, ST_TILE, ns);
+  for (size_t s = 0; s < ns; s++) sigma[s] = st_trunc_expf(A[s]);
+}
+
 int st_field_density(const st_field *f, st_field_ws *ws, size_t n, const float *gx, const float *gy, const float *gz,
                      float *sigma) {
   if (n == 0) return ST_OK;
   if (ws_check(f, ws, "field density")) return ST_ERR_ARG;
-  const st_field_config *c = &f->cfg;
-  const int E = f->enc_dim, H = c->density_hidden, D = f->dens_out;
-  int T = ws->nthreads;
   /* the density pass keeps nothing: chunks of ST_TILE go to threads dynamically
    * (every sample's value is independent of the split). */
   size_t ntiles = (n + ST_TILE - 1) / ST_TILE;
-#pragma omp parallel num_threads(T)
+#pragma omp parallel num_threads(ws->nthreads)
   {
     int t = omp_get_thread_num();
     float *A = ws->scratch + (size_t)t * 2 * ws->maxdim * ST_TILE, *B = A + (size_t)ws->maxdim * ST_TILE;
@@ -380,12 +390,7 @@ int st_field_density(const st_field *f, st_field_ws *ws, size_t n, const float *
       size_t n0 = k * ST_TILE, ns = n - n0 < ST_TILE ? n - n0 : ST_TILE;
       /* encode into A with the tile as its own frame (ld = ST_TILE) */
       st_hashgrid_encode(&f->hg, f->p[0], gx + n0, gy + n0, gz + n0, 0, ns, A, ST_TILE);
-      st_layer_fwd(f->simd, H, E, LW(f, 0), LB(f, 0), A, ST_TILE, B, ST_TILE, ns);
-      relu_rows(B, ST_TILE, H, ns);
-      /* only the density row of the second layer is needed */
-      st_layer_fwd(f->simd, 1, H, LW(f, 1), LB(f, 1), B, ST_TILE, A, ST_TILE, ns);
-      (void)D;
-      for (size_t s = 0; s < ns; s++) sigma[n0 + s] = st_trunc_expf(A[s]);
+      density_tile(f, A, ST_TILE, A, B, ns, sigma + n0);
     }
   }
   return ST_OK;
@@ -412,8 +417,6 @@ int st_field_encode(const st_field *f, st_field_ws *ws, size_t n, const float *g
 int st_field_density_encoded(const st_field *f, st_field_ws *ws, size_t n, const float *enc, size_t ld, float *sigma) {
   if (n == 0) return ST_OK;
   if (ws_check(f, ws, "field density")) return ST_ERR_ARG;
-  const st_field_config *c = &f->cfg;
-  const int E = f->enc_dim, H = c->density_hidden;
   size_t ntiles = (n + ST_TILE - 1) / ST_TILE;
 #pragma omp parallel num_threads(ws->nthreads)
   {
@@ -422,11 +425,7 @@ int st_field_density_encoded(const st_field *f, st_field_ws *ws, size_t n, const
 #pragma omp for schedule(dynamic, 4)
     for (size_t k = 0; k < ntiles; k++) {
       size_t n0 = k * ST_TILE, ns = n - n0 < ST_TILE ? n - n0 : ST_TILE;
-      /* same layers and order as st_field_density: identical values */
-      st_layer_fwd(f->simd, H, E, LW(f, 0), LB(f, 0), enc + n0, ld, B, ST_TILE, ns);
-      relu_rows(B, ST_TILE, H, ns);
-      st_layer_fwd(f->simd, 1, H, LW(f, 1), LB(f, 1), B, ST_TILE, A, ST_TILE, ns);
-      for (size_t s = 0; s < ns; s++) sigma[n0 + s] = st_trunc_expf(A[s]);
+      density_tile(f, enc + n0, ld, A, B, ns, sigma + n0);
     }
   }
   return ST_OK;

@@ -372,8 +372,7 @@ static int backward_gen(const gin *in, const double *d_rgb_d, const float *d_rgb
                         const ggrad *gr, double *prior_loss, const char *fn) {
   if (prior_loss) *prior_loss = 0.0;
   double prior_weight = prior ? prior->sample_weight : 0.0, end_weight = prior ? prior->end_weight : 0.0;
-  if (isnan(prior_weight) || isnan(end_weight))
-    return st_error_set(ST_ERR_ARG, "%s: a prior weight is NaN", fn);
+  if (isnan(prior_weight) || isnan(end_weight)) return st_error_set(ST_ERR_ARG, "%s: a prior weight is NaN", fn);
   int rc = validate_all(in, fn);
   if (rc) return rc;
   size_t nr = in->nrays;

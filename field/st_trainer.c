@@ -248,6 +248,15 @@ static int ensure_pre_cap(st_trainer *t, size_t ns) {
   return ST_OK;
 }
 
+/* The kept samples' features for the whole batch ([enc_dim][sample_budget]),
+ * sized by the current field (a resumed checkpoint's width may differ from
+ * the config's); the chunk buffers regrow on first use. */
+static int alloc_encodings(st_trainer *t) {
+  t->pre_cap = 0;
+  if (t->cfg.t_min <= 0) return ST_OK;
+  return alloc_f(&t->enc_keep, (size_t)t->cfg.sample_budget * st_field_enc_dim(t->field));
+}
+
 static int ensure_sample_cap(st_trainer *t, size_t ns) {
   if (ns <= t->sample_cap) return ST_OK;
   size_t cap = ns + ns / 4;
@@ -308,9 +317,7 @@ int st_trainer_create(st_trainer **out, const st_dataset *ds, const st_train_con
       (rc = alloc_f(&t->pred, 3 * B)) || (rc = alloc_f(&t->target, 3 * B)) || (rc = alloc_f(&t->d_pred, 3 * B)))
     goto fail;
   if ((rc = ensure_sample_cap(t, (size_t)t->cfg.sample_budget))) goto fail;
-  if (t->cfg.t_min > 0 &&
-      (rc = alloc_f(&t->enc_keep, (size_t)t->cfg.sample_budget * st_field_enc_dim(t->field))))
-    goto fail;
+  if ((rc = alloc_encodings(t))) goto fail;
   if ((rc = compute_visibility(t))) goto fail;
   t->t_start = now_s();
   *out = t;
@@ -344,6 +351,23 @@ static void copy_kept_features(size_t E, size_t nrays, const int64_t *before, co
   }
 }
 
+/* The early-termination pre-pass shared by training and rendering: encodes
+ * every marched sample of s once into enc ([E][s->nsamples]), runs the
+ * density alone on those features, keeps the rays' sample offsets before the
+ * cut in before[] (s->nrays + 1 entries) and cuts each ray where its object
+ * transmittance fell below t_min.  The forward then takes the kept samples'
+ * features through copy_kept_features instead of encoding them again. */
+static int prepass_truncate(const st_field *f, st_field_ws *ws, st_samples *s, float *enc, float *sigma,
+                            int64_t *before, float t_min) {
+  size_t ns = s->nsamples;
+  int rc = st_field_encode(f, ws, ns, s->gx, s->gy, s->gz, enc, ns);
+  if (!rc) rc = st_field_density_encoded(f, ws, ns, enc, ns, sigma);
+  if (rc) return rc;
+  memcpy(before, s->ray_start, (s->nrays + 1) * sizeof *before);
+  st_samples_truncate(s, sigma, t_min);
+  return ST_OK;
+}
+
 int st_trainer_step(st_trainer *t, st_train_stats *st) {
   const size_t B = (size_t)t->cfg.batch_rays;
   int rc;
@@ -370,10 +394,8 @@ int st_trainer_step(st_trainer *t, st_train_stats *st) {
         return st_error_wrap(rc, "iteration %lld: ray marching", (long long)t->iteration + 1);
       if ((rc = ensure_pre_cap(t, c->nsamples))) return rc;
       const size_t E = st_field_enc_dim(t->field), ldc = c->nsamples;
-      if ((rc = st_field_encode(t->field, t->ws, ldc, c->gx, c->gy, c->gz, t->enc_pre, ldc))) return rc;
-      if ((rc = st_field_density_encoded(t->field, t->ws, ldc, t->enc_pre, ldc, t->sigma_pre))) return rc;
-      memcpy(t->chunk_start, c->ray_start, (c->nrays + 1) * sizeof *c->ray_start);
-      st_samples_truncate(c, t->sigma_pre, (float)t->cfg.t_min);
+      if ((rc = prepass_truncate(t->field, t->ws, c, t->enc_pre, t->sigma_pre, t->chunk_start, (float)t->cfg.t_min)))
+        return rc;
       /* the longest prefix of this chunk that still fits */
       size_t take = c->nrays;
       while (take > 0 && s->nsamples + (size_t)c->ray_start[take] > budget) take--;
@@ -450,17 +472,17 @@ int st_trainer_step(st_trainer *t, st_train_stats *st) {
   st_render_grads gr = {.d_sigma = t->d_sigma, .d_r = t->d_r, .d_g = t->d_g, .d_b = t->d_b,
                         .d_med = has_med ? t->d_med : NULL};
   double prior = 0;
-  /* A time budget is a length too: the decay follows whichever of the
-   * iteration count and the wall clock is further along, so a run stopped by
-   * --max_time_s still ends at lr_final instead of mid-schedule. */
-  double progress = t->cfg.max_iterations > 0 ? (double)t->iteration / (double)t->cfg.max_iterations : 0.0;
-  if (t->cfg.max_time_s > 0) progress = fmax(progress, (t->elapsed_before + now_s() - t->t_start) / t->cfg.max_time_s);
   st_render_prior rp = {t->cfg.prior_weight, t->cfg.end_prior_weight};
   if ((rc = st_render_backward_ex(&in, t->d_pred, &rp, &gr, &prior))) return rc;
   if (ns && (rc = st_field_backward(t->field, t->ws, ns, t->d_sigma, t->d_r, t->d_g, t->d_b))) return rc;
   if (has_med && (rc = st_medium_backward(t->field, t->ws, nr, t->d_med))) return rc;
   st_adam_config ac;
   st_adam_config_default(&ac);
+  /* A time budget is a length too: the decay follows whichever of the
+   * iteration count and the wall clock is further along, so a run stopped by
+   * --max_time_s still ends at lr_final instead of mid-schedule. */
+  double progress = t->cfg.max_iterations > 0 ? (double)t->iteration / (double)t->cfg.max_iterations : 0.0;
+  if (t->cfg.max_time_s > 0) progress = fmax(progress, (t->elapsed_before + now_s() - t->t_start) / t->cfg.max_time_s);
   double lr = st_train_lr_progress(&t->cfg, t->iteration, progress);
   ac.lr = (float)lr;
   ac.clip_norm = (float)t->cfg.grad_clip;
@@ -706,11 +728,7 @@ int st_trainer_resume(st_trainer *t, const char *path) {
   t->field = f;
   t->ws = ws;
   f = NULL;
-  /* the checkpoint's encoding width may differ from the config's */
-  t->pre_cap = 0;
-  if (t->cfg.t_min > 0 &&
-      (rc = alloc_f(&t->enc_keep, (size_t)t->cfg.sample_budget * st_field_enc_dim(t->field))))
-    goto done;
+  if ((rc = alloc_encodings(t))) goto done;
   t->iteration = h.iteration;
   for (int i = 0; i < NRNG; i++) t->rng[i].state = h.rng[2 * i], t->rng[i].inc = h.rng[2 * i + 1];
   t->medium_kind = h.medium_kind;
@@ -931,12 +949,9 @@ int st_render_view(const st_field *f, const st_occupancy *occ, const st_dataset_
     /* a ray whose distortion cannot be inverted has d = 0: no samples */
     size_t ns = s.nsamples;
     if (ns) {
-      if ((rc = st_field_encode(f, ws, ns, s.gx, s.gy, s.gz, encm, ns))) goto done;
-      if ((rc = st_field_density_encoded(f, ws, ns, encm, ns, sig))) goto done;
       /* early ray termination: nothing behind T < t_min is evaluated again */
       size_t ns0 = ns;
-      memcpy(start0, s.ray_start, (n + 1) * sizeof *start0);
-      st_samples_truncate(&s, sig, vc->t_min);
+      if ((rc = prepass_truncate(f, ws, &s, encm, sig, start0, vc->t_min))) goto done;
       ns = s.nsamples;
       float *enc = st_field_ws_encoding(ws, ns);
       if (!enc) {
