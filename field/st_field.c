@@ -758,6 +758,14 @@ void st_adam_config_default(st_adam_config *c) {
     }                                                                              \
   } while (0)
 
+void st_field_adam_reset(st_field *f) {
+  for (int g = 0; g < ST_NGROUPS; g++) {
+    memset(f->m[g], 0, sizeof(float) * f->count[g]);
+    memset(f->v[g], 0, sizeof(float) * f->count[g]);
+  }
+  f->step = 0;
+}
+
 void st_field_zero_grad(st_field *f) {
   for (int g = 1; g < ST_NGROUPS; g++) memset(f->g[g], 0, sizeof(float) * f->count[g]);
   const int F = f->hg.n_features;

@@ -135,6 +135,9 @@ typedef struct {
 void st_adam_config_default(st_adam_config *c); /* lr 1e-2, 0.9, 0.99, 1e-15 as instant-ngp; clip 0 */
 int st_field_adam_step(st_field *f, const st_adam_config *c);
 void st_field_zero_grad(st_field *f);
+/* Forgets the optimiser's moments and step count (a pre-fit hands a fresh
+ * Adam to the main run). */
+void st_field_adam_reset(st_field *f);
 /* Global L2 norm of the current gradients (for logs and clipping). */
 double st_field_grad_norm(const st_field *f);
 

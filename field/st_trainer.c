@@ -68,6 +68,7 @@ void st_train_config_default(st_train_config *c) {
   c->lr_warmup = 100;
   c->prior_weight = 1e-3;
   c->end_prior_weight = 1e-1;
+  c->seed_iterations = 0;
   c->grad_clip = 0;
   c->occ_resolution = 64;
   c->occ_update_every = 16;
@@ -238,6 +239,98 @@ static int compute_visibility(st_trainer *t) {
   return ST_OK;
 }
 
+/* Seeds the object density from the SfM points before the first iteration
+ * (water only): log sigma is fitted for seed_iterations Adam steps to a
+ * dense slab around the points (half the samples) and to near-empty space at
+ * uniform points of the contracted grid in visible cells farther than two
+ * cells from any point (most of them in the shell outside the unit box,
+ * where the open water's rays end).  The default start (sigma ~ 1 per unit
+ * everywhere) leaves open-water rays with T_n ~ 0.1, inside the end prior's
+ * basin at T_n = 0, and they keep an opaque wall that renders as open water
+ * does; seeded, most of them start in the T_n = 1 basin.  Emptying the box
+ * harder (cells drawn box-first, or only the cells the tracks carve) also
+ * empties the seabed between sparse points and costs 7-8 dB (docs/training.md,
+ * "The open-water wall"). */
+static int seed_density(st_trainer *t) {
+  const st_model *m = st_dataset_model(t->ds);
+  int64_t K = t->cfg.seed_iterations;
+  if (K <= 0 || t->medium_kind == ST_MEDIUM_NONE || m->num_points < 8) return ST_OK;
+  const st_dataset_norm *nm = st_dataset_get_norm(t->ds);
+  const int res = st_occ_resolution(t->occ), dil = 2;
+  size_t nc = (size_t)res * res * res, np = m->num_points;
+  size_t n = (size_t)t->cfg.sample_budget < 8192 ? (size_t)t->cfg.sample_budget : 8192;
+  float *pg = malloc(3 * np * sizeof *pg);
+  uint8_t *near = calloc(nc, 1);
+  int rc = ST_OK;
+  if (!pg || !near) {
+    rc = st_error_set(ST_ERR_NOMEM, "trainer: density seeding for %zu points", np);
+    goto done;
+  }
+  for (size_t i = 0; i < np; i++) {
+    double xn[3];
+    st_norm_apply_point(nm, m->points[i].xyz, xn);
+    float x = (float)xn[0], y = (float)xn[1], z = (float)xn[2];
+    st_field_contract(1, &x, &y, &z, pg + 3 * i, pg + 3 * i + 1, pg + 3 * i + 2);
+    int c[3];
+    for (int k = 0; k < 3; k++) c[k] = (int)fminf(fmaxf(pg[3 * i + k] * (float)res, 0.f), (float)(res - 1));
+    for (int dz = -dil; dz <= dil; dz++)
+      for (int dy = -dil; dy <= dil; dy++)
+        for (int dx = -dil; dx <= dil; dx++) {
+          int ix = c[0] + dx, iy = c[1] + dy, iz = c[2] + dz;
+          if (ix < 0 || iy < 0 || iz < 0 || ix >= res || iy >= res || iz >= res) continue;
+          near[((size_t)iz * res + iy) * res + ix] = 1;
+        }
+  }
+  /* slab: 1.5 cells of jitter around each point, tau ~ 5 across it */
+  const float jit = 1.5f / (float)res, ln_hi = logf(50.f), ln_lo = logf(0.01f);
+  st_rng rng;
+  st_rng_seed(&rng, t->cfg.seed, 1000);
+  float *gx = t->sdx, *gy = t->sdy, *gz = t->sdz;
+  float *target = t->d_sigma; /* ln sigma wanted, overwritten by dL/dsigma */
+  st_adam_config ac;
+  st_adam_config_default(&ac);
+  ac.lr = 1e-2f;
+  for (int64_t it = 0; it < K && !rc; it++) {
+    size_t k = 0, tries = 0;
+    while (k < n) {
+      /* the empty half gives up after 64 n draws (no visible cell far from
+       * the points): slab samples fill the rest */
+      if (k < n / 2 || ++tries > 64 * n) {
+        size_t i = st_rng_below(&rng, (uint32_t)np);
+        gx[k] = pg[3 * i] + jit * (float)st_rng_normal(&rng);
+        gy[k] = pg[3 * i + 1] + jit * (float)st_rng_normal(&rng);
+        gz[k] = pg[3 * i + 2] + jit * (float)st_rng_normal(&rng);
+        target[k] = ln_hi;
+      } else {
+        gx[k] = (float)st_rng_f64(&rng), gy[k] = (float)st_rng_f64(&rng), gz[k] = (float)st_rng_f64(&rng);
+        int ix = (int)(gx[k] * res), iy = (int)(gy[k] * res), iz = (int)(gz[k] * res);
+        size_t c = ((size_t)(iz < res ? iz : res - 1) * res + (iy < res ? iy : res - 1)) * res + (ix < res ? ix : res - 1);
+        if (near[c] || !t->visible[c]) continue;
+        target[k] = ln_lo;
+      }
+      gx[k] = fminf(fmaxf(gx[k], 0.f), 1.f), gy[k] = fminf(fmaxf(gy[k], 0.f), 1.f), gz[k] = fminf(fmaxf(gz[k], 0.f), 1.f);
+      k++;
+    }
+    /* density only: the colour heads get zero gradients */
+    if ((rc = st_field_forward(t->field, t->ws, n, gx, gy, gz, NULL, NULL, NULL, t->sigma, t->r, t->g, t->b))) break;
+    for (size_t i = 0; i < n; i++) {
+      /* (ln sigma - ln target)^2, mean over the samples */
+      double s = (double)t->sigma[i] + 1e-6;
+      t->d_sigma[i] = (float)(2.0 * (log(s) - (double)target[i]) / s / (double)n);
+    }
+    memset(t->d_r, 0, n * sizeof *t->d_r);
+    memset(t->d_g, 0, n * sizeof *t->d_g);
+    memset(t->d_b, 0, n * sizeof *t->d_b);
+    if ((rc = st_field_backward(t->field, t->ws, n, t->d_sigma, t->d_r, t->d_g, t->d_b))) break;
+    if ((rc = st_field_adam_step(t->field, &ac))) break;
+  }
+  st_field_adam_reset(t->field);
+done:
+  free(pg);
+  free(near);
+  return rc;
+}
+
 static int ensure_pre_cap(st_trainer *t, size_t ns) {
   if (ns <= t->pre_cap) return ST_OK;
   size_t cap = ns + ns / 4;
@@ -319,6 +412,7 @@ int st_trainer_create(st_trainer **out, const st_dataset *ds, const st_train_con
   if ((rc = ensure_sample_cap(t, (size_t)t->cfg.sample_budget))) goto fail;
   if ((rc = alloc_encodings(t))) goto fail;
   if ((rc = compute_visibility(t))) goto fail;
+  if ((rc = seed_density(t))) goto fail;
   t->t_start = now_s();
   *out = t;
   return ST_OK;

@@ -48,6 +48,7 @@ typedef struct {
   int64_t lr_warmup;        /* 100 (capped at max_iterations / 8) */
   double prior_weight;      /* 1e-3 (eq. 24 lambda; the official 1e-4 averages over samples spread through empty space too) */
   double end_prior_weight;  /* 1e-1: the same prior on each ray's final object transmittance (st_render_prior) */
+  int64_t seed_iterations;  /* 0: Adam steps fitting the initial density to the SfM points (water only, seed_density) */
   double grad_clip;         /* global-norm clip, 0: off */
   int occ_resolution;       /* 64 */
   int occ_update_every;     /* 16 */

@@ -129,6 +129,108 @@ ST_TEST(train_loss_falls_and_test_view_psnr) {
   st_dataset_free(ds);
 }
 
+static int cmp_f(const void *a, const void *b) {
+  float x = *(const float *)a, y = *(const float *)b;
+  return (x > y) - (x < y);
+}
+
+/* Median density of the field at n normalised points. */
+static float median_density(st_trainer *t, size_t n, const double *xn) {
+  st_field *f = st_trainer_field(t);
+  st_field_ws *ws = NULL;
+  float *g = malloc(4 * n * sizeof *g), *sig = g + 3 * n, med = NAN;
+  if (!g || st_field_ws_create(&ws, f, n, 1)) goto out;
+  for (size_t i = 0; i < n; i++) {
+    float x = (float)xn[3 * i], y = (float)xn[3 * i + 1], z = (float)xn[3 * i + 2];
+    st_field_contract(1, &x, &y, &z, g + i, g + n + i, g + 2 * n + i);
+  }
+  if (st_field_density(f, ws, n, g, g + n, g + 2 * n, sig)) goto out;
+  qsort(sig, n, sizeof *sig, cmp_f);
+  med = sig[n / 2];
+out:
+  st_field_ws_free(ws);
+  free(g);
+  return med;
+}
+
+/* Points in the shell beyond the unit box on open-water rays (gt depth 0 in
+ * the simulator's ground truth) of every image: where the wall forms. */
+static size_t open_water_points(const st_dataset *ds, const char *ws, double *out, size_t cap) {
+  const st_model *m = st_dataset_model(ds);
+  const st_dataset_norm *nm = st_dataset_get_norm(ds);
+  size_t n = 0;
+  for (size_t i = 0; i < m->num_images && n < cap; i++) {
+    const st_image_rec *im = &m->images[i];
+    const st_camera *cam = st_model_find_camera(m, im->camera_id);
+    char path[4608], stem[256];
+    snprintf(stem, sizeof stem, "%s", im->name);
+    char *dot = strrchr(stem, '.');
+    if (dot) *dot = 0;
+    snprintf(path, sizeof path, "%s/gt/%s.depth.exr", ws, stem);
+    st_image d = {0};
+    if (st_image_load(path, ST_ENC_LINEAR, 1, &d, NULL)) continue;
+    double c[3];
+    st_image_center(im, c);
+    for (int64_t v = 0; v < d.height && n < cap; v += 3)
+      for (int64_t u = 0; u < d.width && n < cap; u += 3) {
+        if (d.pixels[v * d.width + u] != 0.0f) continue;
+        double uv[2] = {u + 0.5, v + 0.5}, dc[3], p[3], dw[3], xn[3];
+        if (st_camera_unproject(cam, uv, dc)) continue;
+        st_image_cam_to_world(im, dc, p);
+        for (int k = 0; k < 3; k++) dw[k] = p[k] - c[k];
+        /* walk out to the first point with |x|_inf >= 1.2 (contracted 1.17) */
+        for (double tt = 0.05; tt < 1e4; tt *= 1.05) {
+          for (int k = 0; k < 3; k++) p[k] = c[k] + tt * dw[k];
+          st_norm_apply_point(nm, p, xn);
+          if (fmax(fabs(xn[0]), fmax(fabs(xn[1]), fabs(xn[2]))) >= 1.2) {
+            memcpy(out + 3 * n++, xn, sizeof xn);
+            break;
+          }
+        }
+      }
+    st_image_free(&d);
+  }
+  return n;
+}
+
+/* --seed_iterations: after the pre-fit the density is high at the SfM points
+ * and near zero where the open water's rays leave the unit box; the unseeded
+ * start has the uniform ~1 per unit in both places. */
+ST_TEST(train_seed_density_from_points) {
+  omp_set_num_threads(2);
+  st_dataset *ds = NULL;
+  CHECK_OK(load_scene(&ds, 0));
+  if (!ds) return;
+  const st_model *m = st_dataset_model(ds);
+  const st_dataset_norm *nm = st_dataset_get_norm(ds);
+  double *pts = malloc(3 * m->num_points * sizeof *pts), *ow = malloc(3 * 4000 * sizeof *ow);
+  for (size_t i = 0; i < m->num_points; i++) st_norm_apply_point(nm, m->points[i].xyz, pts + 3 * i);
+  size_t n = m->num_points, nw = open_water_points(ds, scene(), ow, 4000);
+  CHECK(n > 100 && nw > 100);
+  float at_pts[2] = {0, 0}, at_water[2] = {0, 0};
+  for (int seeded = 0; seeded < 2 && nw > 100; seeded++) {
+    st_train_config tc;
+    small_config(&tc, 10);
+    tc.occ_resolution = 64;
+    tc.seed_iterations = seeded ? 200 : 0;
+    st_trainer *t = NULL;
+    CHECK_OK(st_trainer_create(&t, ds, &tc));
+    if (!t) break;
+    at_pts[seeded] = median_density(t, n, pts);
+    at_water[seeded] = median_density(t, nw, ow);
+    st_trainer_free(t);
+  }
+  printf("  median density at the %zu points %.3g -> %.3g, at %zu open-water points beyond the box %.3g -> %.3g (per "
+         "normalised unit)\n",
+         n, at_pts[0], at_pts[1], nw, at_water[0], at_water[1]);
+  CHECK(at_pts[0] > 0.3 && at_pts[0] < 3 && at_water[0] > 0.3 && at_water[0] < 3);
+  CHECK(at_pts[1] > 10);
+  CHECK(at_water[1] < 0.05);
+  free(pts);
+  free(ow);
+  st_dataset_free(ds);
+}
+
 static void params_of(st_trainer *t, float **out, size_t *n) {
   st_field *f = st_trainer_field(t);
   size_t tot = 0;

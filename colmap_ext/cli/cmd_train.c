@@ -61,6 +61,7 @@ int st_cmd_train(int argc, char **argv) {
   const char *workspace = NULL, *output = NULL, *image_path = NULL, *linear_path = NULL, *input_path = NULL;
   const char *test_list = NULL, *medium = "auto", *encoding = "auto", *loss = "auto";
   double dt_min = -1, max_time = 0, lr_init = -1, lr_final = -1, prior_weight = -1, end_prior_weight = -1;
+  int seed_iterations = -1;
   double density_bias = NAN, medium_sigma = -1, object_radius = 0, t_min = -1, max_pixel_mb = 0;
   const char *pixel_cache = NULL;
   int64_t max_iter = -1, num_threads = 0, seed = 0, batch = -1, ckpt_every = -1, log_every = -1, stop_at = 0;
@@ -91,6 +92,8 @@ int st_cmd_train(int argc, char **argv) {
       {"prior_weight", ST_OPT_DOUBLE, &prior_weight, 0, "transmittance prior weight, mean over samples (1e-3; the official code 1e-4)", 0},
       {"end_prior_weight", ST_OPT_DOUBLE, &end_prior_weight, 0,
        "weight of the same prior on each ray's final object transmittance (1e-1)", 0},
+      {"seed_iterations", ST_OPT_INT, &seed_iterations, 0,
+       "steps fitting the initial density to the SfM points, water only (0: off)", 0},
       {"occupancy_resolution", ST_OPT_INT, &occ_res, 0, "occupancy grid cells per axis (64)", 0},
       {"object_radius", ST_OPT_DOUBLE, &object_radius, 0,
        "contracted radius (L-inf, 1 = the normalised box, 2 = infinity) beyond which the object field is empty (0: auto, "
@@ -149,6 +152,7 @@ int st_cmd_train(int argc, char **argv) {
   if (lr_final > 0) tc.lr_final = lr_final;
   if (prior_weight >= 0) tc.prior_weight = prior_weight;
   if (end_prior_weight >= 0) tc.end_prior_weight = end_prior_weight;
+  if (seed_iterations >= 0) tc.seed_iterations = seed_iterations;
   if (ckpt_every >= 0) tc.checkpoint_every = ckpt_every;
   if (log_every > 0) tc.log_every = log_every;
   if (occ_res > 0) tc.occ_resolution = (int)occ_res;
