@@ -261,8 +261,9 @@ static int seed_density(st_trainer *t) {
   size_t n = (size_t)t->cfg.sample_budget < 8192 ? (size_t)t->cfg.sample_budget : 8192;
   float *pg = malloc(3 * np * sizeof *pg);
   uint8_t *near = calloc(nc, 1);
+  float *dir = calloc(3 * n, sizeof *dir); /* any unit direction: the colour gets no gradient */
   int rc = ST_OK;
-  if (!pg || !near) {
+  if (!pg || !near || !dir) {
     rc = st_error_set(ST_ERR_NOMEM, "trainer: density seeding for %zu points", np);
     goto done;
   }
@@ -281,6 +282,7 @@ static int seed_density(st_trainer *t) {
           near[((size_t)iz * res + iy) * res + ix] = 1;
         }
   }
+  for (size_t i = 0; i < n; i++) dir[2 * n + i] = 1.0f;
   /* slab: 1.5 cells of jitter around each point, tau ~ 5 across it */
   const float jit = 1.5f / (float)res, ln_hi = logf(50.f), ln_lo = logf(0.01f);
   st_rng rng;
@@ -312,7 +314,8 @@ static int seed_density(st_trainer *t) {
       k++;
     }
     /* density only: the colour heads get zero gradients */
-    if ((rc = st_field_forward(t->field, t->ws, n, gx, gy, gz, NULL, NULL, NULL, t->sigma, t->r, t->g, t->b))) break;
+    if ((rc = st_field_forward(t->field, t->ws, n, gx, gy, gz, dir, dir + n, dir + 2 * n, t->sigma, t->r, t->g,
+                                t->b))) break;
     for (size_t i = 0; i < n; i++) {
       /* (ln sigma - ln target)^2, mean over the samples */
       double s = (double)t->sigma[i] + 1e-6;
@@ -328,6 +331,7 @@ static int seed_density(st_trainer *t) {
 done:
   free(pg);
   free(near);
+  free(dir);
   return rc;
 }
 
