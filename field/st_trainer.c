@@ -239,6 +239,11 @@ static int compute_visibility(st_trainer *t) {
   return ST_OK;
 }
 
+/* The cell of a contracted grid point g in [0,1]^3, clamped into the grid. */
+static void grid_cell(int res, const float g[3], int c[3]) {
+  for (int k = 0; k < 3; k++) c[k] = (int)fminf(fmaxf(g[k] * (float)res, 0.f), (float)(res - 1));
+}
+
 /* Seeds the object density from the SfM points before the first iteration
  * (water only): log sigma is fitted for seed_iterations Adam steps to a
  * dense slab around the points (half the samples) and to near-empty space at
@@ -273,7 +278,7 @@ static int seed_density(st_trainer *t) {
     float x = (float)xn[0], y = (float)xn[1], z = (float)xn[2];
     st_field_contract(1, &x, &y, &z, pg + 3 * i, pg + 3 * i + 1, pg + 3 * i + 2);
     int c[3];
-    for (int k = 0; k < 3; k++) c[k] = (int)fminf(fmaxf(pg[3 * i + k] * (float)res, 0.f), (float)(res - 1));
+    grid_cell(res, pg + 3 * i, c);
     for (int dz = -dil; dz <= dil; dz++)
       for (int dy = -dil; dy <= dil; dy++)
         for (int dx = -dil; dx <= dil; dx++) {
@@ -305,8 +310,10 @@ static int seed_density(st_trainer *t) {
         target[k] = ln_hi;
       } else {
         gx[k] = (float)st_rng_f64(&rng), gy[k] = (float)st_rng_f64(&rng), gz[k] = (float)st_rng_f64(&rng);
-        int ix = (int)(gx[k] * res), iy = (int)(gy[k] * res), iz = (int)(gz[k] * res);
-        size_t c = ((size_t)(iz < res ? iz : res - 1) * res + (iy < res ? iy : res - 1)) * res + (ix < res ? ix : res - 1);
+        float g[3] = {gx[k], gy[k], gz[k]};
+        int q[3];
+        grid_cell(res, g, q);
+        size_t c = ((size_t)q[2] * res + q[1]) * res + q[0];
         if (near[c] || !t->visible[c]) continue;
         target[k] = ln_lo;
       }

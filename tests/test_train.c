@@ -163,9 +163,7 @@ static size_t open_water_points(const st_dataset *ds, const char *ws, double *ou
     const st_image_rec *im = &m->images[i];
     const st_camera *cam = st_model_find_camera(m, im->camera_id);
     char path[4608], stem[256];
-    snprintf(stem, sizeof stem, "%s", im->name);
-    char *dot = strrchr(stem, '.');
-    if (dot) *dot = 0;
+    st_path_stem(stem, sizeof stem, im->name);
     snprintf(path, sizeof path, "%s/gt/%s.depth.exr", ws, stem);
     st_image d = {0};
     if (st_image_load(path, ST_ENC_LINEAR, 1, &d, NULL)) continue;

@@ -201,8 +201,10 @@ int st_cmd_train(int argc, char **argv) {
             cache ? (reused ? "tiles reused from " : "tiles on disk in ") : "in memory", cache ? cache : "",
             st_dataset_get_norm(ds)->scale);
   }
-  if ((rc = st_trainer_create(&tr, ds, &tc))) goto fail;
   if ((rc = st_path_join(ckpt, sizeof ckpt, output, "field.ckpt"))) goto fail;
+  /* a resumed run takes its field from the checkpoint: seeding it first would be thrown away */
+  if (resume && st_path_exists(ckpt)) tc.seed_iterations = 0;
+  if ((rc = st_trainer_create(&tr, ds, &tc))) goto fail;
   int resumed = 0;
   if (resume && st_path_exists(ckpt)) {
     if ((rc = st_trainer_resume(tr, ckpt))) goto fail;
