@@ -665,3 +665,20 @@ int st_model_write_ex(const st_model *m, const char *dir, st_model_format fmt, u
 }
 
 int st_model_write(const st_model *m, const char *dir, st_model_format fmt) { return st_model_write_ex(m, dir, fmt, 0); }
+
+size_t st_image_observed_mask(const st_image_rec *im, int w, int h, int radius, uint8_t *mask) {
+  size_t used = 0;
+  for (uint64_t k = 0; k < im->num_points2D; k++) {
+    if (im->point3D_ids[k] == ST_INVALID_POINT3D_ID) continue;
+    double x = im->xy[2 * k], y = im->xy[2 * k + 1];
+    /* also bounds the casts below */
+    if (!(x > -radius - 1.0 && x < (double)w + radius + 1.0 && y > -radius - 1.0 && y < (double)h + radius + 1.0))
+      continue;
+    used++;
+    int cx = (int)floor(x), cy = (int)floor(y);
+    for (int yy = cy - radius; yy <= cy + radius; yy++)
+      for (int xx = cx - radius; xx <= cx + radius; xx++)
+        if (xx >= 0 && xx < w && yy >= 0 && yy < h) mask[(size_t)yy * (size_t)w + (size_t)xx] = 1;
+  }
+  return used;
+}

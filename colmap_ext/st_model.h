@@ -73,6 +73,13 @@ void st_rotmat_to_quat(const double R[9], double q[4]);
 void st_image_center(const st_image_rec *im, double c[3]);
 void st_image_world_to_cam(const st_image_rec *im, const double xw[3], double xc[3]);
 
+/* Marks (sets to 1) the pixels of a w x h mask within `radius` pixels
+ * (Chebyshev) of a keypoint of `im` that has a 3D point, i.e. where COLMAP's
+ * sparse points give this view a depth; COLMAP puts pixel centres at +0.5,
+ * so keypoint (x, y) lies in pixel (floor x, floor y).  Keypoints that are
+ * not finite are skipped.  Returns the number of keypoints used. */
+size_t st_image_observed_mask(const st_image_rec *im, int w, int h, int radius, uint8_t *mask);
+
 
 /* ---- Additions (engineer A): flags, per-file parsers and writers. ---- */
 

@@ -752,3 +752,24 @@ ST_TEST(cross_file_refs_and_cli_failures) {
   CHECK(dir_is_empty_or_only(wdir, 0));
   st_model_free(&m);
 }
+
+ST_TEST(observed_mask_marks_track_keypoints) {
+  /* three keypoints with 3D points (interior, on the corner pixel, outside),
+   * one without: radius 1 marks 9 + 4 pixels; the pixel of (2.0, 3.99) is
+   * (2, 3), so (1..3, 2..4) is marked and (4, 3) is not */
+  double xy[8] = {2.0, 3.99, 0.2, 0.7, -5.0, 1.0, 6.5, 1.5};
+  uint64_t ids[4] = {7, 8, 9, ST_INVALID_POINT3D_ID};
+  st_image_rec im = {.num_points2D = 4, .xy = xy, .point3D_ids = ids};
+  const int w = 8, h = 6;
+  uint8_t mask[48] = {0};
+  CHECK(st_image_observed_mask(&im, w, h, 1, mask) == 2);
+  int n = 0;
+  for (int i = 0; i < w * h; i++) n += mask[i];
+  CHECK_MSG(n == 13, "marked %d pixels", n);
+  CHECK(mask[3 * w + 2] && mask[2 * w + 1] && mask[4 * w + 3] && !mask[3 * w + 4] && !mask[5 * w + 2]);
+  CHECK(mask[0] && mask[1 * w + 1] && !mask[2 * w + 0]);
+  CHECK(!mask[1 * w + 6] && !mask[1 * w + 5]); /* the keypoint without a 3D point */
+  xy[0] = NAN;
+  memset(mask, 0, sizeof mask);
+  CHECK(st_image_observed_mask(&im, w, h, 1, mask) == 1);
+}

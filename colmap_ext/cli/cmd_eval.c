@@ -208,8 +208,8 @@ int st_cmd_eval(int argc, char **argv) {
     rc = st_error_set(ST_ERR_ARG, "%s: no test views", test_list);
     goto fail;
   }
-  double sp = 0, ss = 0, scp = 0, scs = 0, sar = 0, srm = 0;
-  size_t ncp = 0, ncs = 0, nd = 0;
+  double sp = 0, ss = 0, scp = 0, scs = 0, sar = 0, srm = 0, scov = 0, ssfm = 0, sfalse = 0;
+  size_t ncp = 0, ncs = 0, nd = 0, ncov = 0, nsfmv = 0, nfalse = 0;
   st_jw_begin_object(&w);
   st_jw_kv_string(&w, "encoding", srgb ? "srgb" : "linear");
   st_jw_key(&w, "views");
@@ -251,12 +251,18 @@ int st_cmd_eval(int argc, char **argv) {
         goto fail;
       }
       double ar = 0, se = 0;
-      size_t cnt = 0, holes = 0, ghosts = 0, nwater = 0;
+      size_t cnt = 0, holes = 0, ghosts = 0, nwater = 0, nsfm = 0;
       surf = malloc(n);
+      /* SfM's depth coverage for comparison (issue #4's baseline): the
+       * surface pixels within one pixel (Chebyshev) of a keypoint of this
+       * view that has a 3D point, i.e. COLMAP's points projected into it. */
+      uint8_t *sfm = calloc(n, 1);
+      if (sfm && st_image_observed_mask(im, tw, th, 1, sfm) == 0) free(sfm), sfm = NULL;
       for (size_t i = 0; i < n; i++) {
         double gt = gi.pixels[i], pr = v.depth[i] * dscale;
         if (surf) surf[i] = gt > 0;
         nsurf += gt > 0;
+        if (sfm && gt > 0) nsfm += sfm[i];
         if (!(gt > 0)) {
           nwater++;
           ghosts += pr > 0;
@@ -278,8 +284,20 @@ int st_cmd_eval(int argc, char **argv) {
       }
       /* Fraction of true-surface pixels left without depth, and of
        * open-water pixels given a surface that is not there. */
-      if (nsurf) st_jw_kv_number(&w, "depth_holes", (double)holes / (double)nsurf);
-      if (nwater) st_jw_kv_number(&w, "depth_false_surface", (double)ghosts / (double)nwater);
+      if (nsurf) {
+        st_jw_kv_number(&w, "depth_holes", (double)holes / (double)nsurf);
+        st_jw_kv_number(&w, "depth_surface_coverage", (double)cnt / (double)nsurf);
+        scov += (double)cnt / (double)nsurf, ncov++;
+        if (sfm) {
+          st_jw_kv_number(&w, "sfm_coverage", (double)nsfm / (double)nsurf);
+          ssfm += (double)nsfm / (double)nsurf, nsfmv++;
+        }
+      }
+      if (nwater) {
+        st_jw_kv_number(&w, "depth_false_surface", (double)ghosts / (double)nwater);
+        sfalse += (double)ghosts / (double)nwater, nfalse++;
+      }
+      free(sfm);
       st_image_free(&gi);
     }
     snprintf(name, sizeof name, "%s.clean.exr", stem);
@@ -323,6 +341,9 @@ int st_cmd_eval(int argc, char **argv) {
                                                       : "model (COLMAP) units");
     st_jw_kv_number(&w, "depth_scale", dscale);
   }
+  if (ncov) st_jw_kv_number(&w, "depth_surface_coverage", scov / (double)ncov);
+  if (nsfmv) st_jw_kv_number(&w, "sfm_coverage", ssfm / (double)nsfmv);
+  if (nfalse) st_jw_kv_number(&w, "depth_false_surface", sfalse / (double)nfalse);
   st_jw_kv_int(&w, "iteration", ms.iteration);
   st_jw_end_object(&w);
   if ((rc = st_jw_write_file(&w, output ? output : outp))) goto fail;
