@@ -120,6 +120,7 @@ struct st_trainer {
   int loss_kind;
   st_field *field;
   st_field_ws *ws;
+  size_t marched; /* samples of the last step's pre-pass (st_train_stats.prepass_samples) */
   st_occupancy *occ;
   st_march_config mcfg;
   st_rng rng[NRNG];
@@ -491,6 +492,7 @@ int st_trainer_step(st_trainer *t, st_train_stats *st) {
      * render by < t_min while the budget goes to more rays. */
     s->nrays = s->nsamples = 0;
     size_t budget = (size_t)t->cfg.sample_budget, full = 0;
+    t->marched = 0;
     for (size_t r0 = 0; r0 < B && !full; r0 += MARCH_CHUNK) {
       size_t m = B - r0 < MARCH_CHUNK ? B - r0 : MARCH_CHUNK;
       st_samples *c = &t->chunk;
@@ -499,6 +501,7 @@ int st_trainer_step(st_trainer *t, st_train_stats *st) {
         return st_error_wrap(rc, "iteration %lld: ray marching", (long long)t->iteration + 1);
       if ((rc = ensure_pre_cap(t, c->nsamples))) return rc;
       const size_t E = st_field_enc_dim(t->field), ldc = c->nsamples;
+      t->marched += c->nsamples;
       if ((rc = prepass_truncate(t->field, t->ws, c, t->enc_pre, t->sigma_pre, t->chunk_start, (float)t->cfg.t_min)))
         return rc;
       /* the longest prefix of this chunk that still fits */
@@ -510,6 +513,7 @@ int st_trainer_step(st_trainer *t, st_train_stats *st) {
     }
     nr = s->nrays;
   } else {
+    t->marched = 0;
     if ((rc = st_march_rays(t->occ, &t->mcfg, B, rb->ox, rb->oy, rb->oz, rb->dx, rb->dy, rb->dz, rb->near, rb->far,
                             &t->rng[RNG_MARCH], s)))
       return st_error_wrap(rc, "iteration %lld: ray marching", (long long)t->iteration + 1);
@@ -650,6 +654,7 @@ int st_trainer_step(st_trainer *t, st_train_stats *st) {
     st->elapsed_s = t->elapsed_before + now_s() - t->t_start;
     st->rays = nr;
     st->samples = ns;
+    st->prepass_samples = t->marched;
     st->occ_fraction = st_occ_fraction(t->occ);
     st->medium_kind = t->medium_kind;
   }
@@ -933,8 +938,9 @@ int st_trainer_run(st_trainer *t, const char *ckpt_path, FILE *csv, st_train_sta
     }
     int log_it = c->log_every > 0 && (t->iteration % c->log_every == 0 || t->iteration == end);
     if (csv && log_it) {
-      fprintf(csv, "%lld,%.3f,%.8g,%.4f,%.6g,%zu,%zu,%.5f,%s\n", (long long)st.iteration, st.elapsed_s, st.loss,
-              st.psnr, st.lr, st.rays, st.samples, st.occ_fraction, st_medium_kind_name(st.medium_kind));
+      fprintf(csv, "%lld,%.3f,%.8g,%.4f,%.6g,%zu,%zu,%.5f,%s,%zu\n", (long long)st.iteration, st.elapsed_s, st.loss,
+              st.psnr, st.lr, st.rays, st.samples, st.occ_fraction, st_medium_kind_name(st.medium_kind),
+              st.prepass_samples);
       fflush(csv);
     }
     if (c->progress) {

@@ -72,7 +72,8 @@ typedef struct {
   double loss, psnr;   /* of the last batch (psnr in the input encoding) */
   double lr;
   double elapsed_s;
-  size_t rays, samples;
+  size_t rays, samples;   /* rays rendered, samples through the full field (forward + backward) */
+  size_t prepass_samples; /* marched samples encoded and run through the density pre-pass (0 without t_min) */
   double occ_fraction;
   int medium_kind;
 } st_train_stats;

@@ -462,3 +462,61 @@ ST_TEST(train_cli_outputs_and_bad_input) {
   rc = st_test_system("%s train --workspace_path %s --output_path %s/m4 --medium 2 2>/dev/null", cli, w, bad);
   CHECK(rc == 2);
 }
+
+/* train_log.csv carries the pre-pass sample count (the roofline's other
+ * half); a run resumed on a log written before that column rewrites the old
+ * rows under the new header instead of appending rows one field too long. */
+ST_TEST(cli_log_prepass_and_resumed_old_log) {
+  const char *dir = st_test_tmpdir("cli_log");
+  char ws[4200], m[4200], log[4300], cmd[24000];
+  snprintf(ws, sizeof ws, "%s/ws", dir);
+  snprintf(m, sizeof m, "%s/model", dir);
+  snprintf(log, sizeof log, "%s/train_log.csv", m);
+  CHECK_OK(st_test_system("%s simulate --output_path %s --num_images 4 --width 64 --height 48 --quiet 1", st_test_cli(),
+                          ws));
+  snprintf(cmd, sizeof cmd,
+           "%s train --workspace_path %s --input_path %s/sparse_gt/0 --linear_image_path %s/linear --output_path %s "
+           "--batch_rays 256 --hash_table_log2 12 --occupancy_resolution 16 --num_threads 1 --quiet 1 --log_every 4 "
+           "--max_iterations 16",
+           st_test_cli(), ws, ws, ws, m);
+  CHECK_OK(st_test_system("%s --stop_at_iteration 8 > %s/o1.txt 2>&1", cmd, dir));
+  uint8_t *b = NULL;
+  size_t n = 0;
+  CHECK_OK(st_read_file(log, &b, &n));
+  if (!b) return;
+  /* iteration,...,medium,prepass_samples: the pre-pass sees every marched
+   * sample, the full field only the kept ones */
+  static const char hdr[] = "iteration,time_s,loss,psnr,lr,rays,samples,occupancy,medium,prepass_samples\n";
+  CHECK(strncmp((char *)b, hdr, strlen(hdr)) == 0);
+  long it, rays, samples, pre;
+  char medium[16];
+  const char *row = strchr((char *)b, '\n') + 1;
+  CHECK(sscanf(row, "%ld,%*f,%*f,%*f,%*f,%ld,%ld,%*f,%15[^,],%ld", &it, &rays, &samples, medium, &pre) == 5);
+  CHECK_MSG(it == 4 && samples > 0 && pre >= samples, "it %ld samples %ld prepass %ld", it, samples, pre);
+  /* the same log as an older seathru wrote it: no last column */
+  FILE *fp = fopen(log, "w");
+  fprintf(fp, "iteration,time_s,loss,psnr,lr,rays,samples,occupancy,medium\n");
+  for (const char *p = row; *p;) {
+    const char *e = strchr(p, '\n'), *c = e;
+    while (c > p && *c != ',') c--;
+    fprintf(fp, "%.*s\n", (int)(c - p), p);
+    p = e + 1;
+  }
+  fclose(fp);
+  free(b);
+  CHECK_OK(st_test_system("%s --resume 1 > %s/o2.txt 2>&1", cmd, dir));
+  CHECK_OK(st_read_file(log, &b, &n));
+  if (!b) return;
+  CHECK(strncmp((char *)b, hdr, strlen(hdr)) == 0);
+  int rows = 0, old_rows = 0;
+  for (const char *p = strchr((char *)b, '\n') + 1; *p; rows++) {
+    const char *e = strchr(p, '\n');
+    int commas = 0;
+    for (const char *q = p; q < e; q++) commas += *q == ',';
+    CHECK_MSG(commas == 9, "row %d has %d fields", rows, commas + 1);
+    old_rows += e[-1] == ',';
+    p = e + 1;
+  }
+  CHECK_MSG(rows == 4 && old_rows == 2, "%d rows, %d from the old log", rows, old_rows);
+  free(b);
+}

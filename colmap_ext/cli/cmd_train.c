@@ -56,6 +56,46 @@ static int st_pose_refine_after_training(st_trainer *tr, const st_dataset *ds, c
   return rc;
 }
 
+#define LOG_HEADER_V1 "iteration,time_s,loss,psnr,lr,rays,samples,occupancy,medium"
+#define LOG_HEADER LOG_HEADER_V1 ",prepass_samples"
+
+/* A log written before the prepass_samples column (resumed run): rewritten
+ * atomically under the current header, older rows given an empty last field,
+ * so the rows this run appends match the header. */
+static int upgrade_log_header(const char *path) {
+  uint8_t *data = NULL;
+  size_t n = 0;
+  if (!st_path_exists(path)) return ST_OK;
+  int rc = st_read_file(path, &data, &n);
+  if (rc) return rc;
+  const size_t hl = strlen(LOG_HEADER_V1);
+  if (n < hl + 1 || memcmp(data, LOG_HEADER_V1, hl) || (data[hl] != '\n' && data[hl] != '\r')) {
+    free(data);
+    return ST_OK; /* current header (or not ours: left alone) */
+  }
+  st_afile *af = NULL;
+  if ((rc = st_afile_open(&af, path))) {
+    free(data);
+    return rc;
+  }
+  FILE *fp = st_afile_fp(af);
+  fprintf(fp, "%s\n", LOG_HEADER);
+  const char *p = (const char *)data + hl + 1;
+  while (*p) {
+    const char *e = strchr(p, '\n');
+    size_t len = e ? (size_t)(e - p) : strlen(p);
+    if (len && p[len - 1] == '\r') len--;
+    if (len) fprintf(fp, "%.*s,\n", (int)len, p);
+    p += e ? (size_t)(e - p) + 1 : strlen(p);
+  }
+  free(data);
+  if (ferror(fp)) {
+    st_afile_abort(af);
+    return st_error_set(ST_ERR_IO, "%s: cannot rewrite the log header", path);
+  }
+  return st_afile_commit(af);
+}
+
 int st_cmd_train(int argc, char **argv) {
   const char *cmd = "train";
   const char *workspace = NULL, *output = NULL, *image_path = NULL, *linear_path = NULL, *input_path = NULL;
@@ -216,12 +256,13 @@ int st_cmd_train(int argc, char **argv) {
   }
   if ((rc = st_mkdirs(output))) goto fail;
   if ((rc = st_path_join(path, sizeof path, output, "train_log.csv"))) goto fail;
+  if (resumed && (rc = upgrade_log_header(path))) goto fail;
   csv = fopen(path, resumed ? "a" : "w");
   if (!csv) {
     rc = st_error_set(ST_ERR_IO, "%s: cannot open for writing", path);
     goto fail;
   }
-  if (!resumed) fprintf(csv, "iteration,time_s,loss,psnr,lr,rays,samples,occupancy,medium\n");
+  if (!resumed) fprintf(csv, "%s\n", LOG_HEADER);
   st_train_stats st;
   if ((rc = st_trainer_run(tr, ckpt, csv, &st))) goto fail;
   fclose(csv);
