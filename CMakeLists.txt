@@ -110,6 +110,16 @@ foreach(src ${test_srcs})
     TIMEOUT 900)
 endforeach()
 
+# Benchmark programs: tests/bench/bench_NAME.c, built beside the tests but not
+# run by ctest (speed lives in benchmarks, scripts/bench_*).
+file(GLOB bench_srcs CONFIGURE_DEPENDS ${CMAKE_SOURCE_DIR}/tests/bench/bench_*.c)
+foreach(src ${bench_srcs})
+  get_filename_component(bname ${src} NAME_WE)
+  add_executable(${bname} ${src})
+  target_link_libraries(${bname} PRIVATE ${ST_ALL_LIBS})
+  set_target_properties(${bname} PROPERTIES LINKER_LANGUAGE CXX)
+endforeach()
+
 # Fuzz targets: tests/fuzz/fuzz_NAME.c defines LLVMFuzzerTestOneInput; each runs
 # for a bounded time in ctest when SEATHRU_FUZZ is on.
 if(SEATHRU_FUZZ)

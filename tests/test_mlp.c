@@ -9,6 +9,7 @@
 #include "core/st_cpu.h"
 #include "core/st_rng.h"
 #include "field/st_mlp.h"
+#include "core/st_probe.h"
 #include "tests/st_test.h"
 
 static float frand(st_rng *r, float a) { return (2.0f * st_rng_f32(r) - 1.0f) * a; }
@@ -267,47 +268,6 @@ static double cpu_mhz(void) {
   return mhz;
 }
 
-#if defined(__x86_64__)
-#include <immintrin.h>
-/* Measured FMA peak: 16 independent FMA chains on registers, no memory.
- * 512-bit when the CPU has AVX-512, else 256-bit. */
-__attribute__((target("avx512f"))) static double fma_peak_avx512(double secs) {
-  __m512 a[16], x = _mm512_set1_ps(0.999999f), y = _mm512_set1_ps(1e-7f);
-  for (int k = 0; k < 16; k++) a[k] = _mm512_set1_ps((float)k);
-  long iters = 0;
-  double t0 = now_s(), t;
-  do {
-    for (int r = 0; r < 1000; r++)
-#pragma GCC unroll 16
-      for (int k = 0; k < 16; k++) a[k] = _mm512_fmadd_ps(a[k], x, y);
-    iters += 1000;
-  } while ((t = now_s()) - t0 < secs);
-  __m512 s = a[0];
-  for (int k = 1; k < 16; k++) s = _mm512_add_ps(s, a[k]);
-  volatile float sink = _mm512_reduce_add_ps(s);
-  (void)sink;
-  return iters * 16.0 * 16 * 2 / (t - t0) * 1e-9;
-}
-__attribute__((target("avx2,fma"))) static double fma_peak_avx2(double secs) {
-  __m256 a[12], x = _mm256_set1_ps(0.999999f), y = _mm256_set1_ps(1e-7f);
-  for (int k = 0; k < 12; k++) a[k] = _mm256_set1_ps((float)k);
-  long iters = 0;
-  double t0 = now_s(), t;
-  do {
-    for (int r = 0; r < 1000; r++)
-#pragma GCC unroll 12
-      for (int k = 0; k < 12; k++) a[k] = _mm256_fmadd_ps(a[k], x, y);
-    iters += 1000;
-  } while ((t = now_s()) - t0 < secs);
-  float out[8];
-  __m256 s = a[0];
-  for (int k = 1; k < 12; k++) s = _mm256_add_ps(s, a[k]);
-  _mm256_storeu_ps(out, s);
-  volatile float sink = out[0];
-  (void)sink;
-  return iters * 12.0 * 8 * 2 / (t - t0) * 1e-9;
-}
-#endif
 
 /* Not asserted: one-thread GFLOP/s of the 64x64 layer on 512-sample tiles. */
 enum { BO = 64, BI = 64, BNS = 512 };
@@ -318,13 +278,10 @@ static float bW[BO * BI], bb[BO], bin[BI * BNS], bout[BO * BNS], bdW[BO * BI], b
 static double best_rate(int what, int lvl) {
   double best = 0;
   for (int w = 0; w < 8; w++) {
-#if defined(__x86_64__)
     if (what == 2) {
-      double p = lvl == 2 ? fma_peak_avx512(0.015) : fma_peak_avx2(0.015);
-      best = fmax(best, p);
+      best = fmax(best, st_probe_fma_gflops((st_simd_level)lvl, 0.015));
       continue;
     }
-#endif
     long reps = 0;
     double t0 = now_s(), t;
     do {
