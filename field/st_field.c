@@ -8,6 +8,9 @@
  * result depends only on the seed and the thread count. */
 #include <math.h>
 #include <omp.h>
+#if defined(__x86_64__)
+#include <immintrin.h>
+#endif
 #include <stdlib.h>
 #include <string.h>
 
@@ -820,6 +823,72 @@ static inline void adam_update(float *p, float *m, float *v, float g, float b1, 
   *p -= lr_t * mm / (sqrtf(vv) + eps_t);
 }
 
+/* Adam over the rows [lo, hi) of one hash-grid level in scan mode: only
+ * rows whose flag is set move (instant-ngp's sparse update: an untouched
+ * row keeps its moments and parameters), and every gradient of the range is
+ * left 0 (untouched rows' gradients are 0 already).  The scalar reference;
+ * the AVX-512 twin below does the same arithmetic 16 floats at a time. */
+static void adam_scan_scalar(int F, size_t lo, size_t hi, float *p, float *m, float *v, float *g,
+                             const uint8_t *touched, float scale, float b1, float b2, float lr_t, float eps_t) {
+  for (size_t r = lo; r < hi; r++)
+    if (touched[r])
+      for (int j = 0; j < F; j++) {
+        size_t k = r * (size_t)F + (size_t)j;
+        adam_update(p + k, m + k, v + k, g[k] * scale, b1, b2, lr_t, eps_t);
+        g[k] = 0.0f;
+      }
+}
+
+#if defined(__x86_64__)
+/* 2 features a row: 8 rows = 16 floats a step, the flags of the 8 rows
+ * spread to a 16-lane mask (bits 2i and 2i+1 for row i).  Same operations
+ * in the same order as adam_update, no FMA contraction (separate mul/add
+ * intrinsics, fp-contract off), so the result matches the scalar path. */
+#pragma GCC push_options
+#pragma GCC optimize("fp-contract=off")
+__attribute__((target("avx512f,avx512bw,avx512vl"))) static void adam_scan_avx512_f2(
+    size_t lo, size_t hi, float *p, float *m, float *v, float *g, const uint8_t *touched, float scale, float b1,
+    float b2, float lr_t, float eps_t) {
+  const __m512 vb1 = _mm512_set1_ps(b1), vb2 = _mm512_set1_ps(b2), va1 = _mm512_set1_ps(1.0f - b1);
+  const __m512 va2 = _mm512_set1_ps(1.0f - b2), vlr = _mm512_set1_ps(lr_t), veps = _mm512_set1_ps(eps_t);
+  const __m512 vsc = _mm512_set1_ps(scale), zero = _mm512_setzero_ps();
+  size_t r = lo;
+  for (; r + 8 <= hi; r += 8) {
+    __m128i t8 = _mm_loadl_epi64((const __m128i *)(touched + r));
+    __mmask16 rows = (__mmask16)(_mm_test_epi8_mask(t8, t8) & 0xff);
+    size_t k = 2 * r;
+    if (!rows) continue; /* nothing to move; the gradients are 0 already */
+    /* bit i -> bits 2i, 2i+1 */
+    uint32_t x = rows;
+    x = (x | (x << 4)) & 0x0f0fu;
+    x = (x | (x << 2)) & 0x3333u;
+    x = (x | (x << 1)) & 0x5555u;
+    __mmask16 km = (__mmask16)(x | (x << 1));
+    __m512 gs = _mm512_mul_ps(_mm512_loadu_ps(g + k), vsc);
+    __m512 mm = _mm512_add_ps(_mm512_mul_ps(vb1, _mm512_loadu_ps(m + k)), _mm512_mul_ps(va1, gs));
+    __m512 vv = _mm512_add_ps(_mm512_mul_ps(vb2, _mm512_loadu_ps(v + k)), _mm512_mul_ps(_mm512_mul_ps(va2, gs), gs));
+    __m512 step = _mm512_div_ps(_mm512_mul_ps(vlr, mm), _mm512_add_ps(_mm512_sqrt_ps(vv), veps));
+    _mm512_mask_storeu_ps(m + k, km, mm);
+    _mm512_mask_storeu_ps(v + k, km, vv);
+    _mm512_mask_storeu_ps(p + k, km, _mm512_sub_ps(_mm512_loadu_ps(p + k), step));
+    _mm512_storeu_ps(g + k, zero);
+  }
+  adam_scan_scalar(2, r, hi, p, m, v, g, touched, scale, b1, b2, lr_t, eps_t);
+}
+#pragma GCC pop_options
+#endif
+
+static void adam_scan(st_simd_level simd, int F, size_t lo, size_t hi, float *p, float *m, float *v, float *g,
+                      const uint8_t *touched, float scale, float b1, float b2, float lr_t, float eps_t) {
+#if defined(__x86_64__)
+  if (simd >= ST_SIMD_AVX512 && F == 2) {
+    adam_scan_avx512_f2(lo, hi, p, m, v, g, touched, scale, b1, b2, lr_t, eps_t);
+    return;
+  }
+#endif
+  adam_scan_scalar(F, lo, hi, p, m, v, g, touched, scale, b1, b2, lr_t, eps_t);
+}
+
 int st_field_adam_step(st_field *f, const st_adam_config *c) {
   int finite = 1;
   double sq = grad_sq(f, &finite);
@@ -843,7 +912,16 @@ int st_field_adam_step(st_field *f, const st_adam_config *c) {
   const int F = f->hg.n_features;
 #pragma omp parallel for schedule(dynamic, 1)
   for (int l = 0; l < f->hg.n_levels; l++) {
-    /* update and clear in one pass over the touched rows */
+    size_t lo = f->hg.row_offset[l], hi = f->hg.row_offset[l + 1];
+    if (f->list_count[l] == ST_LIST_SCAN || f->list_count[l] * 8 > hi - lo) {
+      /* most rows touched (the fine levels): a branch-free pass over the
+       * level, vectorised, then the flags cleared at once */
+      adam_scan(f->simd, F, lo, hi, f->p[0], f->m[0], f->v[0], f->g[0], f->touched, scale, b1, b2, lr_t, eps_t);
+      memset(f->touched + lo, 0, hi - lo);
+      f->list_count[l] = 0;
+      continue;
+    }
+    /* update and clear in one pass over the listed rows */
     FOR_TOUCHED_ROWS(f, l, r, {
       size_t base = r * F;
       for (int j = 0; j < F; j++) {

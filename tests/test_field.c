@@ -641,6 +641,84 @@ ST_TEST(adam_step_sparse_clip_and_nan) {
   st_field_free(f);
 }
 
+/* The optimiser's scan path (levels with most rows touched) moves exactly
+ * the touched rows, and its AVX-512 twin gives the scalar reference's bits:
+ * two identical fields, one forced to the scalar level, three steps of
+ * backward + Adam on batches large enough that the fine levels scan. */
+ST_TEST(adam_scan_simd_matches_scalar) {
+  st_field_config c;
+  st_field_config_default(&c);
+  c.log2_table_size = 12;
+  enum { N = 6000 };
+  float *x = malloc(sizeof(float) * N * 7), *y = x + N, *z = y + N, *dsg = z + N, *dr = dsg + N, *dg = dr + N,
+        *db = dg + N;
+  float *out = malloc(sizeof(float) * N * 4);
+  st_field *f[2];
+  uint8_t *was = NULL;
+  size_t nrows = 0, moved_rows = 0, kept_rows = 0, scanned_levels = 0;
+  for (int run = 0; run < 2; run++) {
+    CHECK_OK(st_field_create(&f[run], &c));
+    const st_simd_level hw = f[run]->simd;
+    st_field_ws *ws;
+    CHECK_OK(st_field_ws_create(&ws, f[run], N, 8));
+    st_adam_config ac;
+    st_adam_config_default(&ac);
+    st_rng r;
+    st_rng_seed(&r, 9, 9);
+    for (int it = 0; it < 3; it++) {
+      /* a different corner of the grid each step: some rows stay untouched */
+      for (int k = 0; k < N * 7; k++) x[k] = st_rng_f32(&r);
+      for (int k = 0; k < 3 * N; k++) x[k] = 0.2f * (float)it + 0.6f * x[k];
+      for (int k = 3 * N; k < 7 * N; k++) x[k] -= 0.5f;
+      CHECK_OK(st_field_forward(f[run], ws, N, x, y, z, NULL, NULL, NULL, out, out + N, out + 2 * N, out + 3 * N));
+      CHECK_OK(st_field_backward(f[run], ws, N, dsg, dr, dg, db));
+      if (run == 0 && it == 2) {
+        nrows = f[0]->hg.row_offset[f[0]->hg.n_levels];
+        was = malloc(nrows);
+        memcpy(was, f[0]->touched, nrows);
+        for (int l = 0; l < f[0]->hg.n_levels; l++) scanned_levels += f[0]->list_count[l] == ST_LIST_SCAN;
+      }
+      float *p_before = NULL;
+      if (run == 0 && it == 2) {
+        p_before = malloc(sizeof(float) * st_field_param_count(f[0], 0));
+        memcpy(p_before, f[0]->p[0], sizeof(float) * st_field_param_count(f[0], 0));
+      }
+      /* only the optimiser runs at the scalar level in the second run */
+      if (run == 1) f[run]->simd = ST_SIMD_SCALAR;
+      CHECK_OK(st_field_adam_step(f[run], &ac));
+      f[run]->simd = hw;
+      if (p_before) {
+        const int F = c.n_features;
+        for (size_t row = 0; row < nrows; row++) {
+          int same = 1;
+          for (int j = 0; j < F; j++) same &= p_before[row * F + j] == f[0]->p[0][row * F + j];
+          if (was[row]) {
+            moved_rows += !same;
+          } else {
+            kept_rows += same;
+            CHECK_MSG(same, "untouched row %zu moved", row);
+          }
+        }
+        free(p_before);
+      }
+    }
+    st_field_ws_free(ws);
+  }
+  CHECK_MSG(scanned_levels >= 4, "only %zu levels took the scan path", scanned_levels);
+  CHECK_MSG(moved_rows > nrows / 4 && kept_rows > 100, "%zu rows moved, %zu kept of %zu", moved_rows, kept_rows,
+            nrows);
+  size_t ndiff = 0;
+  for (int g = 0; g < 4; g++)
+    for (size_t k = 0; k < st_field_param_count(f[0], g); k++)
+      ndiff += f[0]->p[g][k] != f[1]->p[g][k] || f[0]->m[g][k] != f[1]->m[g][k] || f[0]->v[g][k] != f[1]->v[g][k];
+  CHECK_MSG(ndiff == 0, "%zu parameters differ between %s and scalar Adam", ndiff, st_simd_name(f[0]->simd));
+  free(was);
+  st_field_free(f[0]);
+  st_field_free(f[1]);
+  free(x);
+  free(out);
+}
+
 /* Two runs with the same seed and thread count are bitwise equal (gradients
  * after several forward/backward calls and Adam steps). */
 ST_TEST(deterministic) {
