@@ -15,6 +15,7 @@
 void st_depth_config_default(st_depth_config *c) {
   memset(c, 0, sizeof *c);
   c->opacity_threshold = 0.5f;
+  c->min_contrast = (float)ST_MIN_WATER_CONTRAST_DEFAULT;
   c->kappa = 0.05f;
   c->t_min = 1e-4f;
   c->tile_rays = 4096;
@@ -86,6 +87,7 @@ int st_depth_render_view(const st_field *f, const st_occupancy *occ, const st_da
   st_view_config_default(&vc);
   vc.medium_kind = c->medium_kind;
   vc.opacity_threshold = c->opacity_threshold;
+  vc.min_contrast = c->min_contrast;
   vc.t_min = c->t_min;
   if (c->tile_rays) vc.tile_rays = c->tile_rays;
   vc.progress = c->progress;

@@ -38,6 +38,7 @@ extern "C" {
 
 typedef struct {
   float opacity_threshold; /* 0.5: below it the depth is 0 (no surface) */
+  float min_contrast;      /* 0 (off): below this water contrast the depth is 0 too (st_view_config) */
   float kappa;             /* 0.05: relative depth spread at which the confidence halves */
   float t_min;             /* 1e-4: early ray termination */
   size_t tile_rays;        /* 4096 */

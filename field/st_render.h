@@ -48,7 +48,32 @@ typedef struct {
   float *depth;       /* [nrays] expected distance sum w_i tmid_i / sum w_i (0 if sum w = 0) */
   float *depth_median;/* [nrays] distance where the accumulated weight reaches 0.5 (0 if never) */
   float *opacity;     /* [nrays] 1 - trans */
+  float *contrast;    /* [nrays] water contrast (below); 0 if the weight never reaches the onset */
 } st_render_output;
+
+/* Water contrast of a ray: how much the rendered colour changes when
+ * everything from the surface onset on (the first sample where the
+ * accumulated object weight reaches ST_CONTRAST_ONSET) is replaced by open
+ * water, max over channels of |change| / (rgb + 0.01).  An opaque surface
+ * of colour B_inf e^{(beta_D - beta_B) s} renders exactly as water (the tie
+ * behind the "open-water wall", docs/training.md), so its contrast is ~0;
+ * a surface the camera really sees has the contrast of its direct signal.
+ * INFINITY without a medium (nothing could stand in for the object). */
+#define ST_CONTRAST_ONSET 0.05
+/* The products' default threshold (render, depth, eval, exports): on the
+ * simulated scene it removes the open-water wall (false surface 1.00 ->
+ * 0.003) and keeps 99.3% of the true surface (docs/depth.md). */
+#define ST_MIN_WATER_CONTRAST_DEFAULT 0.05
+
+/* The forward with rays resolved as water: a ray whose water contrast is
+ * below water_min_contrast (> 0) renders as open water from the onset on:
+ * the object there leaves the clean image J and the direct term, the
+ * backscatter takes its place (rgb moves by less than the threshold), the
+ * object opacity is what lay before the onset (< ST_CONTRAST_ONSET) and
+ * depth and median are 0 (no surface).  0 is st_render_forward.  For
+ * products (render, depth, meshes), never training: the backward knows
+ * nothing of it. */
+int st_render_forward_ex(const st_render_input *in, st_render_output *out, double water_min_contrast);
 
 int st_render_forward(const st_render_input *in, st_render_output *out);
 
@@ -78,6 +103,20 @@ typedef struct {
 int st_render_backward_ex(const st_render_input *in, const float *d_rgb, const st_render_prior *prior,
                           st_render_grads *grads, double *prior_loss);
 
+/* The water term (training, --water_weight): per ray with an onset (as in
+ * the water contrast), the water-resolved render C_w (everything from the
+ * onset on replaced by the medium to `far`) against the target pixel y,
+ *   L = weight / nrays * sum_rays sum_c rho((C_w - y) / (C_w + 1e-3)),
+ *   rho(e) = e^2 / (e^2 + kappa^2)   (Geman-McClure),
+ * so the medium is pulled to explain by itself the rays that water nearly
+ * explains already (an open-water wall: B_inf goes to the open-water colour)
+ * while rays with a visible surface saturate rho and pull on nothing.
+ * Gradients go to the medium only: d_med ([ST_MED_NCH][nrays]) is ADDED to
+ * (the backward's d_med is its input).  The object samples' values enter as
+ * constants. */
+int st_render_water_loss(const st_render_input *in, const float *target, double weight, double kappa, float *d_med,
+                         double *loss);
+
 /* Transmittance prior value and derivative for one T (exposed for tests). */
 double st_prior_value(double T, double *dP_dT);
 
@@ -104,12 +143,15 @@ typedef struct {
   const double *t0, *t1, *sigma, *r, *g, *b, *med, *far;
 } st_render_input_d;
 typedef struct {
-  double *rgb, *clean, *direct, *backscatter, *trans, *depth, *depth_median, *opacity;
+  double *rgb, *clean, *direct, *backscatter, *trans, *depth, *depth_median, *opacity, *contrast;
 } st_render_output_d;
 typedef struct {
   double *d_sigma, *d_r, *d_g, *d_b, *d_med;
 } st_render_grads_d;
 int st_render_forward_d(const st_render_input_d *in, st_render_output_d *out);
+int st_render_forward_ex_d(const st_render_input_d *in, st_render_output_d *out, double water_min_contrast);
+int st_render_water_loss_d(const st_render_input_d *in, const double *target, double weight, double kappa,
+                           double *d_med, double *loss);
 int st_render_backward_d(const st_render_input_d *in, const double *d_rgb, double prior_weight, st_render_grads_d *grads,
                          double *prior_loss);
 int st_render_backward_ex_d(const st_render_input_d *in, const double *d_rgb, const st_render_prior *prior,

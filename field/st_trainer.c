@@ -68,6 +68,8 @@ void st_train_config_default(st_train_config *c) {
   c->lr_warmup = 100;
   c->prior_weight = 1e-3;
   c->end_prior_weight = 1e-1;
+  c->water_weight = 0.0;
+  c->water_kappa = 0.1;
   c->seed_iterations = 0;
   c->grad_clip = 0;
   c->occ_resolution = 64;
@@ -583,6 +585,12 @@ int st_trainer_step(st_trainer *t, st_train_stats *st) {
   double prior = 0;
   st_render_prior rp = {t->cfg.prior_weight, t->cfg.end_prior_weight};
   if ((rc = st_render_backward_ex(&in, t->d_pred, &rp, &gr, &prior))) return rc;
+  if (has_med && t->cfg.water_weight > 0) {
+    double wl = 0;
+    if ((rc = st_render_water_loss(&in, t->target, t->cfg.water_weight, t->cfg.water_kappa, t->d_med, &wl)))
+      return rc;
+    prior += wl;
+  }
   if (ns && (rc = st_field_backward(t->field, t->ws, ns, t->d_sigma, t->d_r, t->d_g, t->d_b))) return rc;
   if (has_med && (rc = st_medium_backward(t->field, t->ws, nr, t->d_med))) return rc;
   st_adam_config ac;
@@ -977,13 +985,14 @@ void st_view_config_default(st_view_config *c) {
   memset(c, 0, sizeof *c);
   c->medium_kind = ST_MEDIUM_6;
   c->opacity_threshold = 0.5f;
+  c->min_contrast = (float)ST_MIN_WATER_CONTRAST_DEFAULT;
   c->t_min = 1e-4f;
   c->tile_rays = 1024;
 }
 
 void st_view_image_free(st_view_image *v) {
   free(v->rgb), free(v->clean), free(v->direct), free(v->backscatter), free(v->depth), free(v->opacity);
-  free(v->spread);
+  free(v->spread), free(v->contrast);
   memset(v, 0, sizeof *v);
 }
 
@@ -1000,6 +1009,7 @@ int st_render_view(const st_field *f, const st_occupancy *occ, const st_dataset_
   out->depth = malloc(npx * sizeof(float));
   out->opacity = malloc(npx * sizeof(float));
   out->spread = malloc(npx * sizeof(float));
+  out->contrast = malloc(npx * sizeof(float));
   size_t tile = vc->tile_rays ? vc->tile_rays : 1024;
   st_march_config mc;
   st_march_config_default(&mc);
@@ -1015,13 +1025,13 @@ int st_render_view(const st_field *f, const st_occupancy *occ, const st_dataset_
   int64_t *start0 = NULL;
   int rc = ST_OK;
   if (!out->rgb || !out->clean || !out->direct || !out->backscatter || !out->depth || !out->opacity ||
-      !out->spread) {
+      !out->spread || !out->contrast) {
     rc = st_error_set(ST_ERR_NOMEM, "render %s: out of memory", im->name);
     goto done;
   }
   if ((rc = st_field_ws_create(&ws, f, cap_samples, tile))) goto done;
   /* per-tile scratch: sigma r g b (cap_samples each), med [NCH][tile], outputs */
-  size_t nbuf = 4 * cap_samples + ST_MED_NCH * tile + 4 * 3 * tile + 3 * tile;
+  size_t nbuf = 4 * cap_samples + ST_MED_NCH * tile + 4 * 3 * tile + 4 * tile;
   /* each sample is encoded once: features of the marched samples ([E][ns]),
    * and the rays' sample offsets before the early-termination cut */
   const size_t E = st_field_enc_dim(f);
@@ -1035,7 +1045,7 @@ int st_render_view(const st_field *f, const st_occupancy *occ, const st_dataset_
   float *sig = buf, *cr = sig + cap_samples, *cg = cr + cap_samples, *cb = cg + cap_samples;
   float *med = cb + cap_samples, *o_rgb = med + ST_MED_NCH * tile, *o_clean = o_rgb + 3 * tile;
   float *o_dir = o_clean + 3 * tile, *o_bs = o_dir + 3 * tile, *o_dm = o_bs + 3 * tile, *o_op = o_dm + tile;
-  float *o_tr = o_op + tile;
+  float *o_tr = o_op + tile, *o_con = o_tr + tile;
   st_rng rng;
   st_rng_seed(&rng, 0, 99);
   const int has_med = vc->medium_kind != ST_MEDIUM_NONE;
@@ -1097,8 +1107,10 @@ int st_render_view(const st_field *f, const st_occupancy *occ, const st_dataset_
     st_render_input in = {.nrays = n, .ray_start = s.ray_start, .t0 = s.t0, .t1 = s.t1, .sigma = sig,
                           .r = cr, .g = cg, .b = cb, .med = has_med ? med : NULL, .far = rb.far};
     st_render_output ro = {.rgb = o_rgb, .clean = o_clean, .direct = o_dir, .backscatter = o_bs,
-                           .trans = o_tr, .depth_median = o_dm, .opacity = o_op};
-    if ((rc = st_render_forward(&in, &ro))) goto done;
+                           .trans = o_tr, .depth_median = o_dm, .opacity = o_op, .contrast = o_con};
+    /* rays whose surface the image cannot tell from water render as water
+     * (no depth, J and direct without it; st_render_forward_ex) */
+    if ((rc = st_render_forward_ex(&in, &ro, vc->min_contrast))) goto done;
     for (size_t i = 0; i < n; i++) {
       size_t p = pix + i;
       for (int c = 0; c < 3; c++) {
@@ -1110,6 +1122,7 @@ int st_render_view(const st_field *f, const st_occupancy *occ, const st_dataset_
       out->opacity[p] = o_op[i];
       /* distance along the unit ray (normalised units) -> z in COLMAP units */
       double zf = (double)rb.cam_z[i] / norm->scale;
+      out->contrast[p] = o_con[i];
       out->depth[p] = o_op[i] >= vc->opacity_threshold && o_dm[i] > 0 ? (float)((double)o_dm[i] * zf) : 0.0f;
       int64_t a = s.ray_start[i], b = s.ray_start[i + 1];
       double op = 0, tmed = 0, sp = 0;

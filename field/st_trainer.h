@@ -48,6 +48,8 @@ typedef struct {
   int64_t lr_warmup;        /* 100 (capped at max_iterations / 8) */
   double prior_weight;      /* 1e-3 (eq. 24 lambda; the official 1e-4 averages over samples spread through empty space too) */
   double end_prior_weight;  /* 1e-1: the same prior on each ray's final object transmittance (st_render_prior) */
+  double water_weight;      /* 0 (off): the water term (st_render_water_loss) on the medium, against the open-water wall */
+  double water_kappa;       /* 0.1: its Geman-McClure scale (relative colour error) */
   int64_t seed_iterations;  /* 0: Adam steps fitting the initial density to the SfM points (water only, seed_density) */
   double grad_clip;         /* global-norm clip, 0: off */
   int occ_resolution;       /* 64 */
@@ -141,6 +143,7 @@ typedef struct {
   float *depth;   /* z-depth along the optical axis, COLMAP units, 0 = no surface */
   float *opacity; /* 1 - object transmittance */
   float *spread;  /* weighted sd of the sample midpoints along the ray, as z, COLMAP units (st_depth_ray_stats) */
+  float *contrast; /* water contrast (field/st_render.h), INFINITY in air */
 } st_view_image;
 
 void st_view_image_free(st_view_image *v);
@@ -149,6 +152,8 @@ typedef struct {
   const float *medium_const; /* NULL: the medium network; else [ST_MED_NCH] constants (normalised units) */
   int medium_kind;           /* of the field (NONE renders no medium) */
   float opacity_threshold;   /* 0.5: below it the depth is 0 ("no surface") */
+  float min_contrast;        /* 0 (off): rays with a water contrast below it render as open water: no depth,
+                                the surface gone from clean and direct (st_render_forward_ex) */
   float t_min;               /* early ray termination: 1e-4 */
   size_t tile_rays;          /* 1024 rays per tile (64 samples a ray on average before a split) */
   int progress;              /* print a progress line on stderr */

@@ -952,6 +952,7 @@ int st_export_model_load(st_export_model **out, const st_export_model_config *c)
   st_view_config vc;
   st_view_config_default(&vc);
   vc.medium_kind = m->state.medium_kind;
+  vc.min_contrast = c->min_contrast;
   for (size_t k = 0; k < nv; k++) {
     size_t ti = nv == ntr ? k : (size_t)((double)k * (double)(ntr - 1) / (double)(nv > 1 ? nv - 1 : 1) + 0.5);
     size_t ii = st_dataset_train_image(m->ds, ti);

@@ -194,6 +194,7 @@ typedef struct {
   int max_views;               /* 0: all; else an evenly spaced subset */
   double view_scale;           /* (0,1]: render the views at this fraction of their size (COLMAP's
                                   Camera::Rescale: focal lengths and principal point scale); 0: 1 */
+  float min_contrast;          /* views' depth 0 below this water contrast (st_view_config.min_contrast) */
   int progress;
 } st_export_model_config;
 

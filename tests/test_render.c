@@ -136,7 +136,7 @@ typedef struct {
 
 static int render_d(const batch *b, outs *o) {
   st_render_input_d in = as_input(b);
-  st_render_output_d out = {o->rgb, o->clean, o->direct, o->bsc, o->trans, o->depth, o->median, o->opacity};
+  st_render_output_d out = {o->rgb, o->clean, o->direct, o->bsc, o->trans, o->depth, o->median, o->opacity, NULL};
   return st_render_forward_d(&in, &out);
 }
 
@@ -301,7 +301,7 @@ ST_TEST(opaque_plane_reproduces_eq7) {
     int64_t rs[2] = {0, 1};
     st_render_input in = {1, rs, &t0, &t1, &sg, &cr, &cg, &cb, med, NULL};
     float rgb[3], dep, medn;
-    st_render_output out = {rgb, NULL, NULL, NULL, NULL, &dep, &medn, NULL};
+    st_render_output out = {rgb, NULL, NULL, NULL, NULL, &dep, &medn, NULL, NULL};
     CHECK_OK(st_render_forward(&in, &out));
     for (int c = 0; c < 3; c++) {
       double I = J[c] * exp(-bD[c] * t0) + Binf[c] * (1.0 - exp(-bB[c] * t0));
@@ -311,6 +311,71 @@ ST_TEST(opaque_plane_reproduces_eq7) {
     CHECK_NEAR(medn, t0, 1e-5);
     free(b);
   }
+}
+
+/* The water contrast (st_render.h): a thin opaque plane at s whose colour is
+ * B_inf e^{(beta_D - beta_B) s} renders as open water (contrast 0); any
+ * other colour gives |T e^{-beta_D s} (J - B_inf e^{(beta_D - beta_B) s})| /
+ * (rgb + 0.01) in closed form, with a faint slab in front (below the onset)
+ * kept on both sides of the comparison. */
+ST_TEST(water_contrast_closed_form) {
+  const double Binf[3] = {0.07, 0.2, 0.39}, bD[3] = {0.4, 0.2, 0.12}, bB[3] = {0.3, 0.16, 0.1}, s = 3.0;
+  for (int mode = 0; mode < 3; mode++) {
+    /* mode 0: the tie colour; 1: J = (0.8, 0.5, 0.2); 2: as 1 behind a faint slab */
+    int64_t rs[2] = {0, mode == 2 ? 2 : 1};
+    double t0[2], t1[2], sg[2], cr[2], cg[2], cb[2], med[9], far = INFINITY;
+    const double J[3] = {0.8, 0.5, 0.2};
+    int k = 0;
+    if (mode == 2) t0[0] = 1.0, t1[0] = 1.5, sg[0] = 0.02, cr[0] = 0.3, cg[0] = 0.6, cb[0] = 0.9, k = 1;
+    t0[k] = s, t1[k] = s + 1e-7, sg[k] = 1e12;
+    double *cc[3] = {cr, cg, cb};
+    for (int c = 0; c < 3; c++) {
+      cc[c][k] = mode == 0 ? Binf[c] * exp((bD[c] - bB[c]) * s) : J[c];
+      med[ST_MED_CMED_R + c] = Binf[c], med[ST_MED_BS_R + c] = bB[c], med[ST_MED_ATTN_R + c] = bD[c];
+    }
+    st_render_input_d in = {1, rs, t0, t1, sg, cr, cg, cb, med, &far};
+    double rgb[3], con = -1;
+    st_render_output_d out = {.rgb = rgb, .contrast = &con};
+    CHECK_OK(st_render_forward_d(&in, &out));
+    double T = mode == 2 ? exp(-0.02 * 0.5) : 1.0, want = 0;
+    for (int c = 0; c < 3; c++) {
+      double d = T * exp(-bD[c] * s) * (cc[c][k] - Binf[c] * exp((bD[c] - bB[c]) * s));
+      want = fmax(want, fabs(d) / (rgb[c] + 0.01));
+    }
+    if (mode == 0) CHECK_MSG(con < 1e-6, "tie colour: contrast %g", con);
+    else CHECK_CLOSE(con, want, 1e-6, 1e-9);
+    if (mode > 0) CHECK(con > 0.1);
+    /* resolved as water at 0.05: the tie plane becomes open water (same
+     * colour, all of it backscatter B_inf, no clean signal, no surface);
+     * a visible plane renders exactly as before */
+    double rgb2[3], cl[3], dir[3], bs[3], op = -1, med2 = -1, con2 = -1;
+    st_render_output_d o2 = {.rgb = rgb2, .clean = cl, .direct = dir, .backscatter = bs, .opacity = &op,
+                             .depth_median = &med2, .contrast = &con2};
+    CHECK_OK(st_render_forward_ex_d(&in, &o2, 0.05));
+    CHECK(con2 == con);
+    for (int c = 0; c < 3; c++) {
+      CHECK_NEAR(rgb2[c], rgb[c], 1e-8); /* the plane is 1e-7 thick: water inside it */
+      if (mode == 0) {
+        CHECK_NEAR(bs[c], Binf[c], 1e-12);
+        CHECK(cl[c] == 0 && dir[c] == 0);
+      } else {
+        CHECK(cl[c] == cc[c][k] || fabs(cl[c] - (T * cc[c][k] + (1 - T) * cc[c][0])) < 1e-9);
+      }
+    }
+    if (mode == 0) CHECK(op == 0 && med2 == 0);
+    else CHECK(op > 0.999 && med2 >= s);
+  }
+  /* no weight reaches the onset: 0; no medium: infinite */
+  int64_t rs[2] = {0, 1};
+  double t0 = 1, t1 = 1.5, sg = 0.05, c = 0.5, med[9] = {0.1, 0.1, 0.1, 0.2, 0.2, 0.2, 0.3, 0.3, 0.3}, con = -1;
+  st_render_input_d in = {1, rs, &t0, &t1, &sg, &c, &c, &c, med, NULL};
+  st_render_output_d out = {.contrast = &con};
+  CHECK_OK(st_render_forward_d(&in, &out));
+  CHECK(con == 0);
+  sg = 10;
+  in.med = NULL;
+  CHECK_OK(st_render_forward_d(&in, &out));
+  CHECK(isinf(con));
 }
 
 ST_TEST(open_water_gives_backscatter_at_range) {
@@ -346,7 +411,7 @@ ST_TEST(open_water_gives_backscatter_at_range) {
    * arrays may be NULL */
   st_render_input in = {1, rs, NULL, NULL, NULL, NULL, NULL, NULL, med, NULL};
   float rgb[3];
-  st_render_output out = {rgb, NULL, NULL, NULL, NULL, NULL, NULL, NULL};
+  st_render_output out = {rgb, NULL, NULL, NULL, NULL, NULL, NULL, NULL, NULL};
   CHECK_OK(st_render_forward(&in, &out));
   CHECK(rgb[0] == 0.07f);
   CHECK(rgb[1] == 0.0f);
@@ -509,6 +574,53 @@ ST_TEST(prior_loss_is_weighted_mean_over_all_samples) {
 /* ------------------------------------------------------------------ */
 /* gradients                                                           */
 
+/* The water term against central differences in double on each medium
+ * input (c_med, sigma_bs, sigma_attn of every ray), with finite, infinite
+ * and short far bounds; rays that never reach the onset contribute nothing;
+ * d_med is added to, not overwritten. */
+ST_TEST(water_loss_gradcheck) {
+  st_rng rng;
+  st_rng_seed(&rng, 31, 1);
+  for (int trial = 0; trial < 4; trial++) {
+    batch *b = batch_new(10);
+    gen_cfg g = {1, 9, 1.0, 0.05, 0.5, -1.5, 1.0, 6, 0.05, 1.2, 2};
+    gen_batch(b, &rng, &g);
+    double y[3 * MAXR], d[ST_MED_NCH * MAXR], base[ST_MED_NCH * MAXR];
+    for (size_t i = 0; i < 3 * b->nrays; i++) y[i] = 0.05 + 0.5 * st_rng_f64(&rng);
+    for (size_t i = 0; i < ST_MED_NCH * b->nrays; i++) base[i] = d[i] = 0.25 * (double)i; /* added to */
+    st_render_input_d in = as_input(b);
+    const double w = 0.7, kappa = 0.2;
+    double L = 0;
+    CHECK_OK(st_render_water_loss_d(&in, y, w, kappa, d, &L));
+    CHECK(L > 0 && isfinite(L));
+    double worst = 0;
+    for (size_t i = 0; i < ST_MED_NCH * b->nrays; i++) {
+      double x0 = b->med[i], h = 1e-6 * fmax(1.0, fabs(x0)), Lp, Lm;
+      b->med[i] = x0 + h;
+      in = as_input(b);
+      CHECK_OK(st_render_water_loss_d(&in, y, w, kappa, NULL, &Lp));
+      b->med[i] = x0 - h;
+      in = as_input(b);
+      CHECK_OK(st_render_water_loss_d(&in, y, w, kappa, NULL, &Lm));
+      b->med[i] = x0;
+      double fd = (Lp - Lm) / (2 * h), an = d[i] - base[i];
+      double err = fabs(fd - an) / fmax(1e-4, fabs(fd) + fabs(an)); /* FD roundoff ~1e-10 */
+      worst = fmax(worst, err);
+      CHECK_MSG(err < 1e-5, "trial %d input %zu: analytic %.10g, central difference %.10g", trial, i, an, fd);
+    }
+    if (trial == 0) printf("  water term vs central differences: max rel err %.3g\n", worst);
+    free(b);
+  }
+  /* a ray whose weight never reaches 5%: no loss, no gradient */
+  int64_t rs[2] = {0, 1};
+  double t0 = 1, t1 = 1.2, sg = 0.05, c = 0.5, med[9] = {0.1, 0.1, 0.1, 0.2, 0.2, 0.2, 0.3, 0.3, 0.3};
+  double y[3] = {0.3, 0.3, 0.3}, dm[9] = {0}, L = -1;
+  st_render_input_d in = {1, rs, &t0, &t1, &sg, &c, &c, &c, med, NULL};
+  CHECK_OK(st_render_water_loss_d(&in, y, 1.0, 0.1, dm, &L));
+  CHECK(L == 0);
+  for (int i = 0; i < 9; i++) CHECK(dm[i] == 0);
+}
+
 ST_TEST(gradcheck_regimes) {
   st_rng rng;
   st_rng_seed(&rng, 14, 1);
@@ -602,7 +714,7 @@ ST_TEST(float_path_matches_double_and_stays_finite) {
   for (size_t i = 0; i < 3 * nr; i++) drgbf[i] = (float)(2 * st_rng_f64(&rng) - 1), drgb[i] = drgbf[i];
   st_render_input in = {nr, b->rs, t0, t1, sg, cf[0], cf[1], cf[2], med, far};
   float rgb[3 * MAXR], cl[3 * MAXR], dir[3 * MAXR], bsc[3 * MAXR], tr[MAXR], dep[MAXR], dm[MAXR], op[MAXR];
-  st_render_output out = {rgb, cl, dir, bsc, tr, dep, dm, op};
+  st_render_output out = {rgb, cl, dir, bsc, tr, dep, dm, op, NULL};
   CHECK_OK(st_render_forward(&in, &out));
   outs o;
   CHECK_OK(render_d(b, &o));
@@ -644,7 +756,7 @@ ST_TEST(float_path_matches_double_and_stays_finite) {
     }
   st_render_input xin = {5, xrs, xt0, xt1, xs, xc, xc, xc, xm, xf};
   float xr[15], xcl[15], xd[15], xb[15], xtr[5], xdep[5], xdm[5], xop[5];
-  st_render_output xout = {xr, xcl, xd, xb, xtr, xdep, xdm, xop};
+  st_render_output xout = {xr, xcl, xd, xb, xtr, xdep, xdm, xop, NULL};
   CHECK_OK(st_render_forward(&xin, &xout));
   for (int i = 0; i < 15; i++) CHECK_MSG(isfinite(xr[i]) && isfinite(xcl[i]) && isfinite(xb[i]), "extreme output %d", i);
   for (int i = 0; i < 5; i++) CHECK(isfinite(xtr[i]) && isfinite(xdep[i]) && isfinite(xdm[i]) && isfinite(xop[i]));
@@ -666,7 +778,7 @@ ST_TEST(invalid_inputs_are_rejected_with_ray_and_sample) {
   int64_t rs[] = {0, 2, 4};
   st_render_input in = {2, rs, t0, t1, sg, c, c, c, NULL, NULL};
   float rgb[6];
-  st_render_output out = {rgb, NULL, NULL, NULL, NULL, NULL, NULL, NULL};
+  st_render_output out = {rgb, NULL, NULL, NULL, NULL, NULL, NULL, NULL, NULL};
   CHECK(st_render_forward(&in, &out) == ST_ERR_RANGE); /* ray 1: [3,3.5] then [2.5,2.8] */
   CHECK(strstr(st_error_message(), "ray 1 sample 1") != NULL);
   t0[3] = 4, t1[3] = 4.5f;
@@ -772,7 +884,7 @@ ST_TEST(throughput_printed) {
   st_render_input in = {nrays, bb.rs, bb.t0, bb.t1, bb.sg, bb.r, bb.g, bb.b, bb.med, bb.far};
   float *o = malloc(nrays * 12 * sizeof(float)), *g = malloc(ns * 4 * sizeof(float));
   float *gm = malloc(ST_MED_NCH * nrays * sizeof(float));
-  st_render_output out = {o, o + 3 * nrays, o + 6 * nrays, o + 9 * nrays, NULL, NULL, NULL, NULL};
+  st_render_output out = {o, o + 3 * nrays, o + 6 * nrays, o + 9 * nrays, NULL, NULL, NULL, NULL, NULL};
   st_render_grads gr = {g, g + ns, g + 2 * ns, g + 3 * ns, gm};
   double pl;
   int reps = 3;

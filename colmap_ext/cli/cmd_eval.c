@@ -7,6 +7,7 @@
 #include "core/st_error.h"
 #include "core/st_fs.h"
 #include "core/st_json.h"
+#include "field/st_render.h"
 #include "field/st_trainer.h"
 #include "sim/st_align.h"
 
@@ -135,11 +136,15 @@ int st_cmd_eval(int argc, char **argv) {
   const char *image_path = NULL, *linear_path = NULL, *encoding = "auto";
   int64_t num_threads = 0;
   int quiet = 0;
+  double min_contrast = ST_MIN_WATER_CONTRAST_DEFAULT;
   st_option opts[] = {
       {"model_path", ST_OPT_STRING, &model_path, 1, "trained model directory M", 0},
       {"workspace_path", ST_OPT_STRING, &workspace, 1, "workspace W with the test images (and gt/ if simulated)", 0},
       {"test_image_list_path", ST_OPT_STRING, &test_list, 1, "test image names, one a line", 0},
       {"output_path", ST_OPT_STRING, &output, 0, "JSON report (default M/eval.json)", 0},
+      {"min_water_contrast", ST_OPT_DOUBLE, &min_contrast, 0,
+       "surfaces that change the render less than this (relative) against open water are water: no depth (0.05; "
+       "0 = off)", 0},
       {"input_path", ST_OPT_STRING, &input_path, 0, "cameras of the test views (default M/sparse)", 0},
       {"image_path", ST_OPT_STRING, &image_path, 0, "images (default W/images)", 0},
       {"linear_image_path", ST_OPT_STRING, &linear_path, 0,
@@ -203,6 +208,7 @@ int st_cmd_eval(int argc, char **argv) {
   st_view_config vc;
   st_view_config_default(&vc);
   vc.medium_kind = ms.medium_kind;
+  vc.min_contrast = (float)min_contrast;
   size_t nt = st_dataset_num_test(ds);
   if (nt == 0) {
     rc = st_error_set(ST_ERR_ARG, "%s: no test views", test_list);

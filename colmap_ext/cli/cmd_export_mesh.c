@@ -4,6 +4,7 @@
 #include "colmap_ext/st_image.h"
 #include "core/st_error.h"
 #include "core/st_fs.h"
+#include "field/st_render.h"
 #include "mesh/st_export.h"
 #include "mesh/st_mesh_ops.h"
 
@@ -35,8 +36,12 @@ int st_cmd_export_mesh(int argc, char **argv) {
   double density_threshold = 0, min_frac = 0.02, offset[3] = {0, 0, 0};
   int with_medium = 0, binary = 1, quiet = 0;
   const char *restrict_mode = "faces";
+  double min_contrast = ST_MIN_WATER_CONTRAST_DEFAULT;
   st_option opts[] = {
       {"model_path", ST_OPT_STRING, &model_path, 1, "trained model directory M (field.ckpt, sparse/)", 0},
+      {"min_water_contrast", ST_OPT_DOUBLE, &min_contrast, 0,
+       "view pixels whose surface changes the render less than this against open water carry no depth "
+       "(0.05; 0 = off)", 0},
       {"output_path", ST_OPT_STRING, &output, 1, "mesh file: .obj (+ .mtl + .png texture), .ply, .off, .stl", 0},
       {"input_path", ST_OPT_STRING, &input_path, 0, "COLMAP model with the training cameras (default M/sparse)", 0},
       {"test_image_list_path", ST_OPT_STRING, &test_list, 0, "image names to leave out of the colour views", 0},
@@ -99,7 +104,8 @@ int st_cmd_export_mesh(int argc, char **argv) {
   char png_path[4096] = {0};
   int wrote_png = 0, rc;
   st_export_model_config mc = {.model_path = model_path, .input_path = input_path, .test_list_path = test_list,
-                               .with_medium = with_medium, .max_views = (int)max_views, .view_scale = view_scale, .progress = !quiet};
+                               .with_medium = with_medium, .max_views = (int)max_views, .view_scale = view_scale,
+                               .min_contrast = (float)min_contrast, .progress = !quiet};
   if ((rc = st_export_model_load(&em, &mc))) goto fail;
   const st_export_source *src = st_export_model_source(em);
   double t_render = now_s() - t0;

@@ -2,6 +2,7 @@
  * model (docs/meshes.md). */
 #include "colmap_ext/cli/cli_util.h"
 #include "core/st_error.h"
+#include "field/st_render.h"
 #include "mesh/st_export.h"
 
 #include <omp.h>
@@ -26,8 +27,12 @@ int st_cmd_export_points(int argc, char **argv) {
   int64_t resolution = 256, num_threads = 0, max_views = 0, min_views = 2, stride = 1;
   double voxel = 0, min_opacity = 0.5, offset[3] = {0, 0, 0};
   int with_medium = 0, binary = 1, quiet = 0;
+  double min_contrast = ST_MIN_WATER_CONTRAST_DEFAULT;
   st_option opts[] = {
       {"model_path", ST_OPT_STRING, &model_path, 1, "trained model directory M (field.ckpt, sparse/)", 0},
+      {"min_water_contrast", ST_OPT_DOUBLE, &min_contrast, 0,
+       "view pixels whose surface changes the render less than this against open water carry no depth "
+       "(0.05; 0 = off)", 0},
       {"output_path", ST_OPT_STRING, &output, 1, "point cloud: .ply (OpenMesh) or .las (LAS 1.4, RGB)", 0},
       {"input_path", ST_OPT_STRING, &input_path, 0, "COLMAP model with the training cameras (default M/sparse)", 0},
       {"test_image_list_path", ST_OPT_STRING, &test_list, 0, "image names to leave out", 0},
@@ -80,7 +85,8 @@ int st_cmd_export_points(int argc, char **argv) {
   memset(&mesh, 0, sizeof mesh);
   int rc;
   st_export_model_config mc = {.model_path = model_path, .input_path = input_path, .test_list_path = test_list,
-                               .with_medium = with_medium, .max_views = (int)max_views, .view_scale = view_scale, .progress = !quiet};
+                               .with_medium = with_medium, .max_views = (int)max_views, .view_scale = view_scale,
+                               .min_contrast = (float)min_contrast, .progress = !quiet};
   if ((rc = st_export_model_load(&em, &mc))) goto fail;
   const st_export_source *src = st_export_model_source(em);
   if (from_surface) {

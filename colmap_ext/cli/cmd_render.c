@@ -7,6 +7,7 @@
 #include "core/st_fs.h"
 #include "core/st_json.h"
 #include "field/st_medium_json.h"
+#include "field/st_render.h"
 #include "field/st_trainer.h"
 
 #include <math.h>
@@ -83,11 +84,15 @@ int st_cmd_render(int argc, char **argv) {
   int64_t num_threads = 0;
   int quiet = 0;
   const char *depth_formats = "exr";
+  double min_contrast = ST_MIN_WATER_CONTRAST_DEFAULT;
   st_option opts[] = {
       {"model_path", ST_OPT_STRING, &model_path, 1, "trained model directory M (seathru train)", 0},
       {"output_path", ST_OPT_STRING, &output, 1, "directory for the renders", 0},
       {"input_path", ST_OPT_STRING, &input_path, 0, "COLMAP model with the cameras to render (default M/sparse)", 0},
       {"image_list_path", ST_OPT_STRING, &list_path, 0, "render only these image names (one a line)", 0},
+      {"min_water_contrast", ST_OPT_DOUBLE, &min_contrast, 0,
+       "surfaces that change the render less than this (relative) against open water are water: no depth (0.05; "
+       "0 = off)", 0},
       {"medium_path", ST_OPT_STRING, &medium_path, 0, "medium.json: constant water that replaces the fitted one", 0},
       {"num_threads", ST_OPT_INT, &num_threads, 0, "OpenMP threads (0 = all cores)", 0},
       {"quiet", ST_OPT_BOOL, &quiet, 0, "no progress output (0)", 0},
@@ -132,6 +137,7 @@ int st_cmd_render(int argc, char **argv) {
   st_view_config vc;
   st_view_config_default(&vc);
   vc.medium_kind = ms.medium_kind;
+  vc.min_contrast = (float)min_contrast;
   vc.progress = !quiet;
   if (medium_path) {
     if ((rc = st_medium_json_read(medium_path, med_colmap, NULL))) goto fail;
@@ -183,6 +189,14 @@ int st_cmd_render(int argc, char **argv) {
         !(rc = write_planes(output, stem, "backscatter", v.backscatter, v.width, v.height, 3, 0)) &&
         !(rc = write_planes(output, stem, "direct", v.direct, v.width, v.height, 3, 0)))
       rc = write_planes(output, stem, "depth", v.depth, v.width, v.height, 1, 0);
+    /* the water contrast map (st_render.h): how far each pixel's surface
+     * stands out from open water; INFINITY (in air) is written as 1e30 */
+    if (!rc) {
+      size_t np = (size_t)v.width * (size_t)v.height;
+      for (size_t q = 0; q < np; q++)
+        if (!(v.contrast[q] <= 1e30f)) v.contrast[q] = 1e30f;
+      rc = write_planes(output, stem, "contrast", v.contrast, v.width, v.height, 1, 0);
+    }
     if (!rc && (want_tiff || want_png16))
       rc = write_depth_extra(output, stem, v.depth, v.width, v.height, want_tiff, want_png16);
     st_view_image_free(&v);

@@ -101,6 +101,7 @@ int st_cmd_train(int argc, char **argv) {
   const char *workspace = NULL, *output = NULL, *image_path = NULL, *linear_path = NULL, *input_path = NULL;
   const char *test_list = NULL, *medium = "auto", *encoding = "auto", *loss = "auto";
   double dt_min = -1, max_time = 0, lr_init = -1, lr_final = -1, prior_weight = -1, end_prior_weight = -1;
+  double water_weight = 0;
   int seed_iterations = -1;
   double density_bias = NAN, medium_sigma = -1, object_radius = 0, t_min = -1, max_pixel_mb = 0;
   const char *pixel_cache = NULL;
@@ -130,6 +131,8 @@ int st_cmd_train(int argc, char **argv) {
       {"lr_init", ST_OPT_DOUBLE, &lr_init, 0, "initial learning rate (1e-2)", 0},
       {"lr_final", ST_OPT_DOUBLE, &lr_final, 0, "final learning rate (1e-4)", 0},
       {"prior_weight", ST_OPT_DOUBLE, &prior_weight, 0, "transmittance prior weight, mean over samples (1e-3; the official code 1e-4)", 0},
+      {"water_weight", ST_OPT_DOUBLE, &water_weight, 0,
+       "weight of the water term: the medium alone explains the rays it nearly explains (0 = off; experimental)", 0},
       {"end_prior_weight", ST_OPT_DOUBLE, &end_prior_weight, 0,
        "weight of the same prior on each ray's final object transmittance (1e-1)", 0},
       {"seed_iterations", ST_OPT_INT, &seed_iterations, 0,
@@ -177,9 +180,9 @@ int st_cmd_train(int argc, char **argv) {
     return st_cli_fail(cmd) + 1;
   }
   if (max_iter == 0 || max_iter < -1 || batch == 0 || batch < -1 || max_time < 0 || num_threads < 0 ||
-      !(max_pixel_mb >= 0 && max_pixel_mb < 1e12)) {
-    st_error_set(ST_ERR_ARG,
-                 "--max_iterations, --batch_rays must be positive; --max_time_s, --num_threads, --max_pixel_memory_mb >= 0");
+      !(max_pixel_mb >= 0 && max_pixel_mb < 1e12) || !(water_weight >= 0)) {
+    st_error_set(ST_ERR_ARG, "--max_iterations, --batch_rays must be positive; --max_time_s, --num_threads, "
+                             "--max_pixel_memory_mb, --water_weight >= 0");
     return st_cli_fail(cmd) + 1;
   }
   if (!workspace && (!image_path && !linear_path)) {
@@ -192,6 +195,7 @@ int st_cmd_train(int argc, char **argv) {
   if (lr_final > 0) tc.lr_final = lr_final;
   if (prior_weight >= 0) tc.prior_weight = prior_weight;
   if (end_prior_weight >= 0) tc.end_prior_weight = end_prior_weight;
+  if (water_weight > 0) tc.water_weight = water_weight;
   if (seed_iterations >= 0) tc.seed_iterations = seed_iterations;
   if (ckpt_every >= 0) tc.checkpoint_every = ckpt_every;
   if (log_every > 0) tc.log_every = log_every;
