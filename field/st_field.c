@@ -844,11 +844,16 @@ static void adam_scan_scalar(int F, size_t lo, size_t hi, float *p, float *m, fl
  * spread to a 16-lane mask (bits 2i and 2i+1 for row i).  Same operations
  * in the same order as adam_update, no FMA contraction (separate mul/add
  * intrinsics, fp-contract off), so the result matches the scalar path. */
+#if defined(__GNUC__) && !defined(__clang__)
 #pragma GCC push_options
 #pragma GCC optimize("fp-contract=off")
+#endif
 __attribute__((target("avx512f,avx512bw,avx512vl"))) static void adam_scan_avx512_f2(
     size_t lo, size_t hi, float *p, float *m, float *v, float *g, const uint8_t *touched, float scale, float b1,
     float b2, float lr_t, float eps_t) {
+#if defined(__clang__)
+#pragma clang fp contract(off)
+#endif
   const __m512 vb1 = _mm512_set1_ps(b1), vb2 = _mm512_set1_ps(b2), va1 = _mm512_set1_ps(1.0f - b1);
   const __m512 va2 = _mm512_set1_ps(1.0f - b2), vlr = _mm512_set1_ps(lr_t), veps = _mm512_set1_ps(eps_t);
   const __m512 vsc = _mm512_set1_ps(scale), zero = _mm512_setzero_ps();
@@ -875,7 +880,9 @@ __attribute__((target("avx512f,avx512bw,avx512vl"))) static void adam_scan_avx51
   }
   adam_scan_scalar(2, r, hi, p, m, v, g, touched, scale, b1, b2, lr_t, eps_t);
 }
+#if defined(__GNUC__) && !defined(__clang__)
 #pragma GCC pop_options
+#endif
 #endif
 
 static void adam_scan(st_simd_level simd, int F, size_t lo, size_t hi, float *p, float *m, float *v, float *g,
