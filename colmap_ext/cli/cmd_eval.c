@@ -157,6 +157,10 @@ int st_cmd_eval(int argc, char **argv) {
                          "PSNR and SSIM (11x11 Gaussian, sigma 1.5) on the test views in the input encoding; with "
                          "W/gt/STEM.{clean,depth}.exr also clean PSNR and depth AbsRel/RMSE (metres via W/sparse_gt/0).");
   if (prc >= 0) return prc;
+  if (!(min_contrast >= 0)) {
+    st_error_set(ST_ERR_ARG, "--min_water_contrast must be >= 0 (0 = off)");
+    return st_cli_fail(cmd) + 1;
+  }
   if (num_threads > 0) omp_set_num_threads((int)num_threads);
   st_encoding enc;
   if (st_encoding_parse(encoding, &enc)) {

@@ -69,6 +69,10 @@ int st_cmd_export_mesh(int argc, char **argv) {
                          "region the cameras saw), colours it with the clean (medium-free) renders of the training "
                          "views and writes it in COLMAP's frame (or T x + offset).");
   if (prc >= 0) return prc;
+  if (!(min_contrast >= 0)) {
+    st_error_set(ST_ERR_ARG, "--min_water_contrast must be >= 0 (0 = off)");
+    return st_cli_fail(cmd) + 1;
+  }
   const char *ext = ext_of(output);
   char lext[8] = {0};
   for (size_t i = 0; i < 7 && ext[i]; i++) lext[i] = (char)tolower((unsigned char)ext[i]);

@@ -57,6 +57,10 @@ int st_cmd_export_points(int argc, char **argv) {
                          "of the depth map and the opacity as confidence, merges duplicates on a voxel grid and drops "
                          "floaters seen by fewer than --min_views views.");
   if (prc >= 0) return prc;
+  if (!(min_contrast >= 0)) {
+    st_error_set(ST_ERR_ARG, "--min_water_contrast must be >= 0 (0 = off)");
+    return st_cli_fail(cmd) + 1;
+  }
   int from_surface = !strcmp(source, "surface");
   if (!from_surface && strcmp(source, "views")) {
     st_error_set(ST_ERR_ARG, "--source: '%s' is not views|surface", source);

@@ -102,6 +102,10 @@ int st_cmd_render(int argc, char **argv) {
                          "Writes STEM.{medium,clean,backscatter,direct}.exr (linear), STEM.depth.exr (z-depth, COLMAP "
                          "units, 0 = no surface) and STEM.{medium,clean}.png previews.");
   if (prc >= 0) return prc;
+  if (!(min_contrast >= 0)) {
+    st_error_set(ST_ERR_ARG, "--min_water_contrast must be >= 0 (0 = off)");
+    return st_cli_fail(cmd) + 1;
+  }
   if (num_threads > 0) omp_set_num_threads((int)num_threads);
   int want_tiff = 0, want_png16 = 0;
   {
