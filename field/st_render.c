@@ -34,6 +34,14 @@ typedef struct {
   void *rgb, *clean, *direct, *backscatter, *trans, *depth, *median, *opacity, *contrast;
 } gout;
 
+/* The generic views of a public input / output (float or double twin). */
+#define GIN(dbl_, in_, water_min_)                                                                                \
+  {(dbl_), (in_)->nrays, (in_)->ray_start, (in_)->t0, (in_)->t1, (in_)->sigma, {(in_)->r, (in_)->g, (in_)->b}, \
+   (in_)->med, (in_)->far, (water_min_)}
+#define GOUT(out_)                                                                                                \
+  {(out_)->rgb,   (out_)->clean,        (out_)->direct,  (out_)->backscatter, (out_)->trans,                     \
+   (out_)->depth, (out_)->depth_median, (out_)->opacity, (out_)->contrast}
+
 typedef struct {
   void *d_sigma, *d_c[3], *d_med;
 } ggrad;
@@ -190,6 +198,49 @@ static inline void load_med(const gin *in, size_t r, rmed *m) {
   m->far = in->far ? ld(in->far, (int64_t)r, dbl) : INFINITY;
 }
 
+/* The ray up to its surface onset, the first interval where the accumulated
+ * object weight 1 - e^{-S_{i+1}} reaches ST_CONTRAST_ONSET: the sums of the
+ * forward over the intervals before it (bsum without the c_med factor),
+ * their derivatives by sigma_attn and sigma_bs, the transmittance at the
+ * onset and where the interval before it ends.  One definition for the water
+ * contrast and the water term, so both cut each ray at the same place.
+ * found = 0: the weight never reaches the onset. */
+typedef struct {
+  int found;
+  double T, p;
+  double direct[3], clean[3], bsum[3];
+  double d_direct_attn[3], d_bsum_bs[3];
+} ray_onset;
+
+static void onset_of(const gin *in, size_t r, const rmed *m, ray_onset *o) {
+  int dbl = in->dbl;
+  int64_t s0 = in->ray_start[r], n = in->ray_start[r + 1] - s0;
+  memset(o, 0, sizeof *o);
+  double S = 0.0, prev = 0.0;
+  for (int64_t i = 0; i < n; i++) {
+    int64_t k = s0 + i;
+    double a = ld(in->t0, k, dbl), b = ld(in->t1, k, dbl), sg = ld(in->sigma, k, dbl);
+    double tau = tau_of(sg, b - a);
+    double T = exp(-S);
+    if (-expm1(-(S + tau)) >= ST_CONTRAST_ONSET) {
+      o->found = 1;
+      o->T = T, o->p = prev;
+      return;
+    }
+    double w = T * -expm1(-tau);
+    for (int c = 0; c < 3; c++) {
+      double col = ld(in->c[c], k, dbl), e = exp(-m->at[c] * a);
+      o->clean[c] += w * col;
+      o->direct[c] += w * e * col;
+      o->d_direct_attn[c] += -a * w * e * col;
+      o->bsum[c] += T * med_seg(m->bs[c], prev, b - prev);
+      o->d_bsum_bs[c] += T * med_seg_dsb(m->bs[c], prev, b - prev);
+    }
+    S += tau;
+    prev = b;
+  }
+}
+
 /* ------------------------------------------------------------------ */
 /* forward                                                             */
 
@@ -204,23 +255,12 @@ static void forward_ray(const gin *in, const gout *out, size_t r) {
   double clean[3] = {0, 0, 0}, direct[3] = {0, 0, 0}, bsum[3] = {0, 0, 0};
   double wsum = 0.0, wt = 0.0, median = 0.0;
   int median_found = 0;
-  /* the water contrast: the render up to the surface onset (first sample
-   * where the accumulated weight passes ST_CONTRAST_ONSET), its
-   * transmittance and where it ends */
-  int onset = 0;
-  double pre_direct[3] = {0, 0, 0}, pre_bsum[3] = {0, 0, 0}, pre_clean[3] = {0, 0, 0}, T_on = 1.0, p_on = 0.0;
-  const int want_con = out->contrast || in->water_min > 0;
   for (int64_t i = 0; i < n; i++) {
     int64_t k = s0 + i;
     double a = ld(in->t0, k, dbl), b = ld(in->t1, k, dbl), sg = ld(in->sigma, k, dbl);
     double tau = tau_of(sg, b - a);
     double T = exp(-S);
     double w = T * -expm1(-tau);
-    if (!onset && want_con && -expm1(-(S + tau)) >= ST_CONTRAST_ONSET) {
-      onset = 1;
-      for (int c = 0; c < 3; c++) pre_direct[c] = direct[c], pre_bsum[c] = bsum[c], pre_clean[c] = clean[c];
-      T_on = T, p_on = prev;
-    }
     for (int c = 0; c < 3; c++) {
       double col = ld(in->c[c], k, dbl);
       clean[c] += w * col;
@@ -247,34 +287,36 @@ static void forward_ray(const gin *in, const gout *out, size_t r) {
     for (int c = 0; c < 3; c++) bsum[c] += Tn * med_seg(m.bs[c], prev, m.far - prev);
 
   int64_t nr = (int64_t)in->nrays, ri = (int64_t)r;
-  if (want_con) {
+  if (out->contrast || in->water_min > 0) {
     /* Replace everything from the onset on by open water (the medium to
      * `far` in closed form) and compare: an object the image cannot tell
      * from water (the tie of an opaque surface of colour
      * B_inf e^{(beta_D - beta_B) s}) has contrast ~0, a real surface its
      * visible signal.  max over channels of |change| / (rgb + 0.01). */
+    ray_onset on;
+    onset_of(in, r, &m, &on);
     double con = 0.0, water[3] = {0, 0, 0};
-    if (onset && m.on)
+    if (on.found && m.on)
       for (int c = 0; c < 3; c++) {
         double rgb = direct[c] + m.cm[c] * bsum[c];
-        double full = (direct[c] - pre_direct[c]) + m.cm[c] * (bsum[c] - pre_bsum[c]);
-        water[c] = T_on * med_seg(m.bs[c], p_on, m.far - p_on);
+        double full = (direct[c] - on.direct[c]) + m.cm[c] * (bsum[c] - on.bsum[c]);
+        water[c] = on.T * med_seg(m.bs[c], on.p, m.far - on.p);
         double d = fabs(full - m.cm[c] * water[c]) / (fabs(rgb) + 0.01);
         if (d > con) con = d;
       }
-    else if (onset)
+    else if (on.found)
       con = INFINITY; /* in air nothing replaces the object: always visible */
     st(out->contrast, ri, con, dbl);
-    if (onset && con < in->water_min) {
+    if (on.found && con < in->water_min) {
       /* resolved as water: the object from the onset on is the medium's
        * doing, so the clean image and the direct term lose it, the
        * backscatter takes it, and no surface (depth) is reported */
       for (int c = 0; c < 3; c++) {
-        direct[c] = pre_direct[c], clean[c] = pre_clean[c];
-        bsum[c] = pre_bsum[c] + water[c];
+        direct[c] = on.direct[c], clean[c] = on.clean[c];
+        bsum[c] = on.bsum[c] + water[c];
       }
-      S = -log(T_on);
-      Tn = T_on;
+      S = -log(on.T);
+      Tn = on.T;
       wsum = 0.0, median = 0.0;
     }
   }
@@ -303,10 +345,8 @@ static int forward_gen(const gin *in, const gout *out, const char *fn) {
 int st_render_forward_ex(const st_render_input *in, st_render_output *out, double water_min_contrast) {
   if (!in || !out) return st_error_set(ST_ERR_ARG, "st_render_forward: NULL argument");
   if (!(water_min_contrast >= 0)) return st_error_set(ST_ERR_ARG, "st_render_forward: water contrast %g < 0", water_min_contrast);
-  gin g = {0, in->nrays, in->ray_start, in->t0, in->t1, in->sigma, {in->r, in->g, in->b}, in->med, in->far,
-           water_min_contrast};
-  gout o = {out->rgb,   out->clean,        out->direct,  out->backscatter, out->trans,
-            out->depth, out->depth_median, out->opacity, out->contrast};
+  gin g = GIN(0, in, water_min_contrast);
+  gout o = GOUT(out);
   return forward_gen(&g, &o, "st_render_forward");
 }
 
@@ -315,10 +355,8 @@ int st_render_forward(const st_render_input *in, st_render_output *out) { return
 int st_render_forward_ex_d(const st_render_input_d *in, st_render_output_d *out, double water_min_contrast) {
   if (!in || !out) return st_error_set(ST_ERR_ARG, "st_render_forward_d: NULL argument");
   if (!(water_min_contrast >= 0)) return st_error_set(ST_ERR_ARG, "st_render_forward_d: water contrast %g < 0", water_min_contrast);
-  gin g = {1, in->nrays, in->ray_start, in->t0, in->t1, in->sigma, {in->r, in->g, in->b}, in->med, in->far,
-           water_min_contrast};
-  gout o = {out->rgb,   out->clean,        out->direct,  out->backscatter, out->trans,
-            out->depth, out->depth_median, out->opacity, out->contrast};
+  gin g = GIN(1, in, water_min_contrast);
+  gout o = GOUT(out);
   return forward_gen(&g, &o, "st_render_forward_d");
 }
 
@@ -479,7 +517,7 @@ static int backward_gen(const gin *in, const double *d_rgb_d, const float *d_rgb
 int st_render_backward_ex(const st_render_input *in, const float *d_rgb, const st_render_prior *prior,
                           st_render_grads *grads, double *prior_loss) {
   if (!in || !grads) return st_error_set(ST_ERR_ARG, "st_render_backward: NULL argument");
-  gin g = {0, in->nrays, in->ray_start, in->t0, in->t1, in->sigma, {in->r, in->g, in->b}, in->med, in->far, 0.0};
+  gin g = GIN(0, in, 0.0);
   ggrad gr = {grads->d_sigma, {grads->d_r, grads->d_g, grads->d_b}, grads->d_med};
   return backward_gen(&g, NULL, d_rgb, prior, &gr, prior_loss, "st_render_backward");
 }
@@ -493,7 +531,7 @@ int st_render_backward(const st_render_input *in, const float *d_rgb, float prio
 int st_render_backward_ex_d(const st_render_input_d *in, const double *d_rgb, const st_render_prior *prior,
                             st_render_grads_d *grads, double *prior_loss) {
   if (!in || !grads) return st_error_set(ST_ERR_ARG, "st_render_backward_d: NULL argument");
-  gin g = {1, in->nrays, in->ray_start, in->t0, in->t1, in->sigma, {in->r, in->g, in->b}, in->med, in->far, 0.0};
+  gin g = GIN(1, in, 0.0);
   ggrad gr = {grads->d_sigma, {grads->d_r, grads->d_g, grads->d_b}, grads->d_med};
   return backward_gen(&g, d_rgb, NULL, prior, &gr, prior_loss, "st_render_backward_d");
 }
@@ -510,38 +548,16 @@ int st_render_backward_d(const st_render_input_d *in, const double *d_rgb, doubl
 /* One ray: the water-resolved render C_w and its medium gradient. */
 static double water_ray(const gin *in, size_t r, const void *target, double kappa, void *d_med, double scale) {
   int dbl = in->dbl;
-  int64_t s0 = in->ray_start[r], n = in->ray_start[r + 1] - s0;
   int64_t nr = (int64_t)in->nrays, ri = (int64_t)r;
   rmed m;
   load_med(in, r, &m);
-  double S = 0.0, prev = 0.0;
-  /* before the onset: direct^<, its d/d attn, backscatter sum^< and its d/d bs */
-  double dir[3] = {0, 0, 0}, ddir[3] = {0, 0, 0}, bs[3] = {0, 0, 0}, dbs[3] = {0, 0, 0};
-  int onset = 0;
-  for (int64_t i = 0; i < n; i++) {
-    int64_t k = s0 + i;
-    double a = ld(in->t0, k, dbl), b = ld(in->t1, k, dbl), sg = ld(in->sigma, k, dbl);
-    double tau = tau_of(sg, b - a);
-    if (-expm1(-(S + tau)) >= ST_CONTRAST_ONSET) {
-      onset = 1;
-      break;
-    }
-    double T = exp(-S), w = T * -expm1(-tau);
-    for (int c = 0; c < 3; c++) {
-      double col = ld(in->c[c], k, dbl), e = exp(-m.at[c] * a);
-      dir[c] += w * e * col;
-      ddir[c] += -a * w * e * col;
-      bs[c] += T * med_seg(m.bs[c], prev, b - prev);
-      dbs[c] += T * med_seg_dsb(m.bs[c], prev, b - prev);
-    }
-    S += tau;
-    prev = b;
-  }
-  if (!onset || !m.on) return 0.0;
-  double T = exp(-S), loss = 0.0;
+  ray_onset on;
+  onset_of(in, r, &m, &on);
+  if (!on.found || !m.on) return 0.0;
+  double loss = 0.0;
   for (int c = 0; c < 3; c++) {
-    double seg = med_seg(m.bs[c], prev, m.far - prev), dseg = med_seg_dsb(m.bs[c], prev, m.far - prev);
-    double Cw = dir[c] + m.cm[c] * (bs[c] + T * seg);
+    double seg = med_seg(m.bs[c], on.p, m.far - on.p), dseg = med_seg_dsb(m.bs[c], on.p, m.far - on.p);
+    double Cw = on.direct[c] + m.cm[c] * (on.bsum[c] + on.T * seg);
     double y = ld(target, c * nr + ri, dbl);
     /* relative error (RawNeRF's scale, differentiated through: C_w >= 0),
      * then Geman-McClure: rho(e) = e^2 / (e^2 + kappa^2) saturates on rays
@@ -551,9 +567,9 @@ static double water_ray(const gin *in, size_t r, const void *target, double kapp
     double g = scale * 2.0 * e * kappa * kappa / (q * q) * (y + 1e-3) / (den * den); /* dL/dCw */
     if (d_med) {
       int64_t icm = (ST_MED_CMED_R + c) * nr + ri, ibs = (ST_MED_BS_R + c) * nr + ri, iat = (ST_MED_ATTN_R + c) * nr + ri;
-      st(d_med, icm, ld(d_med, icm, dbl) + g * (bs[c] + T * seg), dbl);
-      st(d_med, ibs, ld(d_med, ibs, dbl) + g * m.cm[c] * (dbs[c] + T * dseg), dbl);
-      st(d_med, iat, ld(d_med, iat, dbl) + g * ddir[c], dbl);
+      st(d_med, icm, ld(d_med, icm, dbl) + g * (on.bsum[c] + on.T * seg), dbl);
+      st(d_med, ibs, ld(d_med, ibs, dbl) + g * m.cm[c] * (on.d_bsum_bs[c] + on.T * dseg), dbl);
+      st(d_med, iat, ld(d_med, iat, dbl) + g * on.d_direct_attn[c], dbl);
     }
   }
   return loss;
@@ -576,13 +592,13 @@ static int water_gen(const gin *in, const void *target, double weight, double ka
 int st_render_water_loss(const st_render_input *in, const float *target, double weight, double kappa, float *d_med,
                          double *loss) {
   if (!in || !target) return st_error_set(ST_ERR_ARG, "st_render_water_loss: NULL argument");
-  gin g = {0, in->nrays, in->ray_start, in->t0, in->t1, in->sigma, {in->r, in->g, in->b}, in->med, in->far, 0.0};
+  gin g = GIN(0, in, 0.0);
   return water_gen(&g, target, weight, kappa, d_med, loss, "st_render_water_loss");
 }
 
 int st_render_water_loss_d(const st_render_input_d *in, const double *target, double weight, double kappa,
                            double *d_med, double *loss) {
   if (!in || !target) return st_error_set(ST_ERR_ARG, "st_render_water_loss_d: NULL argument");
-  gin g = {1, in->nrays, in->ray_start, in->t0, in->t1, in->sigma, {in->r, in->g, in->b}, in->med, in->far, 0.0};
+  gin g = GIN(1, in, 0.0);
   return water_gen(&g, target, weight, kappa, d_med, loss, "st_render_water_loss_d");
 }
