@@ -122,7 +122,6 @@ struct st_trainer {
   int loss_kind;
   st_field *field;
   st_field_ws *ws;
-  size_t marched; /* samples of the last step's pre-pass (st_train_stats.prepass_samples) */
   st_occupancy *occ;
   st_march_config mcfg;
   st_rng rng[NRNG];
@@ -482,7 +481,7 @@ int st_trainer_step(st_trainer *t, st_train_stats *st) {
   st_ray_batch *rb = &t->batch;
   if ((rc = st_dataset_sample_batch(t->ds, &t->rng[RNG_BATCH], B, rb))) return rc;
   st_samples *s = &t->samples;
-  size_t nr;
+  size_t nr, marched = 0; /* samples through the pre-pass (st_train_stats.prepass_samples) */
   if (t->cfg.t_min > 0) {
     /* Early ray termination as in instant-ngp's training: rays are marched
      * in chunks, the density alone (no colour MLP, no activations kept) runs
@@ -494,7 +493,6 @@ int st_trainer_step(st_trainer *t, st_train_stats *st) {
      * render by < t_min while the budget goes to more rays. */
     s->nrays = s->nsamples = 0;
     size_t budget = (size_t)t->cfg.sample_budget, full = 0;
-    t->marched = 0;
     for (size_t r0 = 0; r0 < B && !full; r0 += MARCH_CHUNK) {
       size_t m = B - r0 < MARCH_CHUNK ? B - r0 : MARCH_CHUNK;
       st_samples *c = &t->chunk;
@@ -503,7 +501,7 @@ int st_trainer_step(st_trainer *t, st_train_stats *st) {
         return st_error_wrap(rc, "iteration %lld: ray marching", (long long)t->iteration + 1);
       if ((rc = ensure_pre_cap(t, c->nsamples))) return rc;
       const size_t E = st_field_enc_dim(t->field), ldc = c->nsamples;
-      t->marched += c->nsamples;
+      marched += c->nsamples;
       if ((rc = prepass_truncate(t->field, t->ws, c, t->enc_pre, t->sigma_pre, t->chunk_start, (float)t->cfg.t_min)))
         return rc;
       /* the longest prefix of this chunk that still fits */
@@ -515,7 +513,6 @@ int st_trainer_step(st_trainer *t, st_train_stats *st) {
     }
     nr = s->nrays;
   } else {
-    t->marched = 0;
     if ((rc = st_march_rays(t->occ, &t->mcfg, B, rb->ox, rb->oy, rb->oz, rb->dx, rb->dy, rb->dz, rb->near, rb->far,
                             &t->rng[RNG_MARCH], s)))
       return st_error_wrap(rc, "iteration %lld: ray marching", (long long)t->iteration + 1);
@@ -662,7 +659,7 @@ int st_trainer_step(st_trainer *t, st_train_stats *st) {
     st->elapsed_s = t->elapsed_before + now_s() - t->t_start;
     st->rays = nr;
     st->samples = ns;
-    st->prepass_samples = t->marched;
+    st->prepass_samples = marched;
     st->occ_fraction = st_occ_fraction(t->occ);
     st->medium_kind = t->medium_kind;
   }
