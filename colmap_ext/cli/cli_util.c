@@ -17,3 +17,9 @@ int st_cli_fail(const char *cmd) {
   fprintf(stderr, "seathru %s: error: %s\n", cmd, st_error_message());
   return 1;
 }
+
+int st_cli_check_water_contrast(const char *cmd, double v) {
+  if (v >= 0) return -1;
+  st_error_set(ST_ERR_ARG, "--min_water_contrast must be >= 0 (0 = off)");
+  return st_cli_fail(cmd) + 1;
+}

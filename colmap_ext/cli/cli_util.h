@@ -11,4 +11,15 @@ int st_cli_parse(int argc, char **argv, st_option *opts, size_t nopts, const cha
  * returns 1 (the exit code). */
 int st_cli_fail(const char *cmd);
 
+/* --min_water_contrast, the same option on render, depth, eval, export_mesh
+ * and export_points (field/st_render.h: rays below it render as water). */
+#define ST_CLI_OPT_WATER_CONTRAST(ptr)                                                                          \
+  {"min_water_contrast", ST_OPT_DOUBLE, (ptr), 0,                                                               \
+   "surfaces that change the render less than this (relative) against open water are water: no depth, no clean " \
+   "colour (0.05; 0 = off)",                                                                                    \
+   0}
+/* -1 when v is a valid --min_water_contrast (>= 0), else prints the error
+ * and returns the exit code for bad options (2). */
+int st_cli_check_water_contrast(const char *cmd, double v);
+
 #endif

@@ -109,9 +109,7 @@ int st_cmd_depth(int argc, char **argv) {
       {"num_threads", ST_OPT_INT, &num_threads, 0, "OpenMP threads (0 = all cores)", 0},
       {"opacity_threshold", ST_OPT_DOUBLE, &opacity_threshold, 0, "object opacity below which a pixel has no depth (0.5)", 0},
       {"confidence_kappa", ST_OPT_DOUBLE, &kappa, 0, "relative depth spread that halves the confidence (0.05)", 0},
-      {"min_water_contrast", ST_OPT_DOUBLE, &min_contrast, 0,
-       "surfaces that change the render less than this (relative) against open water are water: no depth (0.05; "
-       "0 = off)", 0},
+      ST_CLI_OPT_WATER_CONTRAST(&min_contrast),
       {"metric", ST_OPT_BOOL, &metric, 0, "D/depth/ maps in metres (needs W/sparse_gt/0) (0)", 0},
       {"quiet", ST_OPT_BOOL, &quiet, 0, "no progress output (0)", 0},
   };
@@ -119,9 +117,9 @@ int st_cmd_depth(int argc, char **argv) {
                          "Renders z-depth, normals and confidence of every registered image with a trained field into "
                          "a COLMAP dense workspace D (images/, sparse/, stereo/) and Sea-thru maps in D/depth/.");
   if (prc >= 0) return prc;
-  if (!(opacity_threshold > 0 && opacity_threshold < 1) || !(kappa > 0) || num_threads < 0 || !(min_contrast >= 0)) {
-    st_error_set(ST_ERR_ARG, "--opacity_threshold must be in (0,1), --confidence_kappa > 0, --num_threads >= 0, "
-                             "--min_water_contrast >= 0");
+  if ((prc = st_cli_check_water_contrast(cmd, min_contrast)) >= 0) return prc;
+  if (!(opacity_threshold > 0 && opacity_threshold < 1) || !(kappa > 0) || num_threads < 0) {
+    st_error_set(ST_ERR_ARG, "--opacity_threshold must be in (0,1), --confidence_kappa > 0, --num_threads >= 0");
     return st_cli_fail(cmd) + 1;
   }
   if (num_threads > 0) omp_set_num_threads((int)num_threads);

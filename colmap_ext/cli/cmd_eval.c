@@ -142,9 +142,7 @@ int st_cmd_eval(int argc, char **argv) {
       {"workspace_path", ST_OPT_STRING, &workspace, 1, "workspace W with the test images (and gt/ if simulated)", 0},
       {"test_image_list_path", ST_OPT_STRING, &test_list, 1, "test image names, one a line", 0},
       {"output_path", ST_OPT_STRING, &output, 0, "JSON report (default M/eval.json)", 0},
-      {"min_water_contrast", ST_OPT_DOUBLE, &min_contrast, 0,
-       "surfaces that change the render less than this (relative) against open water are water: no depth (0.05; "
-       "0 = off)", 0},
+      ST_CLI_OPT_WATER_CONTRAST(&min_contrast),
       {"input_path", ST_OPT_STRING, &input_path, 0, "cameras of the test views (default M/sparse)", 0},
       {"image_path", ST_OPT_STRING, &image_path, 0, "images (default W/images)", 0},
       {"linear_image_path", ST_OPT_STRING, &linear_path, 0,
@@ -157,10 +155,7 @@ int st_cmd_eval(int argc, char **argv) {
                          "PSNR and SSIM (11x11 Gaussian, sigma 1.5) on the test views in the input encoding; with "
                          "W/gt/STEM.{clean,depth}.exr also clean PSNR and depth AbsRel/RMSE (metres via W/sparse_gt/0).");
   if (prc >= 0) return prc;
-  if (!(min_contrast >= 0)) {
-    st_error_set(ST_ERR_ARG, "--min_water_contrast must be >= 0 (0 = off)");
-    return st_cli_fail(cmd) + 1;
-  }
+  if ((prc = st_cli_check_water_contrast(cmd, min_contrast)) >= 0) return prc;
   if (num_threads > 0) omp_set_num_threads((int)num_threads);
   st_encoding enc;
   if (st_encoding_parse(encoding, &enc)) {

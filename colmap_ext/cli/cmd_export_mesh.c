@@ -39,9 +39,7 @@ int st_cmd_export_mesh(int argc, char **argv) {
   double min_contrast = ST_MIN_WATER_CONTRAST_DEFAULT;
   st_option opts[] = {
       {"model_path", ST_OPT_STRING, &model_path, 1, "trained model directory M (field.ckpt, sparse/)", 0},
-      {"min_water_contrast", ST_OPT_DOUBLE, &min_contrast, 0,
-       "view pixels whose surface changes the render less than this against open water carry no depth "
-       "(0.05; 0 = off)", 0},
+      ST_CLI_OPT_WATER_CONTRAST(&min_contrast),
       {"output_path", ST_OPT_STRING, &output, 1, "mesh file: .obj (+ .mtl + .png texture), .ply, .off, .stl", 0},
       {"input_path", ST_OPT_STRING, &input_path, 0, "COLMAP model with the training cameras (default M/sparse)", 0},
       {"test_image_list_path", ST_OPT_STRING, &test_list, 0, "image names to leave out of the colour views", 0},
@@ -69,10 +67,7 @@ int st_cmd_export_mesh(int argc, char **argv) {
                          "region the cameras saw), colours it with the clean (medium-free) renders of the training "
                          "views and writes it in COLMAP's frame (or T x + offset).");
   if (prc >= 0) return prc;
-  if (!(min_contrast >= 0)) {
-    st_error_set(ST_ERR_ARG, "--min_water_contrast must be >= 0 (0 = off)");
-    return st_cli_fail(cmd) + 1;
-  }
+  if ((prc = st_cli_check_water_contrast(cmd, min_contrast)) >= 0) return prc;
   const char *ext = ext_of(output);
   char lext[8] = {0};
   for (size_t i = 0; i < 7 && ext[i]; i++) lext[i] = (char)tolower((unsigned char)ext[i]);

@@ -90,9 +90,7 @@ int st_cmd_render(int argc, char **argv) {
       {"output_path", ST_OPT_STRING, &output, 1, "directory for the renders", 0},
       {"input_path", ST_OPT_STRING, &input_path, 0, "COLMAP model with the cameras to render (default M/sparse)", 0},
       {"image_list_path", ST_OPT_STRING, &list_path, 0, "render only these image names (one a line)", 0},
-      {"min_water_contrast", ST_OPT_DOUBLE, &min_contrast, 0,
-       "surfaces that change the render less than this (relative) against open water are water: no depth (0.05; "
-       "0 = off)", 0},
+      ST_CLI_OPT_WATER_CONTRAST(&min_contrast),
       {"medium_path", ST_OPT_STRING, &medium_path, 0, "medium.json: constant water that replaces the fitted one", 0},
       {"num_threads", ST_OPT_INT, &num_threads, 0, "OpenMP threads (0 = all cores)", 0},
       {"quiet", ST_OPT_BOOL, &quiet, 0, "no progress output (0)", 0},
@@ -102,10 +100,7 @@ int st_cmd_render(int argc, char **argv) {
                          "Writes STEM.{medium,clean,backscatter,direct}.exr (linear), STEM.depth.exr (z-depth, COLMAP "
                          "units, 0 = no surface) and STEM.{medium,clean}.png previews.");
   if (prc >= 0) return prc;
-  if (!(min_contrast >= 0)) {
-    st_error_set(ST_ERR_ARG, "--min_water_contrast must be >= 0 (0 = off)");
-    return st_cli_fail(cmd) + 1;
-  }
+  if ((prc = st_cli_check_water_contrast(cmd, min_contrast)) >= 0) return prc;
   if (num_threads > 0) omp_set_num_threads((int)num_threads);
   int want_tiff = 0, want_png16 = 0;
   {
