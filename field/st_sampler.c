@@ -661,6 +661,16 @@ int st_march_rays(const st_occupancy *o, const st_march_config *c, size_t nrays,
   return ST_OK;
 }
 
+int st_samples_reserve(st_samples *s, size_t nrays, size_t nsamples) {
+  if (s->cap_rays < nrays + 1) {
+    if (grow((void **)&s->ray_start, sizeof *s->ray_start, nrays + 1))
+      return st_error_set(ST_ERR_NOMEM, "samples: out of memory for %zu rays", nrays);
+    s->cap_rays = nrays + 1;
+  }
+  if (reserve_samples(s, nsamples)) return st_error_set(ST_ERR_NOMEM, "samples: out of memory for %zu samples", nsamples);
+  return ST_OK;
+}
+
 int st_samples_append(st_samples *dst, const st_samples *src, size_t nrays, uint32_t ray_offset) {
   if (nrays > src->nrays) return st_error_set(ST_ERR_ARG, "samples append: %zu rays of %zu", nrays, src->nrays);
   size_t add = (size_t)(src->ray_start[nrays] - src->ray_start[0]);

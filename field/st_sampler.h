@@ -119,6 +119,10 @@ int st_march_rays(const st_occupancy *o, const st_march_config *c, size_t nrays,
  * keeping `sigma` aligned. */
 void st_samples_truncate(st_samples *s, float *sigma, float t_min);
 
+/* Grows s's buffers to hold nrays rays and nsamples samples (contents kept;
+ * nrays / nsamples unchanged), for writers other than the marcher. */
+int st_samples_reserve(st_samples *s, size_t nrays, size_t nsamples);
+
 /* Appends the first nrays rays of src to dst, adding ray_offset to their ray
  * indices (the trainer's chunked march). */
 int st_samples_append(st_samples *dst, const st_samples *src, size_t nrays, uint32_t ray_offset);

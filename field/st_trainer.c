@@ -4,11 +4,15 @@
 #define ST_AUTO_MIN_ITERATIONS 500
 /* rays marched per early-termination chunk (st_trainer_step) */
 #define MARCH_CHUNK ((size_t)256)
+/* rays per staged pre-pass call (st_prepass_cut): long rounds for the
+ * density, few rays marched past a full sample budget */
+#define STAGE_CHUNK ((size_t)256)
 
 #include "core/st_error.h"
 #include "core/st_fs.h"
 #include "field/st_depth.h"
 #include "field/st_loss.h"
+#include "field/st_prepass.h"
 #include "field/st_render.h"
 
 #include <math.h>
@@ -79,6 +83,7 @@ void st_train_config_default(st_train_config *c) {
   c->occ_decay = 0.95f;
   c->occ_threshold = 0.01f;
   c->t_min = 1e-4;
+  c->prepass_stage = ST_PREPASS_STAGE;
   c->checkpoint_every = 1000;
   c->log_every = 100;
   c->progress = 1;
@@ -139,6 +144,7 @@ struct st_trainer {
    * once for the pre-pass, reused by the forward */
   float *enc_pre, *enc_keep;
   int64_t chunk_start[MARCH_CHUNK + 1]; /* the chunk's ray_start before truncation */
+  st_prepass *pre;                      /* staged pre-pass (cfg.prepass_stage > 0) */
   /* per-iteration buffers */
   float *sdx, *sdy, *sdz;               /* per-sample directions (view-dependent colour) */
   float *sigma, *r, *g, *b;             /* per sample */
@@ -169,6 +175,7 @@ void st_trainer_free(st_trainer *t) {
   st_ray_batch_free(&t->batch);
   st_samples_free(&t->samples);
   st_samples_free(&t->chunk);
+  st_prepass_free(t->pre);
   float *bufs[] = {t->sdx, t->sdy, t->sdz, t->sigma, t->r, t->g, t->b, t->d_sigma, t->d_r, t->d_g, t->d_b,
                    t->med, t->d_med, t->pred, t->target, t->d_pred};
   for (size_t i = 0; i < sizeof bufs / sizeof bufs[0]; i++) free(bufs[i]);
@@ -424,6 +431,7 @@ int st_trainer_create(st_trainer **out, const st_dataset *ds, const st_train_con
     goto fail;
   if ((rc = ensure_sample_cap(t, (size_t)t->cfg.sample_budget))) goto fail;
   if ((rc = alloc_encodings(t))) goto fail;
+  if (t->cfg.t_min > 0 && t->cfg.prepass_stage > 0 && (rc = st_prepass_create(&t->pre))) goto fail;
   if ((rc = compute_visibility(t))) goto fail;
   if ((rc = seed_density(t))) goto fail;
   t->t_start = now_s();
@@ -482,7 +490,33 @@ int st_trainer_step(st_trainer *t, st_train_stats *st) {
   if ((rc = st_dataset_sample_batch(t->ds, &t->rng[RNG_BATCH], B, rb))) return rc;
   st_samples *s = &t->samples;
   size_t nr, marched = 0; /* samples through the pre-pass (st_train_stats.prepass_samples) */
-  if (t->cfg.t_min > 0) {
+  if (t->cfg.t_min > 0 && t->pre) {
+    /* Staged early termination (st_prepass.h): each chunk is marched in
+     * rounds of a few samples a ray, the density runs on each round, and
+     * only rays still transparent go on; the kept samples come back with
+     * their features.  Chunks are appended until the sample budget is full,
+     * as below. */
+    s->nrays = s->nsamples = 0;
+    size_t budget = (size_t)t->cfg.sample_budget, full = 0;
+    for (size_t r0 = 0; r0 < B && !full; r0 += STAGE_CHUNK) {
+      size_t m = B - r0 < STAGE_CHUNK ? B - r0 : STAGE_CHUNK, mk = 0;
+      st_samples *c = &t->chunk;
+      if ((rc = st_prepass_march(t->pre, t->field, t->ws, t->occ, &t->mcfg, t->cfg.prepass_stage, m, rb->ox + r0,
+                                 rb->oy + r0, rb->oz + r0, rb->dx + r0, rb->dy + r0, rb->dz + r0, rb->near + r0,
+                                 rb->far + r0, (float)t->cfg.t_min, &t->rng[RNG_MARCH], c, &mk)))
+        return st_error_wrap(rc, "iteration %lld: ray marching", (long long)t->iteration + 1);
+      marched += mk;
+      size_t take = c->nrays;
+      while (take > 0 && s->nsamples + (size_t)c->ray_start[take] > budget) take--;
+      if (take < c->nrays) full = 1;
+      const float *F = st_prepass_features(t->pre);
+      const size_t E = st_field_enc_dim(t->field), len = (size_t)c->ray_start[take];
+      for (size_t e = 0; e < E; e++)
+        memcpy(t->enc_keep + e * budget + s->nsamples, F + e * c->nsamples, len * sizeof(float));
+      if ((rc = st_samples_append(s, c, take, (uint32_t)r0))) return rc;
+    }
+    nr = s->nrays;
+  } else if (t->cfg.t_min > 0) {
     /* Early ray termination as in instant-ngp's training: rays are marched
      * in chunks, the density alone (no colour MLP, no activations kept) runs
      * on each chunk's samples, each ray is cut where its object
@@ -1018,8 +1052,8 @@ int st_render_view(const st_field *f, const st_occupancy *occ, const st_dataset_
   st_ray_batch_init(&rb);
   st_samples s;
   st_samples_init(&s);
-  float *buf = NULL, *sd = NULL, *encm = NULL;
-  int64_t *start0 = NULL;
+  float *buf = NULL, *sd = NULL;
+  st_prepass *pre = NULL;
   int rc = ST_OK;
   if (!out->rgb || !out->clean || !out->direct || !out->backscatter || !out->depth || !out->opacity ||
       !out->spread || !out->contrast) {
@@ -1029,13 +1063,9 @@ int st_render_view(const st_field *f, const st_occupancy *occ, const st_dataset_
   if ((rc = st_field_ws_create(&ws, f, cap_samples, tile))) goto done;
   /* per-tile scratch: sigma r g b (cap_samples each), med [NCH][tile], outputs */
   size_t nbuf = 4 * cap_samples + ST_MED_NCH * tile + 4 * 3 * tile + 4 * tile;
-  /* each sample is encoded once: features of the marched samples ([E][ns]),
-   * and the rays' sample offsets before the early-termination cut */
-  const size_t E = st_field_enc_dim(f);
   buf = malloc(nbuf * sizeof(float));
-  encm = malloc(E * cap_samples * sizeof *encm);
-  start0 = malloc((tile + 1) * sizeof *start0);
-  if (!buf || !encm || !start0) {
+  if (vc->t_min > 0 && (rc = st_prepass_create(&pre))) goto done;
+  if (!buf) {
     rc = st_error_set(ST_ERR_NOMEM, "render %s: out of memory", im->name);
     goto done;
   }
@@ -1053,8 +1083,14 @@ int st_render_view(const st_field *f, const st_occupancy *occ, const st_dataset_
   while (pix < npx) {
     if (n > npx - pix) n = npx - pix;
     if ((rc = st_rays_for_view(cam, im, norm, pix, n, near, far, &rb))) goto done;
-    if ((rc = st_march_rays(occ, &mc, n, rb.ox, rb.oy, rb.oz, rb.dx, rb.dy, rb.dz, rb.near, rb.far, &rng, &s)))
-      goto done;
+    /* early ray termination (st_prepass.h): nothing behind T < t_min is
+     * marched or evaluated; the kept samples come with their features */
+    if (pre)
+      rc = st_prepass_march(pre, f, ws, occ, &mc, ST_PREPASS_STAGE, n, rb.ox, rb.oy, rb.oz, rb.dx, rb.dy, rb.dz,
+                            rb.near, rb.far, vc->t_min, &rng, &s, NULL);
+    else
+      rc = st_march_rays(occ, &mc, n, rb.ox, rb.oy, rb.oz, rb.dx, rb.dy, rb.dz, rb.near, rb.far, &rng, &s);
+    if (rc) goto done;
     if (s.nsamples > cap_samples) {
       if (n == 1) {
         rc = st_error_set(ST_ERR_STATE, "render %s: one ray has %zu samples (> %zu)", im->name, s.nsamples,
@@ -1066,18 +1102,8 @@ int st_render_view(const st_field *f, const st_occupancy *occ, const st_dataset_
     }
     /* a ray whose distortion cannot be inverted has d = 0: no samples */
     size_t ns = s.nsamples;
-    if (ns) {
-      /* early ray termination: nothing behind T < t_min is evaluated again */
-      size_t ns0 = ns;
-      if ((rc = prepass_truncate(f, ws, &s, encm, sig, start0, vc->t_min))) goto done;
-      ns = s.nsamples;
-      float *enc = st_field_ws_encoding(ws, ns);
-      if (!enc) {
-        rc = st_error_set(ST_ERR_STATE, "render %s: %zu samples exceed the workspace", im->name, ns);
-        goto done;
-      }
-      copy_kept_features(E, n, start0, s.ray_start, encm, ns0, enc, ns, 0);
-    }
+    if (ns && pre) /* ws holds cap_samples >= ns */
+      memcpy(st_field_ws_encoding(ws, ns), st_prepass_features(pre), st_field_enc_dim(f) * ns * sizeof(float));
     if (ns && view_dep) {
       float *nsd = realloc(sd, 3 * ns * sizeof(float));
       if (!nsd) {
@@ -1090,9 +1116,9 @@ int st_render_view(const st_field *f, const st_occupancy *occ, const st_dataset_
         sd[i] = rb.dx[ri], sd[ns + i] = rb.dy[ri], sd[2 * ns + i] = rb.dz[ri];
       }
     }
-    if (ns && (rc = st_field_forward_encoded(f, ws, ns, s.gx, s.gy, s.gz, view_dep ? sd : NULL,
-                                             view_dep ? sd + ns : NULL, view_dep ? sd + 2 * ns : NULL, sig, cr, cg,
-                                             cb)))
+    if (ns && (rc = (pre ? st_field_forward_encoded : st_field_forward)(f, ws, ns, s.gx, s.gy, s.gz,
+                                                                        view_dep ? sd : NULL, view_dep ? sd + ns : NULL,
+                                                                        view_dep ? sd + 2 * ns : NULL, sig, cr, cg, cb)))
       goto done;
     if (has_med) {
       if (vc->medium_const)
@@ -1141,8 +1167,7 @@ int st_render_view(const st_field *f, const st_occupancy *occ, const st_dataset_
 done:
   free(sd);
   free(buf);
-  free(encm);
-  free(start0);
+  st_prepass_free(pre);
   st_samples_free(&s);
   st_ray_batch_free(&rb);
   st_field_ws_free(ws);

@@ -106,7 +106,7 @@ int st_cmd_train(int argc, char **argv) {
   double density_bias = NAN, medium_sigma = -1, object_radius = 0, t_min = -1, max_pixel_mb = 0;
   const char *pixel_cache = NULL;
   int64_t max_iter = -1, num_threads = 0, seed = 0, batch = -1, ckpt_every = -1, log_every = -1, stop_at = 0;
-  int64_t occ_res = -1, hash_log2 = -1;
+  int64_t occ_res = -1, hash_log2 = -1, auto_decide = 0, prepass_stage = -1;
   int resume = 0, quiet = 0, view_dep = 0, refine_poses = 0;
   st_option opts[] = {
       {"workspace_path", ST_OPT_STRING, &workspace, 0, "COLMAP workspace W (images/, sparse/0)", 0},
@@ -118,6 +118,8 @@ int st_cmd_train(int argc, char **argv) {
       {"max_time_s", ST_OPT_DOUBLE, &max_time, 0, "stop after this many seconds (0 = no limit)", 0},
       {"max_iterations", ST_OPT_INT, &max_iter, 0, "iterations (20000); the lr schedule spans them", 0},
       {"medium", ST_OPT_STRING, &medium, 0, "auto | none | 1 | 3 | 6 (auto)", 0},
+      {"auto_decide_iteration", ST_OPT_INT, &auto_decide, 0,
+       "medium auto: decide at this iteration (0: a quarter of the run, docs/training.md)", 0},
       {"loss", ST_OPT_STRING, &loss, 0, "auto | rawnerf | mse | mse_srgb (auto)", 0},
       {"num_threads", ST_OPT_INT, &num_threads, 0, "OpenMP threads (0 = all cores)", 0},
       {"max_pixel_memory_mb", ST_OPT_DOUBLE, &max_pixel_mb, 0,
@@ -143,6 +145,10 @@ int st_cmd_train(int argc, char **argv) {
        "2 in air, 1.5 in water)",
        0},
       {"t_min", ST_OPT_DOUBLE, &t_min, 0, "early ray termination transmittance in training (1e-4; 0: off)", 0},
+      {"prepass_stage", ST_OPT_INT, &prepass_stage, 0,
+       "early termination: samples a ray per density round before the full field (16; 0: march every ray to its far "
+       "bound first)",
+       0},
       {"dt_min", ST_OPT_DOUBLE, &dt_min, 0, "smallest march step, normalised units (0.0034)", 0},
       {"hash_table_log2", ST_OPT_INT, &hash_log2, 0, "log2 of the hash table rows per level (19)", 0},
       {"density_bias_init", ST_OPT_DOUBLE, &density_bias, 0,
@@ -179,10 +185,10 @@ int st_cmd_train(int argc, char **argv) {
     st_error_set(ST_ERR_ARG, "--image_encoding: '%s' is not auto|srgb|linear", encoding);
     return st_cli_fail(cmd) + 1;
   }
-  if (max_iter == 0 || max_iter < -1 || batch == 0 || batch < -1 || max_time < 0 || num_threads < 0 ||
+  if (max_iter == 0 || max_iter < -1 || batch == 0 || batch < -1 || max_time < 0 || num_threads < 0 || auto_decide < 0 || prepass_stage < -1 ||
       !(max_pixel_mb >= 0 && max_pixel_mb < 1e12) || !(water_weight >= 0)) {
     st_error_set(ST_ERR_ARG, "--max_iterations, --batch_rays must be positive; --max_time_s, --num_threads, "
-                             "--max_pixel_memory_mb, --water_weight >= 0");
+                             "--auto_decide_iteration, --prepass_stage, --max_pixel_memory_mb, --water_weight >= 0");
     return st_cli_fail(cmd) + 1;
   }
   if (!workspace && (!image_path && !linear_path)) {
@@ -197,6 +203,8 @@ int st_cmd_train(int argc, char **argv) {
   if (end_prior_weight >= 0) tc.end_prior_weight = end_prior_weight;
   if (water_weight > 0) tc.water_weight = water_weight;
   if (seed_iterations >= 0) tc.seed_iterations = seed_iterations;
+  if (auto_decide > 0) tc.auto_decide_iteration = auto_decide;
+  if (prepass_stage >= 0) tc.prepass_stage = (int)prepass_stage;
   if (ckpt_every >= 0) tc.checkpoint_every = ckpt_every;
   if (log_every > 0) tc.log_every = log_every;
   if (occ_res > 0) tc.occ_resolution = (int)occ_res;
