@@ -1,7 +1,10 @@
 #include "field/st_trainer.h"
 
-/* Iterations the medium is fitted before `--medium auto` may decide. */
-#define ST_AUTO_MIN_ITERATIONS 500
+/* Iterations the medium is fitted before `--medium auto` may decide under a
+ * time budget: by 80 the simulated scenes' medium has left its init (equal
+ * channels, read as fog) - water's B_inf within 3% of the truth, air's at
+ * 1e-5 (session 6) - so 100 leaves short budgets a decision. */
+#define ST_AUTO_MIN_ITERATIONS 100
 /* rays marched per early-termination chunk (st_trainer_step) */
 #define MARCH_CHUNK ((size_t)256)
 /* rays per staged pre-pass call (st_prepass_cut): long rounds for the
@@ -741,12 +744,17 @@ int st_trainer_medium_summary(st_trainer *t, st_medium_summary *s) {
 
 /* Rule (docs/training.md): with the scene in [-1,1]^3, a coefficient below
  * 0.02 per normalised unit attenuates by < 4% over the scene: negligible.
+ * No backscatter light (B_inf below 0.005 in every channel, linear) is air
+ * too: the medium can then only dim the objects, which their colours can
+ * take over.  In air the fit drives B_inf to ~1e-5 within 80 iterations
+ * while beta_D still fakes an attenuation of 0.2-0.5 per unit; in water and
+ * fog B_inf is 0.05-0.6 by then (session 6, docs/training.md).
  * Channels "agree" within 15% of the larger value (plus 0.01 absolute). */
 int st_medium_choose(const st_medium_summary *s) {
-  const double neg = 0.02, rel = 0.15, abs_tol = 0.01;
-  double mx = 0;
-  for (int k = 0; k < 3; k++) mx = fmax(mx, fmax(s->beta_D[k], s->beta_B[k]));
-  if (mx < neg) return ST_MEDIUM_NONE;
+  const double neg = 0.02, rel = 0.15, abs_tol = 0.01, dark = 0.005;
+  double mx = 0, bmax = 0;
+  for (int k = 0; k < 3; k++) mx = fmax(mx, fmax(s->beta_D[k], s->beta_B[k])), bmax = fmax(bmax, s->B_inf[k]);
+  if (mx < neg || bmax < dark) return ST_MEDIUM_NONE;
 #define ST_CLOSE(a, b) (fabs((a) - (b)) <= rel * fmax(fabs(a), fabs(b)) + abs_tol)
   int tied = 1;
   for (int k = 0; k < 3; k++) tied &= ST_CLOSE(s->beta_D[k], s->beta_B[k]);

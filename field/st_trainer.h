@@ -60,7 +60,7 @@ typedef struct {
   double object_radius;     /* 0: auto (2 = all contracted space in air, 1.5 in water); contracted |x|_inf where object cells may be */
   double t_min;             /* 1e-4: early ray termination in training (density pre-pass), 0: off */
   int prepass_stage;        /* 16: samples a ray per round of the staged pre-pass (st_prepass.h); 0: march to far, then cut */
-  int64_t auto_decide_iteration; /* medium auto: decision point, 0: max_iterations / 4 (or a quarter of max_time_s, after >= 500 iterations) */
+  int64_t auto_decide_iteration; /* medium auto: decision point, 0: max_iterations / 4 (or a quarter of max_time_s, after >= 100 iterations) */
   int64_t checkpoint_every; /* 1000 (and at the end) */
   int64_t log_every;        /* 100 (plain log lines when stderr is not a terminal) */
   int progress;             /* 1: progress on stderr, 0: silent */

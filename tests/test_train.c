@@ -332,8 +332,14 @@ ST_TEST(train_lr_schedule_and_medium_rule) {
   st_medium_summary m;
   memset(&m, 0, sizeof m);
   CHECK(st_medium_choose(&m) == ST_MEDIUM_NONE);
-  double bd[3] = {1.3, 1.2, 0.9}, bb[3] = {0.95, 0.85, 0.7};
+  double bd[3] = {1.3, 1.2, 0.9}, bb[3] = {0.95, 0.85, 0.7}, bi[3] = {0.05, 0.18, 0.3};
   memcpy(m.beta_D, bd, sizeof bd), memcpy(m.beta_B, bb, sizeof bb);
+  /* attenuation without backscatter light: air (what the fit does there) */
+  for (int k = 0; k < 3; k++) m.B_inf[k] = 2e-5;
+  CHECK(st_medium_choose(&m) == ST_MEDIUM_NONE);
+  m.B_inf[2] = 0.006;
+  CHECK(st_medium_choose(&m) == ST_MEDIUM_6);
+  memcpy(m.B_inf, bi, sizeof bi);
   CHECK(st_medium_choose(&m) == ST_MEDIUM_6);
   memcpy(m.beta_B, bd, sizeof bd);
   CHECK(st_medium_choose(&m) == ST_MEDIUM_3);
