@@ -1161,7 +1161,10 @@ int st_render_view(const st_field *f, const st_occupancy *occ, const st_dataset_
       out->spread[p] = (float)(sp * zf);
     }
     pix += n;
-    n = tile;
+    /* the tile only grows back while twice as many rays would still fit: a
+     * split repeats the tile's pre-pass, so transparent rays (a young field,
+     * a view into open air) must not split every tile again */
+    if (n < tile && 2 * s.nsamples <= cap_samples) n = 2 * n < tile ? 2 * n : tile;
     if (vc->progress) {
       int pct = (int)(100.0 * (double)pix / (double)npx);
       if (pct != last_pct && isatty(fileno(stderr))) {
