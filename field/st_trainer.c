@@ -5,11 +5,9 @@
  * channels, read as fog) - water's B_inf within 3% of the truth, air's at
  * 1e-5 (session 6) - so 100 leaves short budgets a decision. */
 #define ST_AUTO_MIN_ITERATIONS 100
-/* rays marched per early-termination chunk (st_trainer_step) */
+/* rays marched per early-termination chunk (st_trainer_step): few rays
+ * marched past a full sample budget (1024 doubled the young field's pre-pass) */
 #define MARCH_CHUNK ((size_t)256)
-/* rays per staged pre-pass call (st_prepass_cut): long rounds for the
- * density, few rays marched past a full sample budget */
-#define STAGE_CHUNK ((size_t)256)
 
 #include "core/st_error.h"
 #include "core/st_fs.h"
@@ -501,8 +499,8 @@ int st_trainer_step(st_trainer *t, st_train_stats *st) {
      * as below. */
     s->nrays = s->nsamples = 0;
     size_t budget = (size_t)t->cfg.sample_budget, full = 0;
-    for (size_t r0 = 0; r0 < B && !full; r0 += STAGE_CHUNK) {
-      size_t m = B - r0 < STAGE_CHUNK ? B - r0 : STAGE_CHUNK, mk = 0;
+    for (size_t r0 = 0; r0 < B && !full; r0 += MARCH_CHUNK) {
+      size_t m = B - r0 < MARCH_CHUNK ? B - r0 : MARCH_CHUNK, mk = 0;
       st_samples *c = &t->chunk;
       if ((rc = st_prepass_march(t->pre, t->field, t->ws, t->occ, &t->mcfg, t->cfg.prepass_stage, m, rb->ox + r0,
                                  rb->oy + r0, rb->oz + r0, rb->dx + r0, rb->dy + r0, rb->dz + r0, rb->near + r0,
