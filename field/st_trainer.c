@@ -103,10 +103,13 @@ double st_train_lr_progress(const st_train_config *c, int64_t step, double progr
   double lr = exp(log(c->lr_init) * (1.0 - p) + log(c->lr_final) * p);
   /* a short run keeps most of its steps: the warm-up is at most 1/8 of it */
   int64_t warm = c->lr_warmup < c->max_iterations / 8 ? c->lr_warmup : c->max_iterations / 8;
-  if (warm > 0 && step < warm) {
+  /* ... and at most 1/8 of the progress: under a time budget the decay runs
+   * on the clock, and a 120 s run on one core (~100 iterations) spent its
+   * whole length in a 100-step warm-up under the decay, never above 7e-4 */
+  double w = warm > 0 ? fmax((double)step / (double)warm, 8.0 * p) : 1.0;
+  if (w < 1.0) {
     /* multinerf's delayed start: from 1% of the rate up to it along a
      * quarter sine, so the early hash-grid updates cannot overshoot */
-    double w = (double)step / (double)warm;
     lr *= 0.01 + 0.99 * sin(0.5 * M_PI * w);
   }
   return lr;
@@ -953,11 +956,19 @@ static void fmt_eta(char *buf, size_t cap, double s) {
     snprintf(buf, cap, "%dm%02ds", t / 60, t % 60);
 }
 
+static void log_row(FILE *csv, const st_train_stats *st) {
+  fprintf(csv, "%lld,%.3f,%.8g,%.4f,%.6g,%zu,%zu,%.5f,%s,%zu\n", (long long)st->iteration, st->elapsed_s, st->loss,
+          st->psnr, st->lr, st->rays, st->samples, st->occ_fraction, st_medium_kind_name(st->medium_kind),
+          st->prepass_samples);
+  fflush(csv);
+}
+
 int st_trainer_run(st_trainer *t, const char *ckpt_path, FILE *csv, st_train_stats *out) {
   const st_train_config *c = &t->cfg;
   int tty = c->progress && isatty(fileno(stderr));
   st_train_stats st;
   memset(&st, 0, sizeof st);
+  int64_t logged = -1; /* iteration of the last CSV row */
   int rc = ST_OK;
   double last_print = 0, rays_window = 0, t_window = now_s();
   double rate = 0;
@@ -982,12 +993,7 @@ int st_trainer_run(st_trainer *t, const char *ckpt_path, FILE *csv, st_train_sta
       t_window = now;
     }
     int log_it = c->log_every > 0 && (t->iteration % c->log_every == 0 || t->iteration == end);
-    if (csv && log_it) {
-      fprintf(csv, "%lld,%.3f,%.8g,%.4f,%.6g,%zu,%zu,%.5f,%s,%zu\n", (long long)st.iteration, st.elapsed_s, st.loss,
-              st.psnr, st.lr, st.rays, st.samples, st.occ_fraction, st_medium_kind_name(st.medium_kind),
-              st.prepass_samples);
-      fflush(csv);
-    }
+    if (csv && log_it) log_row(csv, &st), logged = st.iteration;
     if (c->progress) {
       double r = rate > 0 ? rate : (st.elapsed_s > 0 ? (double)st.rays * (double)st.iteration / st.elapsed_s : 0);
       double per_it = st.elapsed_s / (double)(st.iteration > 0 ? st.iteration : 1);
@@ -1011,6 +1017,9 @@ int st_trainer_run(st_trainer *t, const char *ckpt_path, FILE *csv, st_train_sta
     }
   }
   if (tty) fputc('\n', stderr);
+  /* a run stopped by its time budget ends between log periods: its last
+   * iteration gets a row too (the benchmark reads iterations from it) */
+  if (csv && !rc && c->log_every > 0 && st.iteration > 0 && logged != st.iteration) log_row(csv, &st);
   if (!rc && ckpt_path) rc = st_trainer_save(t, ckpt_path);
   if (out) *out = st;
   return rc;

@@ -329,6 +329,15 @@ ST_TEST(train_lr_schedule_and_medium_rule) {
   /* progress from the wall clock: half-way in time is half-way in the decay */
   CHECK_CLOSE(st_train_lr_progress(&c, 2000, 0.5), 1e-3, 1e-9, 0);
   CHECK_CLOSE(st_train_lr_progress(&c, 2000, 1.5), 1e-4, 1e-9, 0);
+  /* a time budget ends the warm-up at 1/8 of it, whatever the step count */
+  c.max_iterations = 20000;
+  c.lr_warmup = 100;
+  double base = exp(log(1e-2) * (1 - 0.0625) + log(1e-4) * 0.0625);
+  CHECK_CLOSE(st_train_lr_progress(&c, 10, 0.0625), base * (0.01 + 0.99 * sin(0.25 * M_PI)), 1e-9, 0);
+  CHECK_CLOSE(st_train_lr_progress(&c, 17, 0.125), exp(log(1e-2) * 0.875 + log(1e-4) * 0.125), 1e-9, 0);
+  CHECK_CLOSE(st_train_lr_progress(&c, 17, 1.0), 1e-4, 1e-9, 0);
+  c.max_iterations = 10000;
+  c.lr_warmup = 512;
   st_medium_summary m;
   memset(&m, 0, sizeof m);
   CHECK(st_medium_choose(&m) == ST_MEDIUM_NONE);
