@@ -39,23 +39,45 @@ static void free_rays(rays_t *r) {
   free(r->ox), free(r->oy), free(r->oz), free(r->dx), free(r->dy), free(r->dz), free(r->near), free(r->far);
 }
 
-/* One density level: the staged march (jitter off) against the reference's
- * kept samples, their densities and features. */
-static void check_level(float bias, int expect_cuts, double *ratio) {
+/* A random field (log density bias `bias`), its workspace, a fully occupied
+ * grid (a fresh one is, until updated) and a pre-pass. */
+typedef struct {
+  st_field *f;
+  st_field_ws *ws;
+  st_occupancy *o;
+  st_prepass *p;
+} fixture_t;
+
+static int fixture_open(fixture_t *x, float bias) {
+  memset(x, 0, sizeof *x);
   st_field_config fc;
   st_field_config_default(&fc);
   fc.log2_table_size = 14;
   fc.seed = 5;
   fc.density_bias_init = bias;
-  st_field *f = NULL;
-  st_field_ws *ws = NULL;
-  st_occupancy *o = NULL;
-  st_prepass *p = NULL;
-  CHECK_OK(st_field_create(&f, &fc));
-  CHECK_OK(st_field_ws_create(&ws, f, 1 << 16, 1024));
-  CHECK_OK(st_occ_create(&o, 32)); /* fully occupied until updated */
-  CHECK_OK(st_prepass_create(&p));
-  if (!f || !ws || !o || !p) return;
+  CHECK_OK(st_field_create(&x->f, &fc));
+  if (x->f) CHECK_OK(st_field_ws_create(&x->ws, x->f, 1 << 16, 1024));
+  CHECK_OK(st_occ_create(&x->o, 32));
+  CHECK_OK(st_prepass_create(&x->p));
+  return x->f && x->ws && x->o && x->p;
+}
+
+static void fixture_close(fixture_t *x) {
+  st_prepass_free(x->p);
+  st_occ_free(x->o);
+  st_field_ws_free(x->ws);
+  st_field_free(x->f);
+}
+
+/* One density level: the staged march (jitter off) against the reference's
+ * kept samples, their densities and features. */
+static void check_level(float bias, int expect_cuts, double *ratio) {
+  fixture_t x;
+  if (!fixture_open(&x, bias)) return;
+  st_field *f = x.f;
+  st_field_ws *ws = x.ws;
+  st_occupancy *o = x.o;
+  st_prepass *p = x.p;
   const size_t n = 512, E = st_field_enc_dim(f);
   const float t_min = 1e-4f;
   rays_t r;
@@ -123,10 +145,7 @@ static void check_level(float bias, int expect_cuts, double *ratio) {
   st_samples_free(&ref);
   st_samples_free(&got);
   free_rays(&r);
-  st_prepass_free(p);
-  st_occ_free(o);
-  st_field_ws_free(ws);
-  st_field_free(f);
+  fixture_close(&x);
 }
 
 ST_TEST(prepass_matches_full_truncation_opaque) {
@@ -168,20 +187,12 @@ ST_TEST(prepass_rejects_bad_arguments) {
  * occupied), stop right after the sample that crosses -log(t_min), and
  * differ between two draws. */
 ST_TEST(prepass_jittered_rounds_partition_the_ray) {
-  st_field_config fc;
-  st_field_config_default(&fc);
-  fc.log2_table_size = 14;
-  fc.seed = 5;
-  fc.density_bias_init = 1.5f;
-  st_field *f = NULL;
-  st_field_ws *ws = NULL;
-  st_occupancy *o = NULL;
-  st_prepass *p = NULL;
-  CHECK_OK(st_field_create(&f, &fc));
-  CHECK_OK(st_field_ws_create(&ws, f, 1 << 16, 1024));
-  CHECK_OK(st_occ_create(&o, 32));
-  CHECK_OK(st_prepass_create(&p));
-  if (!f || !ws || !o || !p) return;
+  fixture_t x;
+  if (!fixture_open(&x, 1.5f)) return;
+  st_field *f = x.f;
+  st_field_ws *ws = x.ws;
+  st_occupancy *o = x.o;
+  st_prepass *p = x.p;
   const size_t n = 256;
   const double lim = -log(1e-4);
   rays_t r;
@@ -227,8 +238,5 @@ ST_TEST(prepass_jittered_rounds_partition_the_ray) {
   st_samples_free(&a);
   st_samples_free(&b);
   free_rays(&r);
-  st_prepass_free(p);
-  st_occ_free(o);
-  st_field_ws_free(ws);
-  st_field_free(f);
+  fixture_close(&x);
 }
