@@ -9,6 +9,7 @@
 #include "core/st_error.h"
 #include "core/st_rng.h"
 #include "field/st_field_grad.h"
+#include "field/st_prepass.h"
 #include "field/st_render.h"
 
 void st_pose_options_default(st_pose_options *o) {
@@ -51,6 +52,7 @@ struct st_pose_problem {
   float *med, *d_med, *rgb, *d_rgb, *mdx, *mdy, *mdz; /* per ray */
   st_field_ws *ws;
   size_t ws_cap;
+  st_prepass *pre;   /* staged early termination (t_min > 0) */
   /* BA cache */
   pthread_mutex_t mu;
   int have_cache, cache_has_J;
@@ -74,6 +76,7 @@ void st_pose_problem_free(st_pose_problem *p) {
   free(p->px);
   free(p->med);
   st_field_ws_free(p->ws);
+  st_prepass_free(p->pre);
   pthread_mutex_destroy(&p->mu);
   free(p->r_cache), free(p->jq_cache), free(p->jt_cache), free(p->blocks);
   free(p);
@@ -179,16 +182,6 @@ static int ensure_samples(st_pose_problem *p, size_t ns) {
   return ST_OK;
 }
 
-static int density_chunked(st_pose_problem *p, size_t ns, const float *gx, const float *gy, const float *gz,
-                           float *sigma) {
-  for (size_t a = 0; a < ns; a += WS_CHUNK) {
-    size_t m = ns - a < WS_CHUNK ? ns - a : WS_CHUNK;
-    int rc = st_field_density(p->f, p->ws, m, gx + a, gy + a, gz + a, sigma + a);
-    if (rc) return rc;
-  }
-  return ST_OK;
-}
-
 static int forward_chunked(st_pose_problem *p, size_t ns, int vd) {
   for (size_t a = 0; a < ns; a += WS_CHUNK) {
     size_t m = ns - a < WS_CHUNK ? ns - a : WS_CHUNK;
@@ -260,14 +253,20 @@ int st_pose_residuals(st_pose_problem *p, const double qin[4], const double t[3]
   const st_field_config *fc = st_field_get_config(p->f);
   const int vd = fc->view_dependent, has_med = fc->medium_kind != ST_MEDIUM_NONE;
   if (!p->frozen) {
-    if ((rc = st_march_rays(p->occ, &p->opt.march, n, p->ox, p->oy, p->oz, p->dx, p->dy, p->dz, p->nearv, p->farv,
-                            &p->rng, &p->s)))
-      return rc;
-    if ((rc = ensure_samples(p, p->s.nsamples))) return rc;
-    if (p->opt.t_min > 0 && p->s.nsamples) {
-      if ((rc = density_chunked(p, p->s.nsamples, p->s.gx, p->s.gy, p->s.gz, p->sigma))) return rc;
-      st_samples_truncate(&p->s, p->sigma, p->opt.t_min);
+    /* early termination by staged marching (st_prepass.h): the density runs
+     * only up to each ray's cut, not on every sample to the far bound; its
+     * features are not reused, since the forward below re-encodes from the
+     * double positions the Jacobian differentiates */
+    if (p->opt.t_min > 0) {
+      if ((rc = ensure_samples(p, 0))) return rc;
+      if (!p->pre && (rc = st_prepass_create(&p->pre))) return rc;
+      rc = st_prepass_march(p->pre, p->f, p->ws, p->occ, &p->opt.march, ST_PREPASS_STAGE, n, p->ox, p->oy, p->oz,
+                            p->dx, p->dy, p->dz, p->nearv, p->farv, p->opt.t_min, &p->rng, &p->s, NULL);
+    } else {
+      rc = st_march_rays(p->occ, &p->opt.march, n, p->ox, p->oy, p->oz, p->dx, p->dy, p->dz, p->nearv, p->farv,
+                         &p->rng, &p->s);
     }
+    if (rc) return rc;
     p->frozen = p->opt.freeze_samples;
   }
   const size_t ns = p->s.nsamples;
