@@ -669,6 +669,30 @@ void st_dataset_set_norm(st_dataset *d, const st_dataset_norm *n) {
   d->scene_depth *= f;
   d->norm = *n;
 }
+int st_dataset_set_poses(st_dataset *d, const st_model *m) {
+  st_model *dm = &d->model;
+  if (m->num_images != dm->num_images)
+    return st_error_set(ST_ERR_ARG, "set poses: %zu images, the dataset has %zu", m->num_images, dm->num_images);
+  for (size_t i = 0; i < m->num_images; i++) {
+    const st_image_rec *a = &m->images[i], *b = &dm->images[i];
+    if (strcmp(a->name, b->name) || a->camera_id != b->camera_id)
+      return st_error_set(ST_ERR_ARG, "set poses: image %zu is %s (camera %u), the dataset's is %s (camera %u)", i,
+                          a->name, (unsigned)a->camera_id, b->name, (unsigned)b->camera_id);
+    double s = 0;
+    for (int k = 0; k < 4; k++) s += a->qvec[k] * a->qvec[k];
+    if (!isfinite(s + a->tvec[0] + a->tvec[1] + a->tvec[2]) || !(s > 0))
+      return st_error_set(ST_ERR_ARG, "set poses: %s has a non-finite or zero pose", a->name);
+  }
+  for (size_t i = 0; i < m->num_images; i++) {
+    memcpy(dm->images[i].qvec, m->images[i].qvec, sizeof m->images[i].qvec);
+    memcpy(dm->images[i].tvec, m->images[i].tvec, sizeof m->images[i].tvec);
+  }
+  if (m->num_points == dm->num_points)
+    for (size_t i = 0; i < m->num_points; i++)
+      if (isfinite(m->points[i].xyz[0] + m->points[i].xyz[1] + m->points[i].xyz[2]))
+        memcpy(dm->points[i].xyz, m->points[i].xyz, sizeof m->points[i].xyz);
+  return ST_OK;
+}
 int st_dataset_encoding(const st_dataset *d) { return d->encoding; }
 size_t st_dataset_num_train(const st_dataset *d) { return d->n_train; }
 size_t st_dataset_num_test(const st_dataset *d) { return d->n_test; }

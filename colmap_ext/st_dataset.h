@@ -68,6 +68,14 @@ const st_model *st_dataset_model(const st_dataset *d);
 const st_dataset_norm *st_dataset_get_norm(const st_dataset *d);
 /* Replaces the normalisation (a resumed or rendered model uses its own). */
 void st_dataset_set_norm(st_dataset *d, const st_dataset_norm *n);
+/* Takes the poses (and the 3D points' positions) of `m`, a model with the
+ * same images in the same order (a refined copy of st_dataset_model):
+ * pose refinement between training rounds.  Rays are built per batch from
+ * the model, so nothing else is regenerated; the normalisation, near/far
+ * and the signature (which names the INPUT model a checkpoint belongs to)
+ * stay.  ST_ERR_ARG, naming the image, on a mismatch or a non-finite pose
+ * (the dataset is then unchanged). */
+int st_dataset_set_poses(st_dataset *d, const st_model *m);
 /* Encoding the pixels were decoded from (SRGB or LINEAR, never AUTO). */
 int st_dataset_encoding(const st_dataset *d);
 size_t st_dataset_num_train(const st_dataset *d);

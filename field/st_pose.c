@@ -650,6 +650,43 @@ int st_pose_refine_model(const st_field *f, const st_occupancy *occ, const st_da
     if ((rc = st_ba_solve(ba, &bo, &sum))) goto done;
     st_ba_free(ba);
     ba = NULL;
+    /* free points and reprojection residuals leave a similarity that only the
+     * field can fix, and a young field fixes its scale weakly: a transect
+     * then slides along itself (cameras and points scaled about the held
+     * camera, reprojection unchanged).  The scale is the input's -- the
+     * frame the field was trained in -- so the refined centres and points
+     * are scaled back about the held camera to the input's RMS distance
+     * from it (reprojection is invariant under this; a well-trained field
+     * has kept the scale anyway, s ~ 1). */
+    if (o->reprojection_weight > 0 && o->photometric_weight > 0 && NP > 0 && N > 1) {
+      double Cg[3], R[9], num = 0, den = 0;
+      st_quat_to_rotmat(q0, R);
+      matT_vec(R, t0v, Cg);
+      for (int a = 0; a < 3; a++) Cg[a] = -Cg[a];
+      for (size_t i = 1; i < N; i++) {
+        double Ca[3], Cb[3], Rb[9];
+        st_quat_to_rotmat(q0 + 4 * i, R);
+        matT_vec(R, t0v + 3 * i, Ca);
+        st_quat_to_rotmat(q + 4 * i, Rb);
+        matT_vec(Rb, t + 3 * i, Cb);
+        for (int a = 0; a < 3; a++) {
+          double u = -Ca[a] - Cg[a], v = -Cb[a] - Cg[a];
+          num += u * u, den += v * v;
+        }
+      }
+      double sc = den > 0 && num > 0 ? sqrt(num / den) : 1.0;
+      for (size_t i = 1; i < N; i++) {
+        double Cb[3], Rb[9];
+        st_quat_to_rotmat(q + 4 * i, Rb);
+        matT_vec(Rb, t + 3 * i, Cb);
+        for (int a = 0; a < 3; a++) Cb[a] = Cg[a] + sc * (-Cb[a] - Cg[a]);
+        mat_vec(Rb, Cb, t + 3 * i);
+        for (int a = 0; a < 3; a++) t[3 * i + a] = -t[3 * i + a];
+      }
+      for (size_t k = 0; k < NP; k++)
+        for (int a = 0; a < 3; a++) xyz[3 * k + a] = Cg[a] + sc * (xyz[3 * k + a] - Cg[a]);
+      if (o->verbose) fprintf(stderr, "pose refinement round %d: frame scale restored (x%.6g)\n", round + 1, sc);
+    }
     rep->rounds_run = round + 1;
     rep->iterations += sum.iterations;
     double after = 0;

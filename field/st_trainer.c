@@ -156,6 +156,8 @@ struct st_trainer {
   float *med, *d_med;                   /* [NCH][batch] */
   float *pred, *target, *d_pred;        /* [3][batch] */
   double t_start, elapsed_before;
+  int64_t pause_iteration; /* st_trainer_set_pause, 0: none */
+  double pause_time_s;
   uint8_t *visible;
 };
 
@@ -963,6 +965,15 @@ static void log_row(FILE *csv, const st_train_stats *st) {
   fflush(csv);
 }
 
+void st_trainer_set_pause(st_trainer *t, int64_t iteration, double time_s) {
+  t->pause_iteration = iteration > 0 ? iteration : 0;
+  t->pause_time_s = time_s > 0 ? time_s : 0;
+}
+
+int st_trainer_poses_changed(st_trainer *t) { return compute_visibility(t); }
+
+double st_trainer_elapsed(const st_trainer *t) { return t->elapsed_before + now_s() - t->t_start; }
+
 int st_trainer_run(st_trainer *t, const char *ckpt_path, FILE *csv, st_train_stats *out) {
   const st_train_config *c = &t->cfg;
   int tty = c->progress && isatty(fileno(stderr));
@@ -977,6 +988,9 @@ int st_trainer_run(st_trainer *t, const char *ckpt_path, FILE *csv, st_train_sta
   while (t->iteration < end) {
     double el = t->elapsed_before + now_s() - t->t_start;
     if (c->max_time_s > 0 && el >= c->max_time_s) break;
+    if ((t->pause_iteration > 0 && t->iteration >= t->pause_iteration) ||
+        (t->pause_time_s > 0 && el >= t->pause_time_s))
+      break;
     if ((rc = st_trainer_step(t, &st))) {
       if (tty) fputc('\n', stderr), tty = 0;
       rc = st_error_wrap(rc, "training stopped at iteration %lld%s", (long long)t->iteration + 1,

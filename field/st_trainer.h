@@ -100,6 +100,17 @@ int st_trainer_save(const st_trainer *t, const char *path);
  * (signature checked) and continues from its iteration. */
 int st_trainer_resume(st_trainer *t, const char *path);
 
+/* Makes st_trainer_run return (checkpoint written) once the iteration
+ * reaches `iteration` or the elapsed time reaches `time_s` (0: no such
+ * pause), ahead of the configured end: the break a caller takes between
+ * rounds of pose refinement.  The schedules still run on the configured
+ * budget, and the time between runs counts as elapsed. */
+void st_trainer_set_pause(st_trainer *t, int64_t iteration, double time_s);
+/* The dataset's poses were replaced (st_dataset_set_poses): recomputes what
+ * the trainer derived from them (which grid cells the cameras see). */
+int st_trainer_poses_changed(st_trainer *t);
+/* Seconds of training so far (a resumed run's earlier ones included). */
+double st_trainer_elapsed(const st_trainer *t);
 int64_t st_trainer_iteration(const st_trainer *t);
 st_field *st_trainer_field(st_trainer *t);
 const st_occupancy *st_trainer_occupancy(const st_trainer *t);

@@ -432,3 +432,144 @@ ST_TEST(cli_refine_poses) {
   CHECK(st_test_system("%s refine_poses --model_path %s/M --workspace_path %s/ws --output_path %s/bad "
                        "--photometric_weight 0 --reprojection_weight 0 2> /dev/null", B, d, d, d) != 0);
 }
+
+/* ---- seathru train --refine_poses 1: alternation, resume, skip ---- */
+
+/* Mean rotation (degrees) and centre distance of a model's images against
+ * the truth's (same names), over images 1.. (image 0 is the gauge), after
+ * the one freedom the gauge leaves: a scale about image 0's centre (least
+ * squares), which the field fixes only as far as it is trained. */
+static void pose_error(const st_model *m, const st_model *gt, double *rot, double *cen) {
+  *rot = *cen = 0;
+  double g0[3], m0[3], num = 0, den = 0;
+  st_image_center(&gt->images[0], g0);
+  int64_t j0 = st_model_find_image_by_name(m, gt->images[0].name);
+  if (j0 < 0) return;
+  st_image_center(&m->images[j0], m0);
+  for (int pass = 0; pass < 2; pass++) {
+    double sc = pass && den > 0 ? num / den : 1.0;
+    size_t n = 0;
+    for (size_t i = 1; i < gt->num_images; i++) {
+      int64_t j = st_model_find_image_by_name(m, gt->images[i].name);
+      if (j < 0) continue;
+      double a[3], b[3], e = 0;
+      st_image_center(&m->images[j], a);
+      st_image_center(&gt->images[i], b);
+      for (int k = 0; k < 3; k++) {
+        double u = a[k] - m0[k], v = b[k] - g0[k];
+        if (!pass) num += u * v, den += u * u;
+        e += (sc * u - v) * (sc * u - v);
+      }
+      if (pass) *rot += st_pose_rotation_deg(m->images[j].qvec, gt->images[i].qvec), *cen += sqrt(e);
+      n++;
+    }
+    if (pass && n) *rot /= (double)n, *cen /= (double)n;
+  }
+}
+
+ST_TEST(cli_train_refine_poses) {
+  const char *d = st_test_tmpdir("train_refine_poses"), *B = st_test_cli();
+  char p[4096], q[4096];
+  CHECK(st_test_system("%s simulate --output_path %s/ws --num_images 6 --width 48 --height 36 --quiet 1", B, d) == 0);
+  st_model gt, pert;
+  snprintf(p, sizeof p, "%s/ws/sparse_gt/0", d);
+  CHECK_OK(st_model_read(&gt, p, ST_MODEL_AUTO));
+  CHECK_OK(st_model_copy(&pert, &gt));
+  /* every image but the first: 1 degree about a random axis, the centre
+   * moved by 2 % of the camera box diagonal */
+  double lo[3] = {INFINITY, INFINITY, INFINITY}, hi[3] = {-INFINITY, -INFINITY, -INFINITY};
+  for (size_t i = 0; i < gt.num_images; i++) {
+    double c[3];
+    st_image_center(&gt.images[i], c);
+    for (int k = 0; k < 3; k++) lo[k] = fmin(lo[k], c[k]), hi[k] = fmax(hi[k], c[k]);
+  }
+  double ext = sqrt((hi[0] - lo[0]) * (hi[0] - lo[0]) + (hi[1] - lo[1]) * (hi[1] - lo[1]) +
+                    (hi[2] - lo[2]) * (hi[2] - lo[2]));
+  st_rng rng;
+  st_rng_seed(&rng, 5, 1);
+  for (size_t i = 1; i < pert.num_images; i++) {
+    st_image_rec *im = &pert.images[i];
+    double ax[3] = {st_rng_f32(&rng) - 0.5, st_rng_f32(&rng) - 0.5, st_rng_f32(&rng) - 0.5}, dq[4], qn[4], C[3], R[9];
+    quat_from_axis_angle(ax, M_PI / 180.0, dq);
+    st_image_center(im, C);
+    qmul(dq, im->qvec, qn);
+    memcpy(im->qvec, qn, sizeof qn);
+    double dir[3] = {st_rng_f32(&rng) - 0.5, st_rng_f32(&rng) - 0.5, st_rng_f32(&rng) - 0.5};
+    double dn = sqrt(dir[0] * dir[0] + dir[1] * dir[1] + dir[2] * dir[2]);
+    for (int k = 0; k < 3; k++) C[k] += 0.02 * ext * dir[k] / dn;
+    st_quat_to_rotmat(im->qvec, R);
+    for (int k = 0; k < 3; k++) im->tvec[k] = -(R[3 * k] * C[0] + R[3 * k + 1] * C[1] + R[3 * k + 2] * C[2]);
+  }
+  snprintf(p, sizeof p, "%s/pert", d);
+  CHECK_OK(st_test_system("mkdir -p %s", p));
+  CHECK_OK(st_model_write(&pert, p, ST_MODEL_TXT));
+  double rot0, cen0;
+  pose_error(&pert, &gt, &rot0, &cen0);
+  const char *common = "--max_iterations 60 --batch_rays 256 --hash_table_log2 12 --occupancy_resolution 16 "
+                       "--refine_poses 1 --refine_poses_rounds 2 --refine_pixels_per_image 64 "
+                       "--refine_max_iterations 10 --quiet 1";
+  /* killed between the rounds (pauses at 20 and 40), then resumed */
+  CHECK(st_test_system("%s train --workspace_path %s/ws --linear_image_path %s/ws/linear --input_path %s/pert "
+                       "--output_path %s/M %s --refine_min_gain 0 --stop_at_iteration 30 > %s/a.log",
+                       B, d, d, d, d, common, d) == 0);
+  snprintf(q, sizeof q, "%s/M/sparse_refined/rounds.json", d);
+  char *js = slurp(q);
+  CHECK(js && strstr(js, "\"rounds_done\": 1") && strstr(js, "\"skipped\": false"));
+  free(js);
+  snprintf(q, sizeof q, "%s/a.log", d);
+  char *log = slurp(q);
+  CHECK(log && strstr(log, "pose refinement round 1 at iteration 20"));
+  free(log);
+  CHECK(st_test_system("%s train --workspace_path %s/ws --linear_image_path %s/ws/linear --input_path %s/pert "
+                       "--output_path %s/M %s --refine_min_gain 0 --resume 1 > %s/b.log",
+                       B, d, d, d, d, common, d) == 0);
+  snprintf(q, sizeof q, "%s/b.log", d);
+  log = slurp(q);
+  CHECK(log && !strstr(log, "round 1 at") && strstr(log, "pose refinement round 2 at iteration 40"));
+  free(log);
+  snprintf(q, sizeof q, "%s/M/sparse_refined/rounds.json", d);
+  js = slurp(q);
+  CHECK(js && strstr(js, "\"rounds_done\": 2"));
+  free(js);
+  /* training ended on the refined poses: M/sparse holds them, closer to the
+   * truth than the input (the exact SfM tracks of sparse_gt pull them back;
+   * stated factor 3) */
+  st_model out, ref;
+  snprintf(q, sizeof q, "%s/M/sparse", d);
+  CHECK_OK(st_model_read(&out, q, ST_MODEL_AUTO));
+  snprintf(q, sizeof q, "%s/M/sparse_refined", d);
+  CHECK_OK(st_model_read(&ref, q, ST_MODEL_BIN));
+  double rot1, cen1;
+  pose_error(&out, &gt, &rot1, &cen1);
+  printf("  train --refine_poses: rotation %.4f -> %.4f deg, centre %.4g -> %.4g (extent %.3g)\n", rot0, rot1, cen0,
+         cen1, ext);
+  CHECK(rot1 < rot0 / 3 && cen1 < cen0 / 3);
+  for (size_t i = 0; i < out.num_images && i < ref.num_images; i++)
+    for (int k = 0; k < 3; k++) CHECK_NEAR(out.images[i].tvec[k], ref.images[i].tvec[k], 1e-12);
+  st_model_free(&out);
+  st_model_free(&ref);
+  /* an unreachable gain: the first round is skipped, said so, no second
+   * round, and training ends on the input poses */
+  CHECK(st_test_system("%s train --workspace_path %s/ws --linear_image_path %s/ws/linear --input_path %s/pert "
+                       "--output_path %s/S %s --refine_min_gain 1 > %s/s.log",
+                       B, d, d, d, d, common, d) == 0);
+  snprintf(q, sizeof q, "%s/s.log", d);
+  log = slurp(q);
+  CHECK(log && strstr(log, "skipped") && !strstr(log, "round 2"));
+  free(log);
+  snprintf(q, sizeof q, "%s/S/sparse_refined/rounds.json", d);
+  js = slurp(q);
+  CHECK(js && strstr(js, "\"skipped\": true"));
+  free(js);
+  snprintf(q, sizeof q, "%s/S/sparse", d);
+  CHECK_OK(st_model_read(&out, q, ST_MODEL_AUTO));
+  for (size_t i = 0; i < out.num_images && i < pert.num_images; i++)
+    for (int k = 0; k < 3; k++) CHECK(out.images[i].tvec[k] == pert.images[i].tvec[k]);
+  st_model_free(&out);
+  /* bad option values are refused */
+  CHECK(st_test_system("%s train --workspace_path %s/ws --output_path %s/bad --refine_poses 1 --refine_poses_rounds 0 "
+                       "2> /dev/null",
+                       B, d, d) != 0);
+  st_model_free(&gt);
+  st_model_free(&pert);
+}

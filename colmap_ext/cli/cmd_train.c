@@ -31,28 +31,82 @@ static int write_normalization(const char *path, const st_scene_norm *n) {
   return rc;
 }
 
-/* --refine_poses 1 (docs/poses.md): one refinement round with the trained
- * field; the refined model goes to M/sparse_refined (BIN, txt/, reports). */
-static int st_pose_refine_after_training(st_trainer *tr, const st_dataset *ds, const char *output, int quiet) {
+/* --refine_poses 1 (docs/poses.md, "Training with pose refinement"): one
+ * round of refinement with the field as trained so far, then training goes
+ * on with the refined poses.  Each round writes M/sparse_refined (BIN, txt/,
+ * refine_report.{json,csv}); *skipped says the round gained less than
+ * min_gain (the poses were kept). */
+static int refine_round(st_trainer *tr, st_dataset *ds, const char *output, const st_pose_refine_options *o,
+                        int round, int *skipped) {
   st_model m;
   int rc = st_model_copy(&m, st_dataset_model(ds));
   if (rc) return rc;
-  st_pose_refine_options o;
-  st_pose_refine_options_default(&o);
-  o.verbose = !quiet;
   st_pose_report rep;
   char dir[4096], path[4096];
-  if (!(rc = st_pose_refine_model(st_trainer_field(tr), st_trainer_occupancy(tr), ds, &m, &o, &rep))) {
+  *skipped = 0;
+  if (!(rc = st_pose_refine_model(st_trainer_field(tr), st_trainer_occupancy(tr), ds, &m, o, &rep))) {
+    *skipped = rep.skipped;
     if (!(rc = st_path_join(dir, sizeof dir, output, "sparse_refined")) && !(rc = st_model_write(&m, dir, ST_MODEL_BIN)) &&
         !(rc = st_path_join(path, sizeof path, dir, "txt")) && !(rc = st_model_write(&m, path, ST_MODEL_TXT)) &&
         !(rc = st_path_join(path, sizeof path, dir, "refine_report.json")) &&
         !(rc = st_pose_report_write_json(&rep, path)) &&
         !(rc = st_path_join(path, sizeof path, dir, "refine_report.csv")))
       rc = st_pose_report_write_csv(&rep, path);
-    if (!rc) printf("pose refinement: %s\n", rep.message);
+    if (!rc && !rep.skipped && !(rc = st_dataset_set_poses(ds, &m))) rc = st_trainer_poses_changed(tr);
+    if (!rc) {
+      double rot = 0, cen = 0;
+      for (size_t i = 0; i < rep.num_images; i++)
+        rot = fmax(rot, rep.images[i].rot_change_deg), cen = fmax(cen, rep.images[i].center_change);
+      printf("pose refinement round %d at iteration %lld: %s; largest change %.4g deg, %.4g units%s\n", round,
+             (long long)st_trainer_iteration(tr), rep.message, rot, cen,
+             rep.skipped ? "; no further rounds, training goes on with the input poses" : "");
+      fflush(stdout);
+    }
     st_pose_report_free(&rep);
   }
   st_model_free(&m);
+  return rc;
+}
+
+/* A resumed run with --refine_poses 1 continues on the poses of its last
+ * round (M/sparse_refined) and after the rounds it has done
+ * (M/sparse_refined/rounds.json); *stop says the first one was skipped. */
+static int resume_refined_poses(st_trainer *tr, st_dataset *ds, const char *output, int *rounds_done, int *stop) {
+  char dir[4096], path[4096];
+  *stop = 0, *rounds_done = 0;
+  int rc = st_path_join(dir, sizeof dir, output, "sparse_refined");
+  if (rc || !st_path_exists(dir)) return rc;
+  if ((rc = st_path_join(path, sizeof path, dir, "rounds.json"))) return rc;
+  if (!st_path_exists(path)) return ST_OK; /* a model of `seathru refine_poses` or an older --refine_poses: not ours */
+  st_json_doc *doc = NULL;
+  if ((rc = st_json_read_file(&doc, path))) return rc;
+  int64_t done = 0;
+  int skipped = 0;
+  const st_json *r = st_json_root(doc);
+  if (!(rc = st_json_get_int64(r, "rounds_done", &done, path)) && !(rc = st_json_get_bool(r, "skipped", &skipped, path)))
+    *rounds_done = (int)done, *stop = skipped;
+  st_json_doc_free(doc);
+  if (rc || skipped) return rc;
+  st_model m;
+  if ((rc = st_model_read(&m, dir, ST_MODEL_BIN))) return rc;
+  if (!(rc = st_dataset_set_poses(ds, &m))) rc = st_trainer_poses_changed(tr);
+  st_model_free(&m);
+  return rc ? st_error_wrap(rc, "%s: cannot resume on these refined poses", dir) : ST_OK;
+}
+
+static int write_rounds(const char *output, int rounds_done, int skipped, int64_t iteration) {
+  char path[4096];
+  int rc = st_path_join(path, sizeof path, output, "sparse_refined/rounds.json");
+  if (rc) return rc;
+  st_json_writer w;
+  st_jw_init(&w, 1);
+  st_jw_begin_object(&w);
+  st_jw_kv_int(&w, "rounds_done", rounds_done);
+  st_jw_kv_bool(&w, "skipped", skipped);
+  st_jw_kv_int(&w, "iteration", iteration);
+  st_jw_end_object(&w);
+  rc = st_jw_write_file(&w, path);
+  st_jw_free(&w);
   return rc;
 }
 
@@ -108,6 +162,8 @@ int st_cmd_train(int argc, char **argv) {
   int64_t max_iter = -1, num_threads = 0, seed = 0, batch = -1, ckpt_every = -1, log_every = -1, stop_at = 0;
   int64_t occ_res = -1, hash_log2 = -1, auto_decide = 0, prepass_stage = -1;
   int resume = 0, quiet = 0, view_dep = 0, refine_poses = 0;
+  int64_t refine_rounds = 2, refine_pixels = 2048, refine_iters = 50;
+  double refine_min_gain = 0.01;
   st_option opts[] = {
       {"workspace_path", ST_OPT_STRING, &workspace, 0, "COLMAP workspace W (images/, sparse/0)", 0},
       {"output_path", ST_OPT_STRING, &output, 1, "model directory M to write", 0},
@@ -161,7 +217,18 @@ int st_cmd_train(int argc, char **argv) {
       {"stop_at_iteration", ST_OPT_INT, &stop_at, 0, "stop (checkpointed) at this iteration as if killed (testing)", 0},
       {"quiet", ST_OPT_BOOL, &quiet, 0, "no progress output (0)", 0},
       {"refine_poses", ST_OPT_BOOL, &refine_poses, 0,
-       "after training, refine the poses against the field (M/sparse_refined, docs/poses.md) (0)", 0},
+       "alternate training and pose refinement against the field; training ends on the refined poses "
+       "(M/sparse, M/sparse_refined, docs/poses.md) (0)",
+       0},
+      {"refine_poses_rounds", ST_OPT_INT, &refine_rounds, 0,
+       "pose refinement rounds, at equal fractions of the budget (2; the time they take counts against --max_time_s)",
+       0},
+      {"refine_pixels_per_image", ST_OPT_INT, &refine_pixels, 0, "photometric pixels per image and round (2048)", 0},
+      {"refine_max_iterations", ST_OPT_INT, &refine_iters, 0, "Ceres iterations per round (50)", 0},
+      {"refine_min_gain", ST_OPT_DOUBLE, &refine_min_gain, 0,
+       "no further rounds (input poses kept) when the first lowers the photometric cost by less than this fraction "
+       "(0.01)",
+       0},
   };
   int prc = st_cli_parse(argc, argv, opts, sizeof opts / sizeof opts[0], cmd,
                          "Trains SeaThru-NeRF (object field + medium) on a COLMAP model; writes M/field.ckpt, "
@@ -186,9 +253,12 @@ int st_cmd_train(int argc, char **argv) {
     return st_cli_fail(cmd) + 1;
   }
   if (max_iter == 0 || max_iter < -1 || batch == 0 || batch < -1 || max_time < 0 || num_threads < 0 || auto_decide < 0 || prepass_stage < -1 ||
-      !(max_pixel_mb >= 0 && max_pixel_mb < 1e12) || !(water_weight >= 0)) {
+      !(max_pixel_mb >= 0 && max_pixel_mb < 1e12) || !(water_weight >= 0) || refine_rounds < 1 || refine_rounds > 100 ||
+      refine_pixels < 1 || refine_pixels > (1 << 24) || refine_iters < 1 || !(refine_min_gain >= 0)) {
     st_error_set(ST_ERR_ARG, "--max_iterations, --batch_rays must be positive; --max_time_s, --num_threads, "
-                             "--auto_decide_iteration, --prepass_stage, --max_pixel_memory_mb, --water_weight >= 0");
+                             "--auto_decide_iteration, --prepass_stage, --max_pixel_memory_mb, --water_weight, "
+                             "--refine_min_gain >= 0; --refine_poses_rounds 1-100, --refine_pixels_per_image, "
+                             "--refine_max_iterations positive");
     return st_cli_fail(cmd) + 1;
   }
   if (!workspace && (!image_path && !linear_path)) {
@@ -276,7 +346,36 @@ int st_cmd_train(int argc, char **argv) {
   }
   if (!resumed) fprintf(csv, "%s\n", LOG_HEADER);
   st_train_stats st;
-  if ((rc = st_trainer_run(tr, ckpt, csv, &st))) goto fail;
+  memset(&st, 0, sizeof st);
+  /* --refine_poses: pauses at k / (rounds + 1) of the budget (iterations,
+   * and time when there is a time budget), one refinement round in each */
+  int rounds = refine_poses ? (int)refine_rounds : 0, done = 0, stop = 0;
+  if (rounds && resumed && (rc = resume_refined_poses(tr, ds, output, &done, &stop))) goto fail;
+  if (stop) done = rounds;
+  int64_t end_it = tc.stop_at_iteration > 0 && tc.stop_at_iteration < tc.max_iterations ? tc.stop_at_iteration
+                                                                                       : tc.max_iterations;
+  st_pose_refine_options po;
+  st_pose_refine_options_default(&po);
+  po.pixels_per_image = (int)refine_pixels;
+  po.max_iterations = (int)refine_iters;
+  po.min_gain = refine_min_gain;
+  po.num_threads = (int)num_threads;
+  po.verbose = !quiet;
+  for (int k = done + 1; k <= rounds; k++) {
+    st_trainer_set_pause(tr, tc.max_iterations * k / (rounds + 1), max_time > 0 ? max_time * k / (rounds + 1) : 0);
+    if ((rc = st_trainer_run(tr, ckpt, csv, &st))) goto fail;
+    if (st_trainer_iteration(tr) >= end_it || (max_time > 0 && st_trainer_elapsed(tr) >= max_time)) break;
+    int skipped = 0;
+    po.seed = tc.seed + (uint64_t)k; /* other pixels each round */
+    if ((rc = refine_round(tr, ds, output, &po, k, &skipped)) ||
+        (rc = write_rounds(output, k, skipped, st_trainer_iteration(tr))))
+      goto fail;
+    if (skipped) break;
+  }
+  st_trainer_set_pause(tr, 0, 0);
+  st_train_stats fin;
+  if ((rc = st_trainer_run(tr, ckpt, csv, &fin))) goto fail;
+  if (fin.iteration > 0 || !rounds) st = fin; /* else the budget ended in a round's pause */
   fclose(csv);
   csv = NULL;
 
@@ -290,7 +389,6 @@ int st_cmd_train(int argc, char **argv) {
   if ((rc = st_path_join(path, sizeof path, output, "sparse")) ||
       (rc = st_model_write(st_dataset_model(ds), path, ST_MODEL_BIN)))
     goto fail;
-  if (refine_poses && (rc = st_pose_refine_after_training(tr, ds, output, quiet))) goto fail;
   printf("trained %lld iterations in %.1f s: loss %.6g, train PSNR %.2f dB, medium %s\n",
          (long long)st_trainer_iteration(tr), st.elapsed_s, st.loss, st.psnr,
          st_medium_kind_name(st_trainer_medium_kind(tr)));
