@@ -502,6 +502,49 @@ static int cmp_u64(const void *a, const void *b) {
   return x < y ? -1 : x > y;
 }
 
+/* One Ceres solve over the poses q/t (in place) and the points xyz: the
+ * photometric problems P[i] (NULL: none), the reprojection residuals of the
+ * model's observations (pidx: observation -> point), image 0 held (the
+ * gauge).  hold_poses: every pose (and the intrinsics) held, only the points
+ * move (the skip rule's reference). */
+static int build_and_solve(st_pose_problem **P, const st_model *model, st_camera *cams, int64_t **pidx, double *q,
+                           double *t, double *xyz, const st_pose_refine_options *o, double wp, int hold_poses,
+                           st_ba_summary *sum) {
+  const size_t N = model->num_images;
+  st_ba *ba = NULL;
+  int rc = st_ba_create(&ba, N, q, t);
+  if (rc) return rc;
+  for (size_t i = 0; i < N && !rc; i++)
+    if (P[i]) rc = st_pose_add_to_ba(P[i], ba, i, 1, o->huber * sqrt(wp));
+  if (!rc && o->reprojection_weight > 0) {
+    /* intrinsics are marked before their first residual (st_ceres.h) */
+    if (o->refine_intrinsics && !hold_poses)
+      for (size_t c = 0; c < model->num_cameras && !rc; c++) rc = st_ba_refine_intrinsics(ba, &cams[c]);
+    for (size_t i = 0; i < N && !rc; i++) {
+      const st_image_rec *im = &model->images[i];
+      st_camera *cam = NULL;
+      for (size_t c = 0; c < model->num_cameras; c++)
+        if (cams[c].camera_id == im->camera_id) cam = &cams[c];
+      if (!cam) continue;
+      for (uint64_t k = 0; k < im->num_points2D && !rc; k++)
+        if (pidx[i][k] >= 0) rc = st_ba_add_reprojection(ba, i, cam, xyz + 3 * pidx[i][k], im->xy + 2 * k, o->cauchy_px);
+    }
+    /* without photometric terms nothing else fixes the scale: hold the points */
+    if (o->photometric_weight <= 0) st_ba_set_points_constant(ba, 1);
+  }
+  for (size_t i = 0; i < (hold_poses ? N : 1); i++) st_ba_set_pose_constant(ba, i);
+  if (!rc) {
+    st_ba_options bo;
+    st_ba_options_default(&bo);
+    bo.max_iterations = o->max_iterations;
+    bo.num_threads = o->num_threads;
+    bo.verbose = o->verbose;
+    rc = st_ba_solve(ba, &bo, sum);
+  }
+  st_ba_free(ba);
+  return rc;
+}
+
 int st_pose_refine_model(const st_field *f, const st_occupancy *occ, const st_dataset *ds, st_model *model,
                          const st_pose_refine_options *o, st_pose_report *rep) {
   memset(rep, 0, sizeof *rep);
@@ -524,7 +567,6 @@ int st_pose_refine_model(const st_field *f, const st_occupancy *occ, const st_da
   rep->num_images = N;
   float *buf = NULL;
   double *uv = NULL;
-  st_ba *ba = NULL;
   if (!P || !q || !t || !q0 || !t0v || !xyz || !cams || !pidx || !ids || !rep->images) {
     rc = st_error_set(ST_ERR_NOMEM, "pose refinement: out of memory");
     goto done;
@@ -617,39 +659,33 @@ int st_pose_refine_model(const st_field *f, const st_occupancy *occ, const st_da
     rep->images[i].reproj_rmse_before =
         reproj_rmse(model, i, q + 4 * i, t + 3 * i, xyz, pidx[i], cams, &rep->images[i].observations);
   }
-  for (int round = 0; round < (o->rounds > 0 ? o->rounds : 1); round++) {
-    if ((rc = st_ba_create(&ba, N, q, t))) goto done;
-    for (size_t i = 0; i < N; i++)
-      if (P[i] && (rc = st_pose_add_to_ba(P[i], ba, i, 1, o->huber * sqrt(wp)))) goto done;
-    if (o->reprojection_weight > 0) {
-      for (size_t i = 0; i < N; i++) {
-        const st_image_rec *im = &model->images[i];
-        st_camera *cam = NULL;
-        for (size_t c = 0; c < model->num_cameras; c++)
-          if (cams[c].camera_id == im->camera_id) cam = &cams[c];
-        if (!cam) continue;
-        for (uint64_t k = 0; k < im->num_points2D; k++) {
-          if (pidx[i][k] < 0) continue;
-          if ((rc = st_ba_add_reprojection(ba, i, cam, xyz + 3 * pidx[i][k], im->xy + 2 * k, o->cauchy_px))) goto done;
-        }
-      }
-      if (o->refine_intrinsics)
-        for (size_t c = 0; c < model->num_cameras; c++)
-          if ((rc = st_ba_refine_intrinsics(ba, &cams[c]))) goto done;
-      /* without photometric terms nothing else fixes the scale: hold the points */
-      if (o->photometric_weight <= 0) st_ba_set_points_constant(ba, 1);
+  /* The skip rule's reference: the input poses with the points re-fitted
+   * to them (poses held, points free).  Points triangulated by SfM's own
+   * BA are already near that; the linear ones of a re-triangulation are
+   * not, and a gain measured from the raw start would credit the poses with
+   * the points' polish.  Without reprojection residuals (or with the points
+   * held) it is the plain initial cost. */
+  double ref_cost = -1;
+  if (o->reprojection_weight > 0 && o->photometric_weight > 0 && NP > 0) {
+    double *xr = malloc(3 * NP * sizeof(double));
+    if (!xr) {
+      rc = st_error_set(ST_ERR_NOMEM, "pose refinement: out of memory");
+      goto done;
     }
-    st_ba_set_pose_constant(ba, 0);
-    rep->images[0].fixed = 1;
-    st_ba_options bo;
-    st_ba_options_default(&bo);
-    bo.max_iterations = o->max_iterations;
-    bo.num_threads = o->num_threads;
-    bo.verbose = o->verbose;
+    memcpy(xr, xyz, 3 * NP * sizeof(double));
     st_ba_summary sum;
-    if ((rc = st_ba_solve(ba, &bo, &sum))) goto done;
-    st_ba_free(ba);
-    ba = NULL;
+    rc = build_and_solve(P, model, cams, pidx, q, t, xr, o, wp, 1, &sum);
+    free(xr);
+    if (rc) goto done;
+    ref_cost = sum.final_cost;
+    if (o->verbose) fprintf(stderr, "pose refinement: cost at the input poses %.6g (points re-fitted: %.6g)\n",
+                            sum.initial_cost, sum.final_cost);
+  }
+  for (int round = 0; round < (o->rounds > 0 ? o->rounds : 1); round++) {
+    rep->images[0].fixed = 1;
+    st_ba_summary sum;
+    if ((rc = build_and_solve(P, model, cams, pidx, q, t, xyz, o, wp, 0, &sum))) goto done;
+    if (round == 0 && ref_cost < 0) ref_cost = sum.initial_cost;
     /* free points and reprojection residuals leave a similarity that only the
      * field can fix, and a young field fixes its scale weakly: a transect
      * then slides along itself (cameras and points scaled about the held
@@ -700,13 +736,14 @@ int st_pose_refine_model(const st_field *f, const st_occupancy *occ, const st_da
     if (o->verbose) fprintf(stderr, "pose refinement round %d: photometric cost %.6g -> %.6g (%s)\n", round + 1,
                             rep->photo_cost_before, after, sum.message);
     if (round == 0) {
-      rep->gain = rep->photo_cost_before > 0 ? (rep->photo_cost_before - after) / rep->photo_cost_before : 0.0;
-      int any_photo = 0;
-      for (size_t i = 0; i < N; i++) any_photo |= P[i] != NULL;
-      if (any_photo && rep->gain < o->min_gain) {
+      /* the gain is that of the whole (robust) cost the BA minimises: with
+       * SfM tracks, poses pulled back onto them first RAISE the photometric
+       * cost of a field that was fitted to the wrong poses */
+      rep->gain = ref_cost > 0 ? (ref_cost - sum.final_cost) / ref_cost : 0.0;
+      if (rep->gain < o->min_gain) {
         rep->skipped = 1;
         snprintf(rep->message, sizeof rep->message,
-                 "skipped: the first round lowered the photometric cost by %.3g%% (< %.3g%%); input poses kept",
+                 "skipped: the first round lowered the cost by %.3g%% (< %.3g%%); input poses kept",
                  100 * rep->gain, 100 * o->min_gain);
         memcpy(q, q0, 4 * N * sizeof(double));
         memcpy(t, t0v, 3 * N * sizeof(double));
@@ -744,12 +781,11 @@ int st_pose_refine_model(const st_field *f, const st_occupancy *occ, const st_da
     }
     for (size_t k = 0; k < NP; k++) memcpy(model->points[k].xyz, xyz + 3 * k, 3 * sizeof(double));
     memcpy(model->cameras, cams, model->num_cameras * sizeof(st_camera));
-    snprintf(rep->message, sizeof rep->message, "refined: photometric cost %.6g -> %.6g (gain %.3g%%)",
-             rep->photo_cost_before, rep->photo_cost_after, 100 * rep->gain);
+    snprintf(rep->message, sizeof rep->message, "refined: cost lowered by %.3g%%, photometric cost %.6g -> %.6g",
+             100 * rep->gain, rep->photo_cost_before, rep->photo_cost_after);
   }
   rep->seconds = st_now_seconds_() - t0;
 done:
-  st_ba_free(ba);
   if (P)
     for (size_t i = 0; i < N; i++) st_pose_problem_free(P[i]);
   if (pidx)

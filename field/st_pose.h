@@ -93,8 +93,9 @@ typedef struct {
   double reprojection_weight; /* 1; 0 drops the reprojection residuals */
   double huber;               /* 0.05, in units of the photometric residual */
   double cauchy_px;           /* 1 px */
-  double min_gain;            /* 0.01: skip (keep the input poses) when the first round lowers the photometric
-                                 cost by less than this fraction */
+  double min_gain;            /* 0.01: skip (keep the input poses) when the first round lowers the whole
+                                 robust cost by less than this fraction of its value at the input poses
+                                 with the points re-fitted (docs/poses.md, "Skip rule") */
   int rawnerf;                /* 1 */
   int num_threads;            /* 0: all */
   uint64_t seed;              /* pixel draw */
@@ -121,7 +122,7 @@ typedef struct {
   int skipped;                 /* 1: no gain above min_gain, input poses kept */
   char message[512];
   double photo_cost_before, photo_cost_after; /* sum of squared photometric residuals (as weighted) */
-  double gain;                 /* relative reduction of the photometric cost in round 1 */
+  double gain;                 /* relative reduction of the whole cost in round 1 (min_gain's measure) */
   int rounds_run;
   int iterations;
   double seconds;

@@ -43,7 +43,7 @@ int st_cmd_refine_poses(int argc, char **argv) {
       {"huber", ST_OPT_DOUBLE, &huber, 0, "Huber scale of the photometric residual (0.05)", 0},
       {"cauchy_px", ST_OPT_DOUBLE, &cauchy, 0, "Cauchy scale of the reprojection residual, px (1)", 0},
       {"rawnerf", ST_OPT_BOOL, &rawnerf, 0, "weight residuals by 1/(target + 1e-3) as the RawNeRF loss (1)", 0},
-      {"min_gain", ST_OPT_DOUBLE, &min_gain, 0, "skip when round 1 lowers the photometric cost by less (0.01)", 0},
+      {"min_gain", ST_OPT_DOUBLE, &min_gain, 0, "skip when round 1 lowers the cost (photometric + reprojection, against the input poses with re-fitted points) by less (0.01)", 0},
       {"seed", ST_OPT_INT, &seed, 0, "pixel draw (0)", 0},
       {"num_threads", ST_OPT_INT, &num_threads, 0, "threads (0 = all cores)", 0},
       {"quiet", ST_OPT_BOOL, &quiet, 0, "no progress output (0)", 0},

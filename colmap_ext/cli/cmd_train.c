@@ -226,7 +226,7 @@ int st_cmd_train(int argc, char **argv) {
       {"refine_pixels_per_image", ST_OPT_INT, &refine_pixels, 0, "photometric pixels per image and round (2048)", 0},
       {"refine_max_iterations", ST_OPT_INT, &refine_iters, 0, "Ceres iterations per round (50)", 0},
       {"refine_min_gain", ST_OPT_DOUBLE, &refine_min_gain, 0,
-       "no further rounds (input poses kept) when the first lowers the photometric cost by less than this fraction "
+       "no further rounds (input poses kept) when the first lowers the cost by less than this fraction "
        "(0.01)",
        0},
   };
