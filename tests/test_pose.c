@@ -428,6 +428,29 @@ ST_TEST(cli_refine_poses) {
   }
   st_model_free(&a);
   st_model_free(&in);
+  /* --refine_intrinsics: a focal length 2 % off comes back through the
+   * reprojection residuals (points held: photometric weight 0) */
+  {
+    st_model fm;
+    snprintf(p, sizeof p, "%s/ws/sparse_gt/0", d);
+    CHECK_OK(st_model_read(&fm, p, ST_MODEL_AUTO));
+    const double f_true = fm.cameras[0].params[0];
+    for (size_t c = 0; c < fm.num_cameras; c++) fm.cameras[c].params[0] *= 1.02;
+    snprintf(p, sizeof p, "%s/focal", d);
+    CHECK_OK(st_test_system("mkdir -p %s", p));
+    CHECK_OK(st_model_write(&fm, p, ST_MODEL_BIN));
+    st_model_free(&fm);
+    CHECK(st_test_system("%s refine_poses --model_path %s/M --workspace_path %s/ws --input_path %s/focal "
+                         "--output_path %s/focal_out --refine_intrinsics 1 --photometric_weight 0 "
+                         "--max_iterations 20 --min_gain 0 --quiet 1 > /dev/null",
+                         B, d, d, d, d) == 0);
+    snprintf(p, sizeof p, "%s/focal_out", d);
+    CHECK_OK(st_model_read(&fm, p, ST_MODEL_BIN));
+    double f1 = fm.num_cameras ? fm.cameras[0].params[0] : 0;
+    printf("  refine_intrinsics: focal %.4f -> %.4f (true %.4f)\n", 1.02 * f_true, f1, f_true);
+    CHECK(fabs(f1 - f_true) < 0.1 * fabs(0.02 * f_true));
+    st_model_free(&fm);
+  }
   /* bad options */
   CHECK(st_test_system("%s refine_poses --model_path %s/M --workspace_path %s/ws --output_path %s/bad "
                        "--photometric_weight 0 --reprojection_weight 0 2> /dev/null", B, d, d, d) != 0);
