@@ -140,15 +140,12 @@ struct st_trainer {
   st_ray_batch batch;
   st_samples samples;
   size_t sample_cap;
-  float *sigma_pre; /* density pre-pass over one chunk of marched samples (early termination) */
-  st_samples chunk; /* one chunk of marched rays before truncation */
-  size_t pre_cap;
-  /* hash-grid features of the chunk's samples ([enc_dim][pre_cap]) and of
-   * the kept samples of the whole batch ([enc_dim][sample_budget]): encoded
-   * once for the pre-pass, reused by the forward */
-  float *enc_pre, *enc_keep;
-  int64_t chunk_start[MARCH_CHUNK + 1]; /* the chunk's ray_start before truncation */
-  st_prepass *pre;                      /* staged pre-pass (cfg.prepass_stage > 0) */
+  st_samples chunk; /* the kept samples of one chunk of rays */
+  /* hash-grid features of the kept samples of the whole batch
+   * ([enc_dim][sample_budget]): encoded once by the pre-pass, reused by the
+   * forward */
+  float *enc_keep;
+  st_prepass *pre; /* early termination (cfg.t_min > 0) */
   /* per-iteration buffers */
   float *sdx, *sdy, *sdz;               /* per-sample directions (view-dependent colour) */
   float *sigma, *r, *g, *b;             /* per sample */
@@ -186,8 +183,6 @@ void st_trainer_free(st_trainer *t) {
                    t->med, t->d_med, t->pred, t->target, t->d_pred};
   for (size_t i = 0; i < sizeof bufs / sizeof bufs[0]; i++) free(bufs[i]);
   free(t->visible);
-  free(t->sigma_pre);
-  free(t->enc_pre);
   free(t->enc_keep);
   free(t);
 }
@@ -357,21 +352,10 @@ done:
   return rc;
 }
 
-static int ensure_pre_cap(st_trainer *t, size_t ns) {
-  if (ns <= t->pre_cap) return ST_OK;
-  size_t cap = ns + ns / 4;
-  int rc = alloc_f(&t->sigma_pre, cap);
-  if (!rc) rc = alloc_f(&t->enc_pre, cap * st_field_enc_dim(t->field));
-  if (rc) return rc;
-  t->pre_cap = cap;
-  return ST_OK;
-}
-
 /* The kept samples' features for the whole batch ([enc_dim][sample_budget]),
  * sized by the current field (a resumed checkpoint's width may differ from
  * the config's); the chunk buffers regrow on first use. */
 static int alloc_encodings(st_trainer *t) {
-  t->pre_cap = 0;
   if (t->cfg.t_min <= 0) return ST_OK;
   return alloc_f(&t->enc_keep, (size_t)t->cfg.sample_budget * st_field_enc_dim(t->field));
 }
@@ -437,7 +421,7 @@ int st_trainer_create(st_trainer **out, const st_dataset *ds, const st_train_con
     goto fail;
   if ((rc = ensure_sample_cap(t, (size_t)t->cfg.sample_budget))) goto fail;
   if ((rc = alloc_encodings(t))) goto fail;
-  if (t->cfg.t_min > 0 && t->cfg.prepass_stage > 0 && (rc = st_prepass_create(&t->pre))) goto fail;
+  if (t->cfg.t_min > 0 && (rc = st_prepass_create(&t->pre))) goto fail;
   if ((rc = compute_visibility(t))) goto fail;
   if ((rc = seed_density(t))) goto fail;
   t->t_start = now_s();
@@ -459,36 +443,6 @@ static int check_finite(const float *v, size_t n) {
   return 1;
 }
 
-/* After st_samples_truncate each ray keeps a prefix of its samples: copies
- * the kept samples' features (E rows) from src ([E][ld_src], the layout
- * before the cut, ray r starting at before[r]) to dst ([E][ld_dst]) at
- * dst_off + after[r], for rays 0..nrays-1. */
-static void copy_kept_features(size_t E, size_t nrays, const int64_t *before, const int64_t *after, const float *src,
-                               size_t ld_src, float *dst, size_t ld_dst, size_t dst_off) {
-  for (size_t r = 0; r < nrays; r++) {
-    size_t len = (size_t)(after[r + 1] - after[r]), d = dst_off + (size_t)after[r];
-    for (size_t e = 0; e < E; e++)
-      memcpy(dst + e * ld_dst + d, src + e * ld_src + (size_t)before[r], len * sizeof(float));
-  }
-}
-
-/* The early-termination pre-pass shared by training and rendering: encodes
- * every marched sample of s once into enc ([E][s->nsamples]), runs the
- * density alone on those features, keeps the rays' sample offsets before the
- * cut in before[] (s->nrays + 1 entries) and cuts each ray where its object
- * transmittance fell below t_min.  The forward then takes the kept samples'
- * features through copy_kept_features instead of encoding them again. */
-static int prepass_truncate(const st_field *f, st_field_ws *ws, st_samples *s, float *enc, float *sigma,
-                            int64_t *before, float t_min) {
-  size_t ns = s->nsamples;
-  int rc = st_field_encode(f, ws, ns, s->gx, s->gy, s->gz, enc, ns);
-  if (!rc) rc = st_field_density_encoded(f, ws, ns, enc, ns, sigma);
-  if (rc) return rc;
-  memcpy(before, s->ray_start, (s->nrays + 1) * sizeof *before);
-  st_samples_truncate(s, sigma, t_min);
-  return ST_OK;
-}
-
 int st_trainer_step(st_trainer *t, st_train_stats *st) {
   const size_t B = (size_t)t->cfg.batch_rays;
   int rc;
@@ -496,22 +450,31 @@ int st_trainer_step(st_trainer *t, st_train_stats *st) {
   if ((rc = st_dataset_sample_batch(t->ds, &t->rng[RNG_BATCH], B, rb))) return rc;
   st_samples *s = &t->samples;
   size_t nr, marched = 0; /* samples through the pre-pass (st_train_stats.prepass_samples) */
-  if (t->cfg.t_min > 0 && t->pre) {
+  if (t->cfg.t_min > 0) {
     /* Staged early termination (st_prepass.h): each chunk is marched in
      * rounds of a few samples a ray, the density runs on each round, and
      * only rays still transparent go on; the kept samples come back with
-     * their features.  Chunks are appended until the sample budget is full,
-     * as below. */
+     * their features.  Behind an opaque surface nothing (object or medium)
+     * reaches the camera, so the cut changes the render by < t_min while the
+     * budget goes to more rays.  Chunks are appended until the sample budget
+     * is full (rays are in random order, so the rest of the batch is a
+     * random subset dropped unmarched).  prepass_stage 0 is one round of the
+     * whole ray: every ray marched to its far bound, then cut (the pre-pass
+     * of instant-ngp's training, kept for comparisons). */
     s->nrays = s->nsamples = 0;
     size_t budget = (size_t)t->cfg.sample_budget, full = 0;
+    const int stage = t->cfg.prepass_stage > 0 ? t->cfg.prepass_stage
+                      : t->mcfg.max_samples_per_ray > 0 ? t->mcfg.max_samples_per_ray
+                                                         : 1;
     for (size_t r0 = 0; r0 < B && !full; r0 += MARCH_CHUNK) {
       size_t m = B - r0 < MARCH_CHUNK ? B - r0 : MARCH_CHUNK, mk = 0;
       st_samples *c = &t->chunk;
-      if ((rc = st_prepass_march(t->pre, t->field, t->ws, t->occ, &t->mcfg, t->cfg.prepass_stage, m, rb->ox + r0,
-                                 rb->oy + r0, rb->oz + r0, rb->dx + r0, rb->dy + r0, rb->dz + r0, rb->near + r0,
-                                 rb->far + r0, (float)t->cfg.t_min, &t->rng[RNG_MARCH], c, &mk)))
+      if ((rc = st_prepass_march(t->pre, t->field, t->ws, t->occ, &t->mcfg, stage, m, rb->ox + r0, rb->oy + r0,
+                                 rb->oz + r0, rb->dx + r0, rb->dy + r0, rb->dz + r0, rb->near + r0, rb->far + r0,
+                                 (float)t->cfg.t_min, &t->rng[RNG_MARCH], c, &mk)))
         return st_error_wrap(rc, "iteration %lld: ray marching", (long long)t->iteration + 1);
       marched += mk;
+      /* the longest prefix of this chunk that still fits */
       size_t take = c->nrays;
       while (take > 0 && s->nsamples + (size_t)c->ray_start[take] > budget) take--;
       if (take < c->nrays) full = 1;
@@ -519,36 +482,6 @@ int st_trainer_step(st_trainer *t, st_train_stats *st) {
       const size_t E = st_field_enc_dim(t->field), len = (size_t)c->ray_start[take];
       for (size_t e = 0; e < E; e++)
         memcpy(t->enc_keep + e * budget + s->nsamples, F + e * c->nsamples, len * sizeof(float));
-      if ((rc = st_samples_append(s, c, take, (uint32_t)r0))) return rc;
-    }
-    nr = s->nrays;
-  } else if (t->cfg.t_min > 0) {
-    /* Early ray termination as in instant-ngp's training: rays are marched
-     * in chunks, the density alone (no colour MLP, no activations kept) runs
-     * on each chunk's samples, each ray is cut where its object
-     * transmittance fell below t_min, and chunks are appended until the
-     * sample budget is full (rays are in random order, so the rest of the
-     * batch is a random subset dropped unmarched).  Behind an opaque surface
-     * nothing (object or medium) reaches the camera, so the cut changes the
-     * render by < t_min while the budget goes to more rays. */
-    s->nrays = s->nsamples = 0;
-    size_t budget = (size_t)t->cfg.sample_budget, full = 0;
-    for (size_t r0 = 0; r0 < B && !full; r0 += MARCH_CHUNK) {
-      size_t m = B - r0 < MARCH_CHUNK ? B - r0 : MARCH_CHUNK;
-      st_samples *c = &t->chunk;
-      if ((rc = st_march_rays(t->occ, &t->mcfg, m, rb->ox + r0, rb->oy + r0, rb->oz + r0, rb->dx + r0, rb->dy + r0,
-                              rb->dz + r0, rb->near + r0, rb->far + r0, &t->rng[RNG_MARCH], c)))
-        return st_error_wrap(rc, "iteration %lld: ray marching", (long long)t->iteration + 1);
-      if ((rc = ensure_pre_cap(t, c->nsamples))) return rc;
-      const size_t E = st_field_enc_dim(t->field), ldc = c->nsamples;
-      marched += c->nsamples;
-      if ((rc = prepass_truncate(t->field, t->ws, c, t->enc_pre, t->sigma_pre, t->chunk_start, (float)t->cfg.t_min)))
-        return rc;
-      /* the longest prefix of this chunk that still fits */
-      size_t take = c->nrays;
-      while (take > 0 && s->nsamples + (size_t)c->ray_start[take] > budget) take--;
-      if (take < c->nrays) full = 1;
-      copy_kept_features(E, take, t->chunk_start, c->ray_start, t->enc_pre, ldc, t->enc_keep, budget, s->nsamples);
       if ((rc = st_samples_append(s, c, take, (uint32_t)r0))) return rc;
     }
     nr = s->nrays;
