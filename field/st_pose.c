@@ -743,7 +743,7 @@ int st_pose_refine_model(const st_field *f, const st_occupancy *occ, const st_da
       if (rep->gain < o->min_gain) {
         rep->skipped = 1;
         snprintf(rep->message, sizeof rep->message,
-                 "skipped: the first round lowered the cost by %.3g%% (< %.3g%%); input poses kept",
+                 "skipped: refinement lowered the cost by %.3g%% (< %.3g%%); input poses kept",
                  100 * rep->gain, 100 * o->min_gain);
         memcpy(q, q0, 4 * N * sizeof(double));
         memcpy(t, t0v, 3 * N * sizeof(double));

@@ -531,9 +531,9 @@ ST_TEST(cli_train_refine_poses) {
   const char *common = "--max_iterations 60 --batch_rays 256 --hash_table_log2 12 --occupancy_resolution 16 "
                        "--refine_poses 1 --refine_poses_rounds 2 --refine_pixels_per_image 64 "
                        "--refine_max_iterations 10 --quiet 1";
-  /* killed between the rounds (pauses at 20 and 40), then resumed */
+  /* killed between the rounds (pauses at 1/6 and 1/3: 10 and 20), then resumed */
   CHECK(st_test_system("%s train --workspace_path %s/ws --linear_image_path %s/ws/linear --input_path %s/pert "
-                       "--output_path %s/M %s --refine_min_gain 0 --stop_at_iteration 30 > %s/a.log",
+                       "--output_path %s/M %s --refine_min_gain 0 --stop_at_iteration 15 > %s/a.log",
                        B, d, d, d, d, common, d) == 0);
   snprintf(q, sizeof q, "%s/M/sparse_refined/rounds.json", d);
   char *js = slurp(q);
@@ -541,14 +541,14 @@ ST_TEST(cli_train_refine_poses) {
   free(js);
   snprintf(q, sizeof q, "%s/a.log", d);
   char *log = slurp(q);
-  CHECK(log && strstr(log, "pose refinement round 1 at iteration 20"));
+  CHECK(log && strstr(log, "pose refinement round 1 at iteration 10"));
   free(log);
   CHECK(st_test_system("%s train --workspace_path %s/ws --linear_image_path %s/ws/linear --input_path %s/pert "
                        "--output_path %s/M %s --refine_min_gain 0 --resume 1 > %s/b.log",
                        B, d, d, d, d, common, d) == 0);
   snprintf(q, sizeof q, "%s/b.log", d);
   log = slurp(q);
-  CHECK(log && !strstr(log, "round 1 at") && strstr(log, "pose refinement round 2 at iteration 40"));
+  CHECK(log && !strstr(log, "round 1 at") && strstr(log, "pose refinement round 2 at iteration 20"));
   free(log);
   snprintf(q, sizeof q, "%s/M/sparse_refined/rounds.json", d);
   js = slurp(q);

@@ -59,7 +59,9 @@ static int refine_round(st_trainer *tr, st_dataset *ds, const char *output, cons
         rot = fmax(rot, rep.images[i].rot_change_deg), cen = fmax(cen, rep.images[i].center_change);
       printf("pose refinement round %d at iteration %lld: %s; largest change %.4g deg, %.4g units%s\n", round,
              (long long)st_trainer_iteration(tr), rep.message, rot, cen,
-             rep.skipped ? "; no further rounds, training goes on with the input poses" : "");
+             !rep.skipped  ? ""
+             : round == 1 ? "; no further rounds, training goes on with the input poses"
+                          : "; converged: no further rounds, training goes on with the poses of the last round");
       fflush(stdout);
     }
     st_pose_report_free(&rep);
@@ -162,7 +164,7 @@ int st_cmd_train(int argc, char **argv) {
   int64_t max_iter = -1, num_threads = 0, seed = 0, batch = -1, ckpt_every = -1, log_every = -1, stop_at = 0;
   int64_t occ_res = -1, hash_log2 = -1, auto_decide = 0, prepass_stage = -1;
   int resume = 0, quiet = 0, view_dep = 0, refine_poses = 0;
-  int64_t refine_rounds = 2, refine_pixels = 2048, refine_iters = 50;
+  int64_t refine_rounds = 2, refine_pixels = 512, refine_iters = 10;
   double refine_min_gain = 0.01;
   st_option opts[] = {
       {"workspace_path", ST_OPT_STRING, &workspace, 0, "COLMAP workspace W (images/, sparse/0)", 0},
@@ -221,10 +223,11 @@ int st_cmd_train(int argc, char **argv) {
        "(M/sparse, M/sparse_refined, docs/poses.md) (0)",
        0},
       {"refine_poses_rounds", ST_OPT_INT, &refine_rounds, 0,
-       "pose refinement rounds, at equal fractions of the budget (2; the time they take counts against --max_time_s)",
+       "pose refinement rounds, round k at k/(2 (R+1)) of the budget (2: at 1/6 and 1/3; the time they take counts "
+       "against --max_time_s)",
        0},
-      {"refine_pixels_per_image", ST_OPT_INT, &refine_pixels, 0, "photometric pixels per image and round (2048)", 0},
-      {"refine_max_iterations", ST_OPT_INT, &refine_iters, 0, "Ceres iterations per round (50)", 0},
+      {"refine_pixels_per_image", ST_OPT_INT, &refine_pixels, 0, "photometric pixels per image and round (512)", 0},
+      {"refine_max_iterations", ST_OPT_INT, &refine_iters, 0, "Ceres iterations per round (10)", 0},
       {"refine_min_gain", ST_OPT_DOUBLE, &refine_min_gain, 0,
        "no further rounds (input poses kept) when the first lowers the cost by less than this fraction "
        "(0.01)",
@@ -347,8 +350,11 @@ int st_cmd_train(int argc, char **argv) {
   if (!resumed) fprintf(csv, "%s\n", LOG_HEADER);
   st_train_stats st;
   memset(&st, 0, sizeof st);
-  /* --refine_poses: pauses at k / (rounds + 1) of the budget (iterations,
-   * and time when there is a time budget), one refinement round in each */
+  /* --refine_poses: pauses at k / (2 (rounds + 1)) of the budget
+   * (iterations, and time when there is a time budget), one refinement round
+   * in each: early, so that most of the training sees the refined poses
+   * (the SfM tracks do most of the correction; the field's photometric
+   * residuals need a field only as good as a sixth of the budget makes) */
   int rounds = refine_poses ? (int)refine_rounds : 0, done = 0, stop = 0;
   if (rounds && resumed && (rc = resume_refined_poses(tr, ds, output, &done, &stop))) goto fail;
   if (stop) done = rounds;
@@ -362,7 +368,8 @@ int st_cmd_train(int argc, char **argv) {
   po.num_threads = (int)num_threads;
   po.verbose = !quiet;
   for (int k = done + 1; k <= rounds; k++) {
-    st_trainer_set_pause(tr, tc.max_iterations * k / (rounds + 1), max_time > 0 ? max_time * k / (rounds + 1) : 0);
+    st_trainer_set_pause(tr, tc.max_iterations * k / (2 * (rounds + 1)),
+                         max_time > 0 ? max_time * k / (2 * (rounds + 1)) : 0);
     if ((rc = st_trainer_run(tr, ckpt, csv, &st))) goto fail;
     if (st_trainer_iteration(tr) >= end_it || (max_time > 0 && st_trainer_elapsed(tr) >= max_time)) break;
     int skipped = 0;
