@@ -27,6 +27,8 @@
 void st_mesh_export_config_default(st_mesh_export_config *c) {
   memset(c, 0, sizeof *c);
   c->resolution = 256;
+  c->surface = ST_SURFACE_DEPTH;
+  c->tsdf_truncation_cells = 3.0;
   c->restrict_to_views = ST_RESTRICT_FACES;
   c->min_component_fraction = 0.02;
   c->depth_rel_tol = 0.02;
@@ -216,39 +218,15 @@ static int largest_component(const st_mesh *m, size_t *largest) {
 
 /* ---- surface ---- */
 
-/* Drops triangles with a vertex that no view sees (outside every frustum or
- * beyond its far bound) and the vertices no triangle uses; positions only
- * (called before colours and normals exist).  Positions in the normalised
- * frame. */
-static int clip_unseen(const st_export_source *s, st_mesh *m, size_t *removed) {
-  view_geo *g = NULL;
-  int rc = make_geo(s, &g);
-  if (rc) return rc;
-  uint8_t *ok = malloc(m->num_vertices ? m->num_vertices : 1);
+/* Keeps the triangles whose keep[] is 1 and the vertices they use;
+ * positions only (called before colours and normals exist). */
+static int keep_triangles(st_mesh *m, const uint8_t *keep, size_t *removed) {
   uint32_t *remap = malloc((m->num_vertices ? m->num_vertices : 1) * sizeof(uint32_t));
-  if (!ok || !remap) {
-    free(g), free(ok), free(remap);
-    return st_error_set(ST_ERR_NOMEM, "export: out of memory");
-  }
-#pragma omp parallel
-  {
-    size_t last = 0;
-#pragma omp for schedule(dynamic, 1024)
-    for (size_t v = 0; v < m->num_vertices; v++) {
-      double Y[3] = {m->positions[3 * v], m->positions[3 * v + 1], m->positions[3 * v + 2]}, P[3], z, uv[2];
-      st_norm_invert_point(&s->norm, Y, P);
-      ok[v] = 0;
-      for (size_t q = 0; q < s->num_views && !ok[v]; q++) {
-        size_t i = (last + q) % s->num_views;
-        if (project(&s->views[i], &g[i], P, &z, uv)) ok[v] = 1, last = i;
-      }
-    }
-  }
+  if (!remap) return st_error_set(ST_ERR_NOMEM, "export: out of memory");
   size_t nt = 0;
   for (size_t t = 0; t < m->num_triangles; t++) {
-    const uint32_t *f = m->triangles + 3 * t;
-    if (!ok[f[0]] || !ok[f[1]] || !ok[f[2]]) continue;
-    memmove(m->triangles + 3 * nt, f, 3 * sizeof(uint32_t));
+    if (!keep[t]) continue;
+    memmove(m->triangles + 3 * nt, m->triangles + 3 * t, 3 * sizeof(uint32_t));
     nt++;
   }
   *removed = m->num_triangles - nt;
@@ -266,7 +244,7 @@ static int clip_unseen(const st_export_source *s, st_mesh *m, size_t *removed) {
   /* new indices follow first use; move every kept vertex to its new slot */
   float *np = malloc(3 * (nv ? nv : 1) * sizeof(float));
   if (!np) {
-    free(g), free(ok), free(remap);
+    free(remap);
     return st_error_set(ST_ERR_NOMEM, "export: out of memory");
   }
   for (size_t v = 0; v < m->num_vertices; v++)
@@ -274,17 +252,258 @@ static int clip_unseen(const st_export_source *s, st_mesh *m, size_t *removed) {
   free(m->positions);
   m->positions = np;
   m->num_vertices = nv;
-  free(g), free(ok), free(remap);
+  free(remap);
   return ST_OK;
 }
 
+/* Drops the triangles with a vertex whose ok[] is 0. */
+static int drop_vertices(st_mesh *m, const uint8_t *ok, size_t *removed) {
+  uint8_t *keep = malloc(m->num_triangles ? m->num_triangles : 1);
+  if (!keep) return st_error_set(ST_ERR_NOMEM, "export: out of memory");
+  for (size_t t = 0; t < m->num_triangles; t++) {
+    const uint32_t *f = m->triangles + 3 * t;
+    keep[t] = ok[f[0]] && ok[f[1]] && ok[f[2]];
+  }
+  int rc = keep_triangles(m, keep, removed);
+  free(keep);
+  return rc;
+}
+
+static int cmp_u64_pair(const void *a, const void *b) {
+  const uint64_t *x = a, *y = b;
+  return x[0] < y[0] ? -1 : x[0] > y[0];
+}
+
+/* Marks (keep = 0) the triangles of every edge that is not a manifold one:
+ * used by more than two triangles, or twice in the same direction (two
+ * sheets through one cell, which surface nets joins where observed and
+ * unobserved points alternate).  Returns the number of such edges. */
+static size_t mark_complex_edges(const st_mesh *m, uint8_t *keep, int *err) {
+  const size_t nt = m->num_triangles;
+  *err = 0;
+  /* key: min << 32 | max; value: triangle << 1 | (direction min -> max) */
+  uint64_t *e = malloc((nt ? 6 * nt : 2) * sizeof *e);
+  if (!e) {
+    *err = st_error_set(ST_ERR_NOMEM, "export: out of memory");
+    return 0;
+  }
+  for (size_t t = 0; t < nt; t++)
+    for (int k = 0; k < 3; k++) {
+      uint32_t a = m->triangles[3 * t + k], b = m->triangles[3 * t + (k + 1) % 3];
+      uint32_t lo = a < b ? a : b, hi = a < b ? b : a;
+      e[2 * (3 * t + k)] = (uint64_t)lo << 32 | hi;
+      e[2 * (3 * t + k) + 1] = (uint64_t)t << 1 | (a < b);
+    }
+  qsort(e, 3 * nt, 2 * sizeof *e, cmp_u64_pair);
+  size_t bad = 0;
+  for (size_t i = 0; i < 3 * nt;) {
+    size_t j = i + 1;
+    while (j < 3 * nt && e[2 * j] == e[2 * i]) j++;
+    int complex = j - i > 2 || (j - i == 2 && (e[2 * i + 1] & 1) == (e[2 * i + 3] & 1));
+    if (complex) {
+      bad++;
+      for (size_t q = i; q < j; q++) keep[e[2 * q + 1] >> 1] = 0;
+    }
+    i = j;
+  }
+  free(e);
+  return bad;
+}
+
+/* Cutting a manifold mesh along cells can leave vertices where two fans of
+ * triangles meet at one point only (a bowtie), and surface nets joins two
+ * sheets through one cell into complex edges where observed and unobserved
+ * points alternate: readers such as OpenMesh reject both.  The triangles of
+ * complex edges are dropped, and at each bowtie those of all fans but the
+ * largest, until none is left (a few passes). */
+static int remove_bowties(st_mesh *m, size_t *removed) {
+  *removed = 0;
+  for (int pass = 0; pass < 8; pass++) {
+    const size_t nv = m->num_vertices, nt = m->num_triangles;
+    size_t *start = calloc(nv + 1, sizeof *start);
+    uint32_t *inc = malloc((nt ? 3 * nt : 1) * sizeof *inc);
+    uint8_t *keep = malloc(nt ? nt : 1);
+    if (!start || !inc || !keep) {
+      free(start), free(inc), free(keep);
+      return st_error_set(ST_ERR_NOMEM, "export: out of memory");
+    }
+    for (size_t i = 0; i < 3 * nt; i++) start[m->triangles[i] + 1]++;
+    for (size_t v = 0; v < nv; v++) start[v + 1] += start[v];
+    size_t *fill = calloc(nv ? nv : 1, sizeof *fill);
+    if (!fill) {
+      free(start), free(inc), free(keep);
+      return st_error_set(ST_ERR_NOMEM, "export: out of memory");
+    }
+    for (size_t t = 0; t < nt; t++)
+      for (int k = 0; k < 3; k++) {
+        uint32_t v = m->triangles[3 * t + k];
+        inc[start[v] + fill[v]++] = (uint32_t)t;
+      }
+    free(fill);
+    memset(keep, 1, nt ? nt : 1);
+    int err = 0;
+    size_t bad = mark_complex_edges(m, keep, &err);
+    if (err) {
+      free(start), free(inc), free(keep);
+      return err;
+    }
+    for (size_t v = 0; v < nv; v++) {
+      size_t k = start[v + 1] - start[v];
+      if (k < 2 || k > 64) continue; /* a surface-nets vertex has at most 24 */
+      int dropped = 0;
+      for (size_t a = 0; a < k; a++) dropped |= !keep[inc[start[v] + a]];
+      if (dropped) continue; /* next pass, on the mesh without them */
+      const uint32_t *T = inc + start[v];
+      int grp[64];
+      for (size_t a = 0; a < k; a++) grp[a] = (int)a;
+      /* two triangles at v are in one fan when they share an edge through v */
+      for (int changed = 1; changed;) {
+        changed = 0;
+        for (size_t a = 0; a < k; a++)
+          for (size_t b = a + 1; b < k; b++) {
+            if (grp[a] == grp[b]) continue;
+            const uint32_t *fa = m->triangles + 3 * T[a], *fb = m->triangles + 3 * T[b];
+            int share = 0;
+            for (int i = 0; i < 3; i++)
+              for (int j = 0; j < 3; j++) share |= fa[i] != v && fa[i] == fb[j];
+            if (!share) continue;
+            int g = grp[a] < grp[b] ? grp[a] : grp[b], h = grp[a] + grp[b] - g;
+            for (size_t c = 0; c < k; c++)
+              if (grp[c] == h) grp[c] = g;
+            changed = 1;
+          }
+      }
+      int best = grp[0];
+      size_t best_n = 0, groups = 0;
+      for (size_t a = 0; a < k; a++) {
+        if (grp[a] != (int)a) continue; /* a group's smallest index names it */
+        groups++;
+        size_t n = 0;
+        for (size_t c = 0; c < k; c++) n += grp[c] == (int)a;
+        if (n > best_n) best_n = n, best = (int)a;
+      }
+      if (groups < 2) continue;
+      bad++;
+      for (size_t a = 0; a < k; a++)
+        if (grp[a] != best) keep[T[a]] = 0;
+    }
+    free(start), free(inc);
+    size_t r = 0;
+    int rc = bad ? keep_triangles(m, keep, &r) : ST_OK;
+    free(keep);
+    if (rc) return rc;
+    *removed += r;
+    if (!bad) break;
+  }
+  return ST_OK;
+}
+
+/* Drops triangles with a vertex that no view sees (outside every frustum or
+ * beyond its far bound).  Positions in the normalised frame. */
+static int clip_unseen(const st_export_source *s, st_mesh *m, size_t *removed) {
+  view_geo *g = NULL;
+  int rc = make_geo(s, &g);
+  if (rc) return rc;
+  uint8_t *ok = malloc(m->num_vertices ? m->num_vertices : 1);
+  if (!ok) {
+    free(g);
+    return st_error_set(ST_ERR_NOMEM, "export: out of memory");
+  }
+#pragma omp parallel
+  {
+    size_t last = 0;
+#pragma omp for schedule(dynamic, 1024)
+    for (size_t v = 0; v < m->num_vertices; v++) {
+      double Y[3] = {m->positions[3 * v], m->positions[3 * v + 1], m->positions[3 * v + 2]}, P[3], z, uv[2];
+      st_norm_invert_point(&s->norm, Y, P);
+      ok[v] = 0;
+      for (size_t q = 0; q < s->num_views && !ok[v]; q++) {
+        size_t i = (last + q) % s->num_views;
+        if (project(&s->views[i], &g[i], P, &z, uv)) ok[v] = 1, last = i;
+      }
+    }
+  }
+  rc = drop_vertices(m, ok, removed);
+  free(g), free(ok);
+  return rc;
+}
+
+/* DEPTH surface (st_surface_source): the weighted mean truncated signed
+ * distance of every grid point over the views, in units of mu (positive in
+ * front of the surface, the free side); vals[i] = -tsdf so that "inside" is
+ * vals > 0 as for a density; seen[i] = 1 where some view contributed.
+ * mu_colmap: the truncation in COLMAP units (depths are z-depths in them). */
+static int fuse_depth(const st_export_source *s, const double lo[3], const int64_t nn[3], double cell,
+                      double mu_colmap, float *vals, uint8_t *seen, size_t *observed) {
+  view_geo *g = NULL;
+  int rc = make_geo(s, &g);
+  if (rc) return rc;
+  const size_t np = (size_t)(nn[0] * nn[1] * nn[2]);
+  size_t obs = 0;
+#pragma omp parallel for schedule(dynamic, 4096) reduction(+ : obs)
+  for (size_t i = 0; i < np; i++) {
+    size_t x = i % (size_t)nn[0], y = (i / (size_t)nn[0]) % (size_t)nn[1], z = i / (size_t)(nn[0] * nn[1]);
+    double Y[3] = {lo[0] + x * cell, lo[1] + y * cell, lo[2] + z * cell}, P[3], zz, uv[2];
+    st_norm_invert_point(&s->norm, Y, P);
+    double D = 0, Wt = 0;
+    for (size_t v = 0; v < s->num_views; v++) {
+      const st_export_view *ev = &s->views[v];
+      if (!ev->depth || !project(ev, &g[v], P, &zz, uv)) continue;
+      int px = (int)uv[0], py = (int)uv[1];
+      float d = ev->depth[(size_t)py * g[v].w + px];
+      if (!(d > 0) || !isfinite(d)) continue; /* no surface on this pixel: no evidence */
+      double sd = ((double)d - zz) / mu_colmap;
+      if (sd < -1) continue; /* more than mu behind what the view saw: occluded */
+      double w = ev->opacity ? ev->opacity[(size_t)py * g[v].w + px] : 1.0;
+      if (!(w > 0)) continue;
+      D += w * (sd < 1 ? sd : 1), Wt += w;
+    }
+    seen[i] = Wt > 0;
+    obs += seen[i];
+    /* unobserved points count as free space: their cells are dropped below */
+    vals[i] = Wt > 0 ? (float)(-D / Wt) : -1.0f;
+  }
+  *observed = obs;
+  free(g);
+  return ST_OK;
+}
+
+/* DEPTH: keeps the triangles whose vertices lie in cells with all eight
+ * corners observed (a crossing next to an unobserved point is an artefact
+ * of its placeholder value, not a surface).  Positions normalised. */
+static int drop_unobserved(st_mesh *m, const uint8_t *seen, const double lo[3], const int64_t nn[3], double cell,
+                           size_t *removed) {
+  uint8_t *ok = malloc(m->num_vertices ? m->num_vertices : 1);
+  if (!ok) return st_error_set(ST_ERR_NOMEM, "export: out of memory");
+  for (size_t v = 0; v < m->num_vertices; v++) {
+    int64_t c[3];
+    int in = 1;
+    for (int k = 0; k < 3; k++) {
+      c[k] = (int64_t)floor(((double)m->positions[3 * v + k] - lo[k]) / cell);
+      if (c[k] < 0) c[k] = 0;
+      if (c[k] > nn[k] - 2) c[k] = nn[k] - 2;
+    }
+    for (int q = 0; q < 8 && in; q++) {
+      int64_t x = c[0] + (q & 1), y = c[1] + ((q >> 1) & 1), z = c[2] + ((q >> 2) & 1);
+      in = seen[(size_t)((z * nn[1] + y) * nn[0] + x)];
+    }
+    ok[v] = (uint8_t)in;
+  }
+  int rc = drop_vertices(m, ok, removed);
+  free(ok);
+  return rc;
+}
 
 int st_export_surface(const st_export_source *s, const st_mesh_export_config *c, st_mesh *out,
                       st_mesh_export_stats *stats) {
   memset(out, 0, sizeof *out);
   st_mesh_export_stats st;
   memset(&st, 0, sizeof st);
-  if (!s->density) return st_error_set(ST_ERR_ARG, "export: no density");
+  const int from_depth = c->surface == ST_SURFACE_DEPTH;
+  if (!from_depth && !s->density) return st_error_set(ST_ERR_ARG, "export: no density");
+  if (from_depth && !s->num_views) return st_error_set(ST_ERR_ARG, "export: depth fusion needs views");
+  if (from_depth && !(c->tsdf_truncation_cells >= 1 && c->tsdf_truncation_cells <= 100))
+    return st_error_set(ST_ERR_ARG, "--tsdf_truncation_cells %g: must be in [1, 100]", c->tsdf_truncation_cells);
   if (c->resolution < 8 || c->resolution > 2048)
     return st_error_set(ST_ERR_ARG, "--resolution %d: must be in [8, 2048]", c->resolution);
   double lo[3] = {-1, -1, -1}, hi[3] = {1, 1, 1};
@@ -303,15 +522,39 @@ int st_export_surface(const st_export_source *s, const st_mesh_export_config *c,
     /* centre the grid on the region */
     lo[k] = 0.5 * (lo[k] + hi[k]) - 0.5 * (double)(nn[k] - 1) * cell;
   }
-  double iso = c->density_threshold > 0 ? c->density_threshold : log(2.0) / cell;
+  double iso = from_depth ? 0.0 : c->density_threshold > 0 ? c->density_threshold : log(2.0) / cell;
   size_t np = (size_t)(nn[0] * nn[1] * nn[2]);
   float *vals = malloc(np * sizeof(float));
   float *xyz = malloc(3 * (size_t)EVAL_BATCH * sizeof(float));
+  uint8_t *observed = from_depth ? malloc(np) : NULL;
   view_geo *g = NULL;
   int rc = ST_OK;
-  if (!vals || !xyz) {
+  float vmax = 0;
+  if (!vals || !xyz || (from_depth && !observed)) {
     rc = st_error_set(ST_ERR_NOMEM, "export: %zu grid points: out of memory", np);
     goto done;
+  }
+  if (from_depth) {
+    if (c->progress)
+      fprintf(stderr, "seathru export: fusing %zu depth maps on a %lldx%lldx%lld grid, cell %.4g (normalised), "
+                      "truncation %.3g cells\n",
+              s->num_views, (long long)nn[0], (long long)nn[1], (long long)nn[2], cell, c->tsdf_truncation_cells);
+    if ((rc = fuse_depth(s, lo, nn, cell, c->tsdf_truncation_cells * cell / s->norm.scale, vals, observed,
+                         &st.observed_points)))
+      goto done;
+    if ((rc = st_surface_nets(vals, nn[0], nn[1], nn[2], lo, cell, 0.0f, out))) goto done;
+    free(vals);
+    vals = NULL;
+    if (out->num_triangles && (rc = drop_unobserved(out, observed, lo, nn, cell, &st.unobserved_triangles))) goto done;
+    size_t bowtie = 0;
+    if ((rc = remove_bowties(out, &bowtie))) goto done;
+    st.unobserved_triangles += bowtie;
+    if (!out->num_triangles) {
+      rc = st_error_set(ST_ERR_RANGE, "export: no surface in the fused depth maps (%zu of %zu grid points observed): "
+                        "no view has depth there, or try --surface density", st.observed_points, np);
+      goto done;
+    }
+    goto extracted;
   }
   if (c->progress)
     fprintf(stderr, "seathru export: density on a %lldx%lldx%lld grid, cell %.4g (normalised), iso %.4g\n",
@@ -327,7 +570,6 @@ int st_export_surface(const st_export_source *s, const st_mesh_export_config *c,
     }
     if ((rc = s->density(s->density_user, k, xyz, xyz + k, xyz + 2 * k, vals + i0))) goto done;
   }
-  float vmax = 0;
   for (size_t i = 0; i < np; i++) {
     if (!isfinite(vals[i])) vals[i] = 0;
     if (vals[i] > vmax) vmax = vals[i];
@@ -368,6 +610,7 @@ int st_export_surface(const st_export_source *s, const st_mesh_export_config *c,
                       (long long)nn[2], (double)vmax);
     goto done;
   }
+extracted:;
   size_t largest = 0, before = out->num_triangles;
   if ((rc = largest_component(out, &largest))) goto done;
   size_t min_tris = (size_t)ceil(c->min_component_fraction * (double)largest);
@@ -408,7 +651,7 @@ done:
   st.cell = cell, st.iso = iso;
   memcpy(st.lo, lo, sizeof lo);
   if (stats) *stats = st;
-  free(vals), free(xyz), free(g);
+  free(vals), free(xyz), free(g), free(observed);
   if (rc) st_mesh_free(out);
   return rc;
 }

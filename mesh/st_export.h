@@ -74,8 +74,24 @@ typedef struct {
  *     seabed gets walls along the frustum boundaries and the far bounds. */
 typedef enum { ST_RESTRICT_NONE = 0, ST_RESTRICT_FACES = 1, ST_RESTRICT_CELLS = 2 } st_restrict_mode;
 
+/* Where the surface comes from:
+ *   DENSITY: the iso-surface of the field's object density on the grid;
+ *   DEPTH: a truncated signed distance fused from the views' z-depth maps
+ *     (KinectFusion-style): at each grid point every view where it projects
+ *     with a surface (depth > 0) contributes min(1, (depth - z) / mu) unless
+ *     it lies more than mu behind that surface (occluded: unknown); mu =
+ *     tsdf_truncation_cells cells; pixels without a surface (open water,
+ *     depth 0) say nothing (a far object may hide beyond the visibility); the
+ *     zero crossing of the weighted mean is extracted, only in cells whose
+ *     eight corners were all observed.  The depth maps are the water-resolved
+ *     ones of the products (docs/depth.md), so the open-water wall the
+ *     density may keep is not in the mesh. */
+typedef enum { ST_SURFACE_DENSITY = 0, ST_SURFACE_DEPTH = 1 } st_surface_source;
+
 typedef struct {
   int resolution;                /* grid points along the longest axis of the region (256) */
+  int surface;                   /* st_surface_source (DEPTH) */
+  double tsdf_truncation_cells;  /* DEPTH: mu in grid cells (3) */
   double density_threshold;      /* iso level, per normalised unit; <= 0: ln 2 / cell */
   int restrict_to_views;         /* st_restrict_mode (FACES) */
   double min_component_fraction; /* 0.02: drop components with fewer triangles than this times the largest */
@@ -94,6 +110,8 @@ typedef struct {
   double iso;            /* density threshold used */
   double lo[3];          /* grid origin (normalised) */
   size_t culled_points;  /* CELLS: grid points above iso emptied because no view saw them */
+  size_t observed_points;   /* DEPTH: grid points with a fused distance */
+  size_t unobserved_triangles; /* DEPTH: triangles dropped in cells with an unobserved corner */
   size_t clipped_triangles; /* FACES: triangles dropped because no view saw a vertex */
   size_t components_removed_triangles;
   size_t vertices_seen;  /* vertices coloured from at least one view */

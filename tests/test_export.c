@@ -301,6 +301,7 @@ ST_TEST(mesh_from_true_density) {
   st_mesh_export_config c;
   st_mesh_export_config_default(&c);
   c.resolution = 128;
+  c.surface = ST_SURFACE_DENSITY;
   c.density_threshold = 50;
   st_mesh_export_stats es;
   CHECK_OK(st_export_surface(&F.src, &c, &G_mesh, &es));
@@ -387,6 +388,79 @@ ST_TEST(mesh_from_true_density) {
   CHECK(es.culled_points > 0);
   CHECK(cm.num_triangles > G_mesh.num_triangles);
   st_mesh_free(&cm);
+}
+
+/* The default surface: the views' depth maps fused into a truncated signed
+ * distance (st_surface_source DEPTH).  Same bounds as from the density; a
+ * depth map with a fake far wall in one view (what an unresolved open-water
+ * wall would give) is outvoted by the free space the other views see there,
+ * and open-water pixels (depth 0) add nothing. */
+ST_TEST(mesh_from_fused_depth) {
+  if (!setup()) {
+    CHECK_MSG(0, "fixture: %s", st_error_message());
+    return;
+  }
+  st_mesh_export_config c;
+  st_mesh_export_config_default(&c);
+  c.resolution = 128;
+  CHECK(c.surface == ST_SURFACE_DEPTH);
+  st_mesh m;
+  st_mesh_export_stats es;
+  CHECK_OK(st_export_surface(&F.src, &c, &m, &es));
+  if (st_test_failed_now()) return;
+  double cell = es.cell / F.norm.scale;
+  CHECK_OK(st_mesh_validate(&m, "fused surface"));
+  double *p = malloc(3 * m.num_vertices * sizeof(double));
+  for (size_t i = 0; i < 3 * m.num_vertices; i++) p[i] = m.positions[i];
+  double cd, comp, acc;
+  chamfer(p, m.num_vertices, 0.01 * F.extent, &cd, &comp, &acc);
+  size_t used = 0;
+  double rmse = color_rmse(p, m.colors, m.num_vertices, &used);
+  size_t be = 0, nmv = 0;
+  CHECK_OK(st_mesh_manifold_stats(&m, &be, &nmv));
+  printf("  fused: %zu vertices, %zu triangles, %zu of %lld grid points observed, %zu dropped unobserved; Chamfer "
+         "%.5f m (%.3f%% of extent), accuracy %.5f, completeness %.4f, colour PSNR %.2f dB, boundary %zu, "
+         "non-manifold %zu\n",
+         m.num_vertices, m.num_triangles, es.observed_points, (long long)(es.nx * es.ny * es.nz),
+         es.unobserved_triangles, cd, 100 * cd / F.extent, acc, comp, -20 * log10(rmse), be, nmv);
+  CHECK(m.num_triangles > 1000);
+  CHECK(cd < 0.01 * F.extent);
+  CHECK(cd < 0.5 * cell);
+  CHECK(comp > 0.95);
+  CHECK(rmse < 0.01);
+  CHECK(es.unobserved_triangles > 0); /* the rim next to unobserved space is cut, not closed */
+  CHECK(nmv == 0);
+  size_t up = 0;
+  for (size_t v = 0; v < m.num_vertices; v++) up += m.normals[3 * v + 2] > 0;
+  CHECK(up > 0.8 * (double)m.num_vertices);
+  free(p);
+  st_mesh_free(&m);
+
+  /* one view's depth replaced by a flat wall 40% nearer than its true
+   * surface, and another's by open water (0) everywhere */
+  float *saved0 = F.depth[0], *saved1 = F.depth[1];
+  float *wall = malloc((size_t)W * H * sizeof(float)), *water = calloc((size_t)W * H, sizeof(float));
+  float zmed = 0;
+  for (size_t i = 0; i < (size_t)W * H; i++) zmed += saved0[i] / (float)(W * H);
+  for (size_t i = 0; i < (size_t)W * H; i++) wall[i] = 0.6f * zmed;
+  F.views[0].depth = wall, F.views[1].depth = water;
+  CHECK_OK(st_export_surface(&F.src, &c, &m, &es));
+  F.views[0].depth = saved0, F.views[1].depth = saved1;
+  p = malloc(3 * m.num_vertices * sizeof(double));
+  for (size_t i = 0; i < 3 * m.num_vertices; i++) p[i] = m.positions[i];
+  double cd2, comp2, acc2;
+  chamfer(p, m.num_vertices, 0.01 * F.extent, &cd2, &comp2, &acc2);
+  printf("  one view with a wall, one all water: Chamfer %.5f m (%.3f%%), accuracy %.5f, completeness %.4f\n", cd2,
+         100 * cd2 / F.extent, acc2, comp2);
+  CHECK(cd2 < 0.01 * F.extent);
+  CHECK(comp2 > 0.9);
+  free(p), free(wall), free(water);
+  st_mesh_free(&m);
+  /* no depth anywhere: a clear error */
+  for (int k = 0; k < NV; k++) F.views[k].depth = NULL;
+  CHECK(st_export_surface(&F.src, &c, &m, &es) != ST_OK);
+  CHECK(strstr(st_error_message(), "no surface in the fused depth maps") != NULL);
+  for (int k = 0; k < NV; k++) F.views[k].depth = F.depth[k];
 }
 
 ST_TEST(decimate_texture_and_files) {
@@ -674,6 +748,7 @@ ST_TEST(cli_on_briefly_trained_model) {
   st_mesh_export_config ec;
   st_mesh_export_config_default(&ec);
   ec.resolution = 48;
+  ec.surface = ST_SURFACE_DENSITY;
   ec.restrict_to_views = ST_RESTRICT_NONE;
   ec.max_faces = 20000; /* a barely trained field is noisy; the atlas must fit 2048^2 */
   {
@@ -708,7 +783,7 @@ ST_TEST(cli_on_briefly_trained_model) {
   CHECK_OK(st_write_file_atomic(T, txt, strlen(txt)));
   /* a transformed textured export through the CLI: its geometry is the
    * in-process one under x -> 2x + (1,2,3) + offset */
-  rc = st_test_system("%s export_mesh --model_path %s --output_path %s/b.obj --resolution 48 --density_threshold %.9g "
+  rc = st_test_system("%s export_mesh --model_path %s --output_path %s/b.obj --resolution 48 --surface density --density_threshold %.9g "
                       "--restrict none --max_faces 20000 --view_scale 0.125 --max_views 2 --texture_size 2048 --transform %s "
                       "--offset 100,200,-5 --quiet 1 > %s/b.log 2>&1",
                       cli, M, dir, ec.density_threshold, T, dir);

@@ -35,7 +35,8 @@ int st_cmd_export_mesh(int argc, char **argv) {
   int64_t resolution = 256, max_faces = 0, texture_size = 2048, num_threads = 0, max_views = 0;
   double density_threshold = 0, min_frac = 0.02, offset[3] = {0, 0, 0};
   int with_medium = 0, binary = 1, quiet = 0;
-  const char *restrict_mode = "faces";
+  const char *restrict_mode = "faces", *surface = "depth";
+  double tsdf_trunc = 3;
   double min_contrast = ST_MIN_WATER_CONTRAST_DEFAULT;
   st_option opts[] = {
       {"model_path", ST_OPT_STRING, &model_path, 1, "trained model directory M (field.ckpt, sparse/)", 0},
@@ -44,10 +45,18 @@ int st_cmd_export_mesh(int argc, char **argv) {
       {"input_path", ST_OPT_STRING, &input_path, 0, "COLMAP model with the training cameras (default M/sparse)", 0},
       {"test_image_list_path", ST_OPT_STRING, &test_list, 0, "image names to leave out of the colour views", 0},
       {"resolution", ST_OPT_INT, &resolution, 0, "grid points along the longest axis of the region (256)", 0},
+      {"surface", ST_OPT_STRING, &surface, 0,
+       "depth (fuse the water-resolved depth maps of the training views into a truncated signed distance) | density "
+       "(iso-surface of the object density) (depth)",
+       0},
+      {"tsdf_truncation_cells", ST_OPT_DOUBLE, &tsdf_trunc, 0, "--surface depth: truncation distance in grid cells (3)",
+       0},
       {"density_threshold", ST_OPT_DOUBLE, &density_threshold, 0,
-       "iso level, per normalised unit (default ln 2 / cell: a cell is half opaque)", 0},
+       "--surface density: iso level, per normalised unit (default ln 2 / cell: a cell is half opaque)", 0},
       {"restrict", ST_OPT_STRING, &restrict_mode, 0,
-       "faces (drop triangles no training camera sees) | cells (empty unseen grid points) | none (faces)", 0},
+       "--surface density: faces (drop triangles no training camera sees) | cells (empty unseen grid points) | none "
+       "(faces; depth fusion keeps only what the views observed)",
+       0},
       {"min_component_fraction", ST_OPT_DOUBLE, &min_frac, 0,
        "drop pieces with fewer triangles than this times the largest (0.02)", 0},
       {"max_faces", ST_OPT_INT, &max_faces, 0, "decimate to at most this many faces (0 = no decimation)", 0},
@@ -63,7 +72,8 @@ int st_cmd_export_mesh(int argc, char **argv) {
       {"quiet", ST_OPT_BOOL, &quiet, 0, "no progress output (0)", 0},
   };
   int prc = st_cli_parse(argc, argv, opts, sizeof opts / sizeof opts[0], cmd,
-                         "Extracts the object surface of a trained SeaThru-NeRF (iso-surface of the density over the "
+                         "Extracts the object surface of a trained SeaThru-NeRF (the rendered depth maps of the "
+                         "training views fused into a signed distance, or the iso-surface of the density over the "
                          "region the cameras saw), colours it with the clean (medium-free) renders of the training "
                          "views and writes it in COLMAP's frame (or T x + offset).");
   if (prc >= 0) return prc;
@@ -85,6 +95,12 @@ int st_cmd_export_mesh(int argc, char **argv) {
                     : !strcmp(restrict_mode, "cells") ? ST_RESTRICT_CELLS
                     : !strcmp(restrict_mode, "none")  ? ST_RESTRICT_NONE
                                                       : -1;
+  int surface_id = !strcmp(surface, "depth") ? ST_SURFACE_DEPTH : !strcmp(surface, "density") ? ST_SURFACE_DENSITY : -1;
+  if (surface_id < 0 || !(tsdf_trunc >= 1 && tsdf_trunc <= 100)) {
+    st_error_set(ST_ERR_ARG, "--surface: '%s' is not depth|density, or --tsdf_truncation_cells %g not in [1, 100]",
+                 surface, tsdf_trunc);
+    return st_cli_fail(cmd) + 1;
+  }
   if (restrict_id < 0) {
     st_error_set(ST_ERR_ARG, "--restrict: '%s' is not faces|cells|none", restrict_mode);
     return st_cli_fail(cmd) + 1;
@@ -113,6 +129,8 @@ int st_cmd_export_mesh(int argc, char **argv) {
   ec.resolution = (int)resolution;
   ec.density_threshold = density_threshold;
   ec.restrict_to_views = restrict_id;
+  ec.surface = surface_id;
+  ec.tsdf_truncation_cells = tsdf_trunc;
   ec.min_component_fraction = min_frac;
   ec.max_faces = (size_t)max_faces;
   ec.progress = !quiet;
