@@ -541,14 +541,16 @@ ST_TEST(cli_train_refine_poses) {
   free(js);
   snprintf(q, sizeof q, "%s/a.log", d);
   char *log = slurp(q);
-  CHECK(log && strstr(log, "pose refinement round 1 at iteration 10"));
+  CHECK(log && strstr(log, "pose refinement round 0 at iteration 0") && strstr(log, "(SfM tracks only)") &&
+        strstr(log, "pose refinement round 1 at iteration 10"));
   free(log);
   CHECK(st_test_system("%s train --workspace_path %s/ws --linear_image_path %s/ws/linear --input_path %s/pert "
                        "--output_path %s/M %s --refine_min_gain 0 --resume 1 > %s/b.log",
                        B, d, d, d, d, common, d) == 0);
   snprintf(q, sizeof q, "%s/b.log", d);
   log = slurp(q);
-  CHECK(log && !strstr(log, "round 1 at") && strstr(log, "pose refinement round 2 at iteration 20"));
+  CHECK(log && !strstr(log, "round 0 at") && !strstr(log, "round 1 at") &&
+        strstr(log, "pose refinement round 2 at iteration 20"));
   free(log);
   snprintf(q, sizeof q, "%s/M/sparse_refined/rounds.json", d);
   js = slurp(q);
@@ -571,10 +573,10 @@ ST_TEST(cli_train_refine_poses) {
     for (int k = 0; k < 3; k++) CHECK_NEAR(out.images[i].tvec[k], ref.images[i].tvec[k], 1e-12);
   st_model_free(&out);
   st_model_free(&ref);
-  /* an unreachable gain: the first round is skipped, said so, no second
-   * round, and training ends on the input poses */
+  /* an unreachable gain (and no round 0 on the tracks): the first round is
+   * skipped, said so, no second round, and training ends on the input poses */
   CHECK(st_test_system("%s train --workspace_path %s/ws --linear_image_path %s/ws/linear --input_path %s/pert "
-                       "--output_path %s/S %s --refine_min_gain 1 > %s/s.log",
+                       "--output_path %s/S %s --refine_min_gain 1 --refine_tracks_first 0 > %s/s.log",
                        B, d, d, d, d, common, d) == 0);
   snprintf(q, sizeof q, "%s/s.log", d);
   log = slurp(q);

@@ -59,9 +59,10 @@ static int refine_round(st_trainer *tr, st_dataset *ds, const char *output, cons
         rot = fmax(rot, rep.images[i].rot_change_deg), cen = fmax(cen, rep.images[i].center_change);
       printf("pose refinement round %d at iteration %lld: %s; largest change %.4g deg, %.4g units%s\n", round,
              (long long)st_trainer_iteration(tr), rep.message, rot, cen,
-             !rep.skipped  ? ""
-             : round == 1 ? "; no further rounds, training goes on with the input poses"
-                          : "; converged: no further rounds, training goes on with the poses of the last round");
+             round == 0    ? " (SfM tracks only)"
+             : !rep.skipped ? ""
+             : round == 1   ? "; no further rounds, training goes on with the input poses"
+                            : "; converged: no further rounds, training goes on with the poses of the last round");
       fflush(stdout);
     }
     st_pose_report_free(&rep);
@@ -165,6 +166,7 @@ int st_cmd_train(int argc, char **argv) {
   int64_t occ_res = -1, hash_log2 = -1, auto_decide = 0, prepass_stage = -1;
   int resume = 0, quiet = 0, view_dep = 0, refine_poses = 0;
   int64_t refine_rounds = 2, refine_pixels = 512, refine_iters = 10;
+  int refine_tracks_first = 1;
   double refine_min_gain = 0.01;
   st_option opts[] = {
       {"workspace_path", ST_OPT_STRING, &workspace, 0, "COLMAP workspace W (images/, sparse/0)", 0},
@@ -225,6 +227,9 @@ int st_cmd_train(int argc, char **argv) {
       {"refine_poses_rounds", ST_OPT_INT, &refine_rounds, 0,
        "pose refinement rounds, round k at k/(2 (R+1)) of the budget (2: at 1/6 and 1/3; the time they take counts "
        "against --max_time_s)",
+       0},
+      {"refine_tracks_first", ST_OPT_BOOL, &refine_tracks_first, 0,
+       "with --refine_poses: before training, a round 0 on the SfM tracks alone (points held; no field needed) (1)",
        0},
       {"refine_pixels_per_image", ST_OPT_INT, &refine_pixels, 0, "photometric pixels per image and round (512)", 0},
       {"refine_max_iterations", ST_OPT_INT, &refine_iters, 0, "Ceres iterations per round (10)", 0},
@@ -367,6 +372,17 @@ int st_cmd_train(int argc, char **argv) {
   po.min_gain = refine_min_gain;
   po.num_threads = (int)num_threads;
   po.verbose = !quiet;
+  /* round 0: the poses against the SfM points alone, before the field is
+   * trained on them (every iteration on wrong poses is partly wasted, and
+   * a field fitted to them keeps some of it); poses that already minimise
+   * the reprojection error (COLMAP's own) do not move */
+  if (rounds && !resumed && refine_tracks_first && st_dataset_model(ds)->num_points > 0) {
+    st_pose_refine_options p0 = po;
+    p0.photometric_weight = 0;
+    p0.max_iterations = 50;
+    int skipped = 0;
+    if ((rc = refine_round(tr, ds, output, &p0, 0, &skipped)) || (rc = write_rounds(output, 0, 0, 0))) goto fail;
+  }
   for (int k = done + 1; k <= rounds; k++) {
     st_trainer_set_pause(tr, tc.max_iterations * k / (2 * (rounds + 1)),
                          max_time > 0 ? max_time * k / (2 * (rounds + 1)) : 0);
