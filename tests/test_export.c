@@ -291,6 +291,16 @@ static double color_rmse(const double *p, const float *rgb, size_t n, size_t *us
   return *used ? sqrt(se / (3.0 * (double)*used)) : INFINITY;
 }
 
+/* Chamfer distance, completeness and accuracy of a mesh's vertices against
+ * the true surface, and the RMSE of its vertex colours (NULL: skipped). */
+static void mesh_metrics(const st_mesh *m, double *cd, double *comp, double *acc, double *rmse, size_t *used) {
+  double *p = malloc(3 * (m->num_vertices ? m->num_vertices : 1) * sizeof(double));
+  for (size_t i = 0; i < 3 * m->num_vertices; i++) p[i] = m->positions[i];
+  chamfer(p, m->num_vertices, 0.01 * F.extent, cd, comp, acc);
+  if (rmse) *rmse = color_rmse(p, m->colors, m->num_vertices, used);
+  free(p);
+}
+
 static st_mesh G_mesh; /* the surface of mesh_from_true_density, reused */
 
 ST_TEST(mesh_from_true_density) {
@@ -314,12 +324,9 @@ ST_TEST(mesh_from_true_density) {
   CHECK_OK(st_mesh_validate(&G_mesh, "surface"));
   CHECK(G_mesh.colors && G_mesh.normals);
   CHECK(G_mesh.num_triangles > 1000);
-  double *p = malloc(3 * G_mesh.num_vertices * sizeof(double));
-  for (size_t i = 0; i < 3 * G_mesh.num_vertices; i++) p[i] = G_mesh.positions[i];
-  double cd, comp, acc;
-  chamfer(p, G_mesh.num_vertices, 0.01 * F.extent, &cd, &comp, &acc);
+  double cd, comp, acc, rmse;
   size_t used = 0;
-  double rmse = color_rmse(p, G_mesh.colors, G_mesh.num_vertices, &used);
+  mesh_metrics(&G_mesh, &cd, &comp, &acc, &rmse, &used);
   printf("  extent %.3f m: Chamfer %.5f m (%.3f%% of extent), accuracy %.5f m, completeness@1%% %.4f, colour RMSE "
          "%.4f over %zu vertices (PSNR %.2f dB)\n",
          F.extent, cd, 100 * cd / F.extent, acc, comp, rmse, used, -20 * log10(rmse));
@@ -342,7 +349,6 @@ ST_TEST(mesh_from_true_density) {
    * in cells, times a few) */
   CHECK(be < G_mesh.num_triangles / 10);
   CHECK(nmv == 0);
-  free(p);
   if (getenv("EXPORT_DEBUG")) {
     st_mesh_export_config d = c;
     uint16_t *sn = malloc(G_mesh.num_vertices * 2);
@@ -410,12 +416,9 @@ ST_TEST(mesh_from_fused_depth) {
   if (st_test_failed_now()) return;
   double cell = es.cell / F.norm.scale;
   CHECK_OK(st_mesh_validate(&m, "fused surface"));
-  double *p = malloc(3 * m.num_vertices * sizeof(double));
-  for (size_t i = 0; i < 3 * m.num_vertices; i++) p[i] = m.positions[i];
-  double cd, comp, acc;
-  chamfer(p, m.num_vertices, 0.01 * F.extent, &cd, &comp, &acc);
+  double cd, comp, acc, rmse;
   size_t used = 0;
-  double rmse = color_rmse(p, m.colors, m.num_vertices, &used);
+  mesh_metrics(&m, &cd, &comp, &acc, &rmse, &used);
   size_t be = 0, nmv = 0;
   CHECK_OK(st_mesh_manifold_stats(&m, &be, &nmv));
   printf("  fused: %zu vertices, %zu triangles, %zu of %lld grid points observed, %zu dropped unobserved; Chamfer "
@@ -433,7 +436,6 @@ ST_TEST(mesh_from_fused_depth) {
   size_t up = 0;
   for (size_t v = 0; v < m.num_vertices; v++) up += m.normals[3 * v + 2] > 0;
   CHECK(up > 0.8 * (double)m.num_vertices);
-  free(p);
   st_mesh_free(&m);
 
   /* one view's depth replaced by a flat wall 40% nearer than its true
@@ -446,15 +448,13 @@ ST_TEST(mesh_from_fused_depth) {
   F.views[0].depth = wall, F.views[1].depth = water;
   CHECK_OK(st_export_surface(&F.src, &c, &m, &es));
   F.views[0].depth = saved0, F.views[1].depth = saved1;
-  p = malloc(3 * m.num_vertices * sizeof(double));
-  for (size_t i = 0; i < 3 * m.num_vertices; i++) p[i] = m.positions[i];
   double cd2, comp2, acc2;
-  chamfer(p, m.num_vertices, 0.01 * F.extent, &cd2, &comp2, &acc2);
+  mesh_metrics(&m, &cd2, &comp2, &acc2, NULL, NULL);
   printf("  one view with a wall, one all water: Chamfer %.5f m (%.3f%%), accuracy %.5f, completeness %.4f\n", cd2,
          100 * cd2 / F.extent, acc2, comp2);
   CHECK(cd2 < 0.01 * F.extent);
   CHECK(comp2 > 0.9);
-  free(p), free(wall), free(water);
+  free(wall), free(water);
   st_mesh_free(&m);
   /* no depth anywhere: a clear error */
   for (int k = 0; k < NV; k++) F.views[k].depth = NULL;
