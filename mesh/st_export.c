@@ -718,7 +718,21 @@ int st_export_write_mesh(const st_mesh *m, const char *path, const st_mesh_write
   } else {
     v.uvs = NULL;
   }
-  return st_mesh_write(&v, path, opts);
+  /* 8-bit vertex colours are sRGB, as the texture PNG and the point clouds
+   * (and every viewer) have them; the mesh holds linear J */
+  float *enc = NULL;
+  if (v.colors) {
+    enc = malloc(3 * (v.num_vertices ? v.num_vertices : 1) * sizeof *enc);
+    if (!enc) return st_error_set(ST_ERR_NOMEM, "%s: out of memory", path);
+    for (size_t i = 0; i < 3 * v.num_vertices; i++) {
+      float c = v.colors[i];
+      enc[i] = st_linear_to_srgb(c > 0 ? (c < 1 ? c : 1) : 0);
+    }
+    v.colors = enc;
+  }
+  int rc = st_mesh_write(&v, path, opts);
+  free(enc);
+  return rc;
 }
 
 /* ---- transforms ---- */

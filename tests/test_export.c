@@ -558,7 +558,8 @@ ST_TEST(decimate_texture_and_files) {
       CHECK(r.colors != NULL && r.num_vertices == m.num_vertices);
       double maxe = 0;
       for (size_t i = 0; r.colors && i < 3 * r.num_vertices; i++) {
-        float v = m.colors[i] < 0 ? 0 : m.colors[i] > 1 ? 1 : m.colors[i];
+        /* written sRGB-encoded, as the texture and the point clouds */
+        float v = st_linear_to_srgb(m.colors[i] < 0 ? 0 : m.colors[i] > 1 ? 1 : m.colors[i]);
         maxe = fmax(maxe, fabs(r.colors[i] - v));
       }
       CHECK(maxe <= 0.5 / 255 + 1e-6);
