@@ -781,8 +781,13 @@ int st_pose_refine_model(const st_field *f, const st_occupancy *occ, const st_da
     }
     for (size_t k = 0; k < NP; k++) memcpy(model->points[k].xyz, xyz + 3 * k, 3 * sizeof(double));
     memcpy(model->cameras, cams, model->num_cameras * sizeof(st_camera));
-    snprintf(rep->message, sizeof rep->message, "refined: cost lowered by %.3g%%, photometric cost %.6g -> %.6g",
-             100 * rep->gain, rep->photo_cost_before, rep->photo_cost_after);
+    int any_photo = 0;
+    for (size_t i = 0; i < N; i++) any_photo |= P[i] != NULL;
+    if (any_photo)
+      snprintf(rep->message, sizeof rep->message, "refined: cost lowered by %.3g%%, photometric cost %.6g -> %.6g",
+               100 * rep->gain, rep->photo_cost_before, rep->photo_cost_after);
+    else
+      snprintf(rep->message, sizeof rep->message, "refined: reprojection cost lowered by %.3g%%", 100 * rep->gain);
   }
   rep->seconds = st_now_seconds_() - t0;
 done:
