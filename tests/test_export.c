@@ -303,14 +303,20 @@ static void mesh_metrics(const st_mesh *m, double *cd, double *comp, double *acc
 
 static st_mesh G_mesh; /* the surface of mesh_from_true_density, reused */
 
-ST_TEST(mesh_from_true_density) {
+/* The fixture and the export settings both surface tests start from. */
+static int surface_setup(st_mesh_export_config *c) {
   if (!setup()) {
     CHECK_MSG(0, "fixture: %s", st_error_message());
-    return;
+    return 0;
   }
+  st_mesh_export_config_default(c);
+  c->resolution = 128;
+  return 1;
+}
+
+ST_TEST(mesh_from_true_density) {
   st_mesh_export_config c;
-  st_mesh_export_config_default(&c);
-  c.resolution = 128;
+  if (!surface_setup(&c)) return;
   c.surface = ST_SURFACE_DENSITY;
   c.density_threshold = 50;
   st_mesh_export_stats es;
@@ -398,17 +404,12 @@ ST_TEST(mesh_from_true_density) {
 
 /* The default surface: the views' depth maps fused into a truncated signed
  * distance (st_surface_source DEPTH).  Same bounds as from the density; a
- * depth map with a fake far wall in one view (what an unresolved open-water
- * wall would give) is outvoted by the free space the other views see there,
- * and open-water pixels (depth 0) add nothing. */
+ * depth map with a fake wall in front of the surface in one view (what an
+ * unresolved open-water wall would give) is outvoted by the free space the
+ * other views see there, and open-water pixels (depth 0) add nothing. */
 ST_TEST(mesh_from_fused_depth) {
-  if (!setup()) {
-    CHECK_MSG(0, "fixture: %s", st_error_message());
-    return;
-  }
   st_mesh_export_config c;
-  st_mesh_export_config_default(&c);
-  c.resolution = 128;
+  if (!surface_setup(&c)) return;
   CHECK(c.surface == ST_SURFACE_DEPTH);
   st_mesh m;
   st_mesh_export_stats es;
