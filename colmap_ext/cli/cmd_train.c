@@ -384,8 +384,8 @@ int st_cmd_train(int argc, char **argv) {
     if ((rc = refine_round(tr, ds, output, &p0, 0, &skipped)) || (rc = write_rounds(output, 0, 0, 0))) goto fail;
   }
   for (int k = done + 1; k <= rounds; k++) {
-    st_trainer_set_pause(tr, tc.max_iterations * k / (2 * (rounds + 1)),
-                         max_time > 0 ? max_time * k / (2 * (rounds + 1)) : 0);
+    int64_t pause_it = tc.max_iterations * k / (2 * (rounds + 1));
+    st_trainer_set_pause(tr, pause_it > 0 ? pause_it : 1, max_time > 0 ? max_time * k / (2 * (rounds + 1)) : 0);
     if ((rc = st_trainer_run(tr, ckpt, csv, &st))) goto fail;
     if (st_trainer_iteration(tr) >= end_it || (max_time > 0 && st_trainer_elapsed(tr) >= max_time)) break;
     int skipped = 0;
