@@ -164,6 +164,8 @@ static double now_s(void) {
   return (double)ts.tv_sec + 1e-9 * (double)ts.tv_nsec;
 }
 
+double st_trainer_elapsed(const st_trainer *t) { return t->elapsed_before + now_s() - t->t_start; }
+
 static int alloc_f(float **p, size_t n) {
   free(*p);
   *p = malloc((n ? n : 1) * sizeof **p);
@@ -569,7 +571,7 @@ int st_trainer_step(st_trainer *t, st_train_stats *st) {
    * iteration count and the wall clock is further along, so a run stopped by
    * --max_time_s still ends at lr_final instead of mid-schedule. */
   double progress = t->cfg.max_iterations > 0 ? (double)t->iteration / (double)t->cfg.max_iterations : 0.0;
-  if (t->cfg.max_time_s > 0) progress = fmax(progress, (t->elapsed_before + now_s() - t->t_start) / t->cfg.max_time_s);
+  if (t->cfg.max_time_s > 0) progress = fmax(progress, st_trainer_elapsed(t) / t->cfg.max_time_s);
   double lr = st_train_lr_progress(&t->cfg, t->iteration, progress);
   ac.lr = (float)lr;
   ac.clip_norm = (float)t->cfg.grad_clip;
@@ -589,7 +591,7 @@ int st_trainer_step(st_trainer *t, st_train_stats *st) {
 
   if (t->auto_pending) {
     int64_t at = t->cfg.auto_decide_iteration > 0 ? t->cfg.auto_decide_iteration : t->cfg.max_iterations / 4;
-    double el = t->elapsed_before + now_s() - t->t_start;
+    double el = st_trainer_elapsed(t);
     /* A time budget may decide earlier than the iteration point, but never
      * before the medium has been fitted for ST_AUTO_MIN_ITERATIONS: the
      * untrained medium network outputs equal channels (its init), which the
@@ -629,7 +631,7 @@ int st_trainer_step(st_trainer *t, st_train_stats *st) {
     st->loss = loss;
     st->psnr = mse > 0 ? -10.0 * log10(mse) : 99.0;
     st->lr = lr;
-    st->elapsed_s = t->elapsed_before + now_s() - t->t_start;
+    st->elapsed_s = st_trainer_elapsed(t);
     st->rays = nr;
     st->samples = ns;
     st->prepass_samples = marched;
@@ -743,7 +745,7 @@ int st_trainer_save(const st_trainer *t, const char *path) {
   memcpy(h.R, nm->R, sizeof h.R);
   h.scale = nm->scale;
   h.signature = st_dataset_signature(t->ds);
-  h.elapsed_s = t->elapsed_before + now_s() - t->t_start;
+  h.elapsed_s = st_trainer_elapsed(t);
   h.occ_cells = nc;
   memcpy(buf, &h, sizeof h);
   memcpy(buf + sizeof h, st_occ_density((st_occupancy *)t->occ), nc * sizeof(float));
@@ -905,7 +907,6 @@ void st_trainer_set_pause(st_trainer *t, int64_t iteration, double time_s) {
 
 int st_trainer_poses_changed(st_trainer *t) { return compute_visibility(t); }
 
-double st_trainer_elapsed(const st_trainer *t) { return t->elapsed_before + now_s() - t->t_start; }
 
 int st_trainer_run(st_trainer *t, const char *ckpt_path, FILE *csv, st_train_stats *out) {
   const st_train_config *c = &t->cfg;
@@ -919,7 +920,7 @@ int st_trainer_run(st_trainer *t, const char *ckpt_path, FILE *csv, st_train_sta
   int64_t end = c->max_iterations;
   if (c->stop_at_iteration > 0 && c->stop_at_iteration < end) end = c->stop_at_iteration;
   while (t->iteration < end) {
-    double el = t->elapsed_before + now_s() - t->t_start;
+    double el = st_trainer_elapsed(t);
     if (c->max_time_s > 0 && el >= c->max_time_s) break;
     if ((t->pause_iteration > 0 && t->iteration >= t->pause_iteration) ||
         (t->pause_time_s > 0 && el >= t->pause_time_s))
