@@ -502,6 +502,49 @@ static int cmp_u64(const void *a, const void *b) {
   return x < y ? -1 : x > y;
 }
 
+/* Camera centre C = -R^T t of a world-to-camera pose. */
+static void pose_center(const double q[4], const double t[3], double C[3]) {
+  double R[9];
+  st_quat_to_rotmat(q, R);
+  matT_vec(R, t, C);
+  for (int a = 0; a < 3; a++) C[a] = -C[a];
+}
+
+/* Free points and reprojection residuals leave a similarity that only the
+ * field can fix, and a young field fixes its scale weakly: a transect then
+ * slides along itself (cameras and points scaled about the held camera,
+ * reprojection unchanged).  The scale is the input's -- the frame the field
+ * was trained in -- so the refined centres (q, t) and points are scaled
+ * back about the held camera 0 to the input's (q0, t0) RMS distance from
+ * it; reprojection is invariant under this, and a well-trained field has
+ * kept the scale anyway (s ~ 1).  Returns the factor applied. */
+static double restore_scale(size_t N, size_t NP, const double *q0, const double *t0, const double *q, double *t,
+                            double *xyz) {
+  double Cg[3], num = 0, den = 0;
+  pose_center(q0, t0, Cg);
+  for (size_t i = 1; i < N; i++) {
+    double Ca[3], Cb[3];
+    pose_center(q0 + 4 * i, t0 + 3 * i, Ca);
+    pose_center(q + 4 * i, t + 3 * i, Cb);
+    for (int a = 0; a < 3; a++) {
+      double u = Ca[a] - Cg[a], v = Cb[a] - Cg[a];
+      num += u * u, den += v * v;
+    }
+  }
+  double sc = den > 0 && num > 0 ? sqrt(num / den) : 1.0;
+  for (size_t i = 1; i < N; i++) {
+    double C[3], R[9];
+    pose_center(q + 4 * i, t + 3 * i, C);
+    for (int a = 0; a < 3; a++) C[a] = Cg[a] + sc * (C[a] - Cg[a]);
+    st_quat_to_rotmat(q + 4 * i, R);
+    mat_vec(R, C, t + 3 * i);
+    for (int a = 0; a < 3; a++) t[3 * i + a] = -t[3 * i + a];
+  }
+  for (size_t k = 0; k < NP; k++)
+    for (int a = 0; a < 3; a++) xyz[3 * k + a] = Cg[a] + sc * (xyz[3 * k + a] - Cg[a]);
+  return sc;
+}
+
 /* One Ceres solve over the poses q/t (in place) and the points xyz: the
  * photometric problems P[i] (NULL: none), the reprojection residuals of the
  * model's observations (pidx: observation -> point), image 0 held (the
@@ -686,41 +729,9 @@ int st_pose_refine_model(const st_field *f, const st_occupancy *occ, const st_da
     st_ba_summary sum;
     if ((rc = build_and_solve(P, model, cams, pidx, q, t, xyz, o, wp, 0, &sum))) goto done;
     if (round == 0 && ref_cost < 0) ref_cost = sum.initial_cost;
-    /* free points and reprojection residuals leave a similarity that only the
-     * field can fix, and a young field fixes its scale weakly: a transect
-     * then slides along itself (cameras and points scaled about the held
-     * camera, reprojection unchanged).  The scale is the input's -- the
-     * frame the field was trained in -- so the refined centres and points
-     * are scaled back about the held camera to the input's RMS distance
-     * from it (reprojection is invariant under this; a well-trained field
-     * has kept the scale anyway, s ~ 1). */
+    /* free points leave the scale to the field (restore_scale) */
     if (o->reprojection_weight > 0 && o->photometric_weight > 0 && NP > 0 && N > 1) {
-      double Cg[3], R[9], num = 0, den = 0;
-      st_quat_to_rotmat(q0, R);
-      matT_vec(R, t0v, Cg);
-      for (int a = 0; a < 3; a++) Cg[a] = -Cg[a];
-      for (size_t i = 1; i < N; i++) {
-        double Ca[3], Cb[3], Rb[9];
-        st_quat_to_rotmat(q0 + 4 * i, R);
-        matT_vec(R, t0v + 3 * i, Ca);
-        st_quat_to_rotmat(q + 4 * i, Rb);
-        matT_vec(Rb, t + 3 * i, Cb);
-        for (int a = 0; a < 3; a++) {
-          double u = -Ca[a] - Cg[a], v = -Cb[a] - Cg[a];
-          num += u * u, den += v * v;
-        }
-      }
-      double sc = den > 0 && num > 0 ? sqrt(num / den) : 1.0;
-      for (size_t i = 1; i < N; i++) {
-        double Cb[3], Rb[9];
-        st_quat_to_rotmat(q + 4 * i, Rb);
-        matT_vec(Rb, t + 3 * i, Cb);
-        for (int a = 0; a < 3; a++) Cb[a] = Cg[a] + sc * (-Cb[a] - Cg[a]);
-        mat_vec(Rb, Cb, t + 3 * i);
-        for (int a = 0; a < 3; a++) t[3 * i + a] = -t[3 * i + a];
-      }
-      for (size_t k = 0; k < NP; k++)
-        for (int a = 0; a < 3; a++) xyz[3 * k + a] = Cg[a] + sc * (xyz[3 * k + a] - Cg[a]);
+      double sc = restore_scale(N, NP, q0, t0v, q, t, xyz);
       if (o->verbose) fprintf(stderr, "pose refinement round %d: frame scale restored (x%.6g)\n", round + 1, sc);
     }
     rep->rounds_run = round + 1;
@@ -765,11 +776,9 @@ int st_pose_refine_model(const st_field *f, const st_occupancy *occ, const st_da
     size_t cnt;
     ir->reproj_rmse_after = reproj_rmse(model, i, q + 4 * i, t + 3 * i, xyz, pidx[i], cams, &cnt);
     ir->rot_change_deg = st_pose_rotation_deg(q0 + 4 * i, q + 4 * i);
-    double Ca[3], Cb[3], Ra[9], Rb[9];
-    st_quat_to_rotmat(q0 + 4 * i, Ra);
-    st_quat_to_rotmat(q + 4 * i, Rb);
-    matT_vec(Ra, t0v + 3 * i, Ca);
-    matT_vec(Rb, t + 3 * i, Cb);
+    double Ca[3], Cb[3];
+    pose_center(q0 + 4 * i, t0v + 3 * i, Ca);
+    pose_center(q + 4 * i, t + 3 * i, Cb);
     ir->center_change = sqrt((Ca[0] - Cb[0]) * (Ca[0] - Cb[0]) + (Ca[1] - Cb[1]) * (Ca[1] - Cb[1]) +
                              (Ca[2] - Cb[2]) * (Ca[2] - Cb[2]));
   }
