@@ -327,6 +327,13 @@ static int source_path(const st_dataset_config *cfg, const char *image_path, con
   return st_path_join(path, cap, image_path, im->name);
 }
 
+static int pose_is_finite(const st_image_rec *im) {
+  int ok = 1;
+  for (int k = 0; k < 4; k++) ok &= isfinite(im->qvec[k]) != 0;
+  for (int k = 0; k < 3; k++) ok &= isfinite(im->tvec[k]) != 0;
+  return ok;
+}
+
 /* What training depends on (checkpoints and kept pixel caches carry it):
  * views in name order with their names, poses, cameras, test flags, and the
  * encoding. */
@@ -562,10 +569,7 @@ int st_dataset_load(st_dataset **out, const st_dataset_config *cfg) {
   }
   for (size_t i = 0; i < ni; i++) {
     const st_image_rec *im = &m->images[i];
-    int bad = 0;
-    for (int k = 0; k < 4; k++) bad |= !isfinite(im->qvec[k]);
-    for (int k = 0; k < 3; k++) bad |= !isfinite(im->tvec[k]);
-    if (bad) {
+    if (!pose_is_finite(im)) {
       rc = st_error_set(ST_ERR_RANGE, "%s: image %u (%s): pose is not finite", input_path, im->image_id, im->name);
       goto fail;
     }
@@ -680,7 +684,7 @@ int st_dataset_set_poses(st_dataset *d, const st_model *m) {
                           a->name, (unsigned)a->camera_id, b->name, (unsigned)b->camera_id);
     double s = 0;
     for (int k = 0; k < 4; k++) s += a->qvec[k] * a->qvec[k];
-    if (!isfinite(s + a->tvec[0] + a->tvec[1] + a->tvec[2]) || !(s > 0))
+    if (!pose_is_finite(a) || !(s > 0) || !isfinite(s))
       return st_error_set(ST_ERR_ARG, "set poses: %s has a non-finite or zero pose", a->name);
   }
   for (size_t i = 0; i < m->num_images; i++) {
