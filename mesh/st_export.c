@@ -354,38 +354,29 @@ static int remove_bowties(st_mesh *m, size_t *removed) {
       for (size_t a = 0; a < k; a++) dropped |= !keep[inc[start[v] + a]];
       if (dropped) continue; /* next pass, on the mesh without them */
       const uint32_t *T = inc + start[v];
-      int grp[64];
-      for (size_t a = 0; a < k; a++) grp[a] = (int)a;
       /* two triangles at v are in one fan when they share an edge through v */
-      for (int changed = 1; changed;) {
-        changed = 0;
-        for (size_t a = 0; a < k; a++)
-          for (size_t b = a + 1; b < k; b++) {
-            if (grp[a] == grp[b]) continue;
-            const uint32_t *fa = m->triangles + 3 * T[a], *fb = m->triangles + 3 * T[b];
-            int share = 0;
-            for (int i = 0; i < 3; i++)
-              for (int j = 0; j < 3; j++) share |= fa[i] != v && fa[i] == fb[j];
-            if (!share) continue;
-            int g = grp[a] < grp[b] ? grp[a] : grp[b], h = grp[a] + grp[b] - g;
-            for (size_t c = 0; c < k; c++)
-              if (grp[c] == h) grp[c] = g;
-            changed = 1;
-          }
-      }
-      int best = grp[0];
-      size_t best_n = 0, groups = 0;
-      for (size_t a = 0; a < k; a++) {
-        if (grp[a] != (int)a) continue; /* a group's smallest index names it */
-        groups++;
-        size_t n = 0;
-        for (size_t c = 0; c < k; c++) n += grp[c] == (int)a;
-        if (n > best_n) best_n = n, best = (int)a;
-      }
+      uint32_t par[64];
+      for (size_t a = 0; a < k; a++) par[a] = (uint32_t)a;
+      for (size_t a = 0; a < k; a++)
+        for (size_t b = a + 1; b < k; b++) {
+          const uint32_t *fa = m->triangles + 3 * T[a], *fb = m->triangles + 3 * T[b];
+          int share = 0;
+          for (int i = 0; i < 3; i++)
+            for (int j = 0; j < 3; j++) share |= fa[i] != v && fa[i] == fb[j];
+          uint32_t ra = uf_find(par, (uint32_t)a), rb = uf_find(par, (uint32_t)b);
+          /* the smaller index roots its fan: of equal fans, the one with the
+           * lowest-numbered triangle is kept */
+          if (share && ra != rb) par[ra < rb ? rb : ra] = ra < rb ? ra : rb;
+        }
+      size_t cnt[64] = {0}, groups = 0, best_n = 0;
+      uint32_t best = 0;
+      for (size_t a = 0; a < k; a++) groups += cnt[uf_find(par, (uint32_t)a)]++ == 0;
+      for (size_t a = 0; a < k; a++)
+        if (cnt[a] > best_n) best_n = cnt[a], best = (uint32_t)a;
       if (groups < 2) continue;
       bad++;
       for (size_t a = 0; a < k; a++)
-        if (grp[a] != best) keep[T[a]] = 0;
+        if (uf_find(par, (uint32_t)a) != best) keep[T[a]] = 0;
     }
     free(start), free(inc);
     size_t r = 0;
@@ -428,6 +419,13 @@ static int clip_unseen(const st_export_source *s, st_mesh *m, size_t *removed) {
   return rc;
 }
 
+/* Position (normalised frame) of grid point i of an nn[0] x nn[1] x nn[2]
+ * grid with origin lo and spacing cell, x fastest. */
+static void grid_point(const double lo[3], const int64_t nn[3], double cell, size_t i, double Y[3]) {
+  size_t x = i % (size_t)nn[0], y = (i / (size_t)nn[0]) % (size_t)nn[1], z = i / (size_t)(nn[0] * nn[1]);
+  Y[0] = lo[0] + x * cell, Y[1] = lo[1] + y * cell, Y[2] = lo[2] + z * cell;
+}
+
 /* DEPTH surface (st_surface_source): the weighted mean truncated signed
  * distance of every grid point over the views, in units of mu (positive in
  * front of the surface, the free side); vals[i] = -tsdf so that "inside" is
@@ -442,8 +440,8 @@ static int fuse_depth(const st_export_source *s, const double lo[3], const int64
   size_t obs = 0;
 #pragma omp parallel for schedule(dynamic, 4096) reduction(+ : obs)
   for (size_t i = 0; i < np; i++) {
-    size_t x = i % (size_t)nn[0], y = (i / (size_t)nn[0]) % (size_t)nn[1], z = i / (size_t)(nn[0] * nn[1]);
-    double Y[3] = {lo[0] + x * cell, lo[1] + y * cell, lo[2] + z * cell}, P[3], zz, uv[2];
+    double Y[3], P[3], zz, uv[2];
+    grid_point(lo, nn, cell, i, Y);
     st_norm_invert_point(&s->norm, Y, P);
     double D = 0, Wt = 0;
     for (size_t v = 0; v < s->num_views; v++) {
@@ -525,12 +523,12 @@ int st_export_surface(const st_export_source *s, const st_mesh_export_config *c,
   double iso = from_depth ? 0.0 : c->density_threshold > 0 ? c->density_threshold : log(2.0) / cell;
   size_t np = (size_t)(nn[0] * nn[1] * nn[2]);
   float *vals = malloc(np * sizeof(float));
-  float *xyz = malloc(3 * (size_t)EVAL_BATCH * sizeof(float));
+  float *xyz = from_depth ? NULL : malloc(3 * (size_t)EVAL_BATCH * sizeof(float)); /* density batches */
   uint8_t *observed = from_depth ? malloc(np) : NULL;
   view_geo *g = NULL;
   int rc = ST_OK;
   float vmax = 0;
-  if (!vals || !xyz || (from_depth && !observed)) {
+  if (!vals || (from_depth ? !observed : !xyz)) {
     rc = st_error_set(ST_ERR_NOMEM, "export: %zu grid points: out of memory", np);
     goto done;
   }
@@ -562,11 +560,9 @@ int st_export_surface(const st_export_source *s, const st_mesh_export_config *c,
   for (size_t i0 = 0; i0 < np; i0 += EVAL_BATCH) {
     size_t k = np - i0 < EVAL_BATCH ? np - i0 : EVAL_BATCH;
     for (size_t j = 0; j < k; j++) {
-      size_t i = i0 + j;
-      size_t x = i % (size_t)nn[0], y = (i / (size_t)nn[0]) % (size_t)nn[1], z = i / (size_t)(nn[0] * nn[1]);
-      xyz[j] = (float)(lo[0] + x * cell);
-      xyz[k + j] = (float)(lo[1] + y * cell);
-      xyz[2 * k + j] = (float)(lo[2] + z * cell);
+      double Y[3];
+      grid_point(lo, nn, cell, i0 + j, Y);
+      xyz[j] = (float)Y[0], xyz[k + j] = (float)Y[1], xyz[2 * k + j] = (float)Y[2];
     }
     if ((rc = s->density(s->density_user, k, xyz, xyz + k, xyz + 2 * k, vals + i0))) goto done;
   }
@@ -583,8 +579,8 @@ int st_export_surface(const st_export_source *s, const st_mesh_export_config *c,
 #pragma omp for schedule(dynamic, 4096)
       for (size_t i = 0; i < np; i++) {
         if (!(vals[i] > iso)) continue;
-        size_t x = i % (size_t)nn[0], y = (i / (size_t)nn[0]) % (size_t)nn[1], z = i / (size_t)(nn[0] * nn[1]);
-        double Y[3] = {lo[0] + x * cell, lo[1] + y * cell, lo[2] + z * cell}, P[3], zz, uv[2];
+        double Y[3], P[3], zz, uv[2];
+        grid_point(lo, nn, cell, i, Y);
         st_norm_invert_point(&s->norm, Y, P);
         int ok = 0;
         for (size_t q = 0; q < s->num_views && !ok; q++) {
