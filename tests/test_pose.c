@@ -201,6 +201,22 @@ static void camera_center(const double q[4], const double t[3], double C[3]) {
   for (int k = 0; k < 3; k++) C[k] = -(R[k] * t[0] + R[3 + k] * t[1] + R[6 + k] * t[2]);
 }
 
+/* Turns a world-to-camera pose by `deg` about a random axis and moves its
+ * centre by `shift` along a random direction (draws: axis, then direction). */
+static void perturb_pose(st_rng *r, double q[4], double t[3], double deg, double shift) {
+  double ax[3], dq[4], qn[4], C[3], R[9], dc[3];
+  for (int k = 0; k < 3; k++) ax[k] = st_rng_f32(r) - 0.5;
+  quat_from_axis_angle(ax, deg * M_PI / 180.0, dq);
+  qmul(dq, q, qn);
+  camera_center(q, t, C);
+  for (int k = 0; k < 3; k++) dc[k] = st_rng_f32(r) - 0.5;
+  double n = sqrt(dc[0] * dc[0] + dc[1] * dc[1] + dc[2] * dc[2]);
+  for (int k = 0; k < 3; k++) C[k] += shift * dc[k] / n;
+  memcpy(q, qn, sizeof qn);
+  st_quat_to_rotmat(qn, R);
+  for (int k = 0; k < 3; k++) t[k] = -(R[3 * k] * C[0] + R[3 * k + 1] * C[1] + R[3 * k + 2] * C[2]);
+}
+
 static int scene_init(scene *S, int npix, float noise) {
   memset(S, 0, sizeof *S);
   S->f = make_field(0, ST_MEDIUM_6, 21);
@@ -315,17 +331,8 @@ ST_TEST(perturbed_pose_comes_back) {
   st_rng r;
   st_rng_seed(&r, 5, 5);
   for (int i = 1; i < S.nimg; i++) {
-    double ax[3], dq[4], qn[4], C[3], R[9], dc[3];
-    for (int k = 0; k < 3; k++) ax[k] = st_rng_f32(&r) - 0.5;
-    quat_from_axis_angle(ax, M_PI / 180.0, dq);
-    qmul(dq, q + 4 * i, qn);
-    camera_center(q + 4 * i, t + 3 * i, C);
-    for (int k = 0; k < 3; k++) dc[k] = st_rng_f32(&r) - 0.5;
-    double n = sqrt(dc[0] * dc[0] + dc[1] * dc[1] + dc[2] * dc[2]);
-    for (int k = 0; k < 3; k++) C[k] += 0.02 * 3.2 * dc[k] / n;
-    memcpy(q + 4 * i, qn, sizeof qn);
-    st_quat_to_rotmat(qn, R);
-    for (int k = 0; k < 3; k++) t[3 * i + k] = -(R[3 * k] * C[0] + R[3 * k + 1] * C[1] + R[3 * k + 2] * C[2]);
+    double C[3];
+    perturb_pose(&r, q + 4 * i, t + 3 * i, 1.0, 0.02 * 3.2);
     rot0 = fmax(rot0, st_pose_rotation_deg(q + 4 * i, S.qt + 4 * i));
     double Ct[3];
     camera_center(S.qt + 4 * i, S.tt + 3 * i, Ct);
@@ -510,19 +517,8 @@ ST_TEST(cli_train_refine_poses) {
                     (hi[2] - lo[2]) * (hi[2] - lo[2]));
   st_rng rng;
   st_rng_seed(&rng, 5, 1);
-  for (size_t i = 1; i < pert.num_images; i++) {
-    st_image_rec *im = &pert.images[i];
-    double ax[3] = {st_rng_f32(&rng) - 0.5, st_rng_f32(&rng) - 0.5, st_rng_f32(&rng) - 0.5}, dq[4], qn[4], C[3], R[9];
-    quat_from_axis_angle(ax, M_PI / 180.0, dq);
-    st_image_center(im, C);
-    qmul(dq, im->qvec, qn);
-    memcpy(im->qvec, qn, sizeof qn);
-    double dir[3] = {st_rng_f32(&rng) - 0.5, st_rng_f32(&rng) - 0.5, st_rng_f32(&rng) - 0.5};
-    double dn = sqrt(dir[0] * dir[0] + dir[1] * dir[1] + dir[2] * dir[2]);
-    for (int k = 0; k < 3; k++) C[k] += 0.02 * ext * dir[k] / dn;
-    st_quat_to_rotmat(im->qvec, R);
-    for (int k = 0; k < 3; k++) im->tvec[k] = -(R[3 * k] * C[0] + R[3 * k + 1] * C[1] + R[3 * k + 2] * C[2]);
-  }
+  for (size_t i = 1; i < pert.num_images; i++)
+    perturb_pose(&rng, pert.images[i].qvec, pert.images[i].tvec, 1.0, 0.02 * ext);
   snprintf(p, sizeof p, "%s/pert", d);
   CHECK_OK(st_test_system("mkdir -p %s", p));
   CHECK_OK(st_model_write(&pert, p, ST_MODEL_TXT));
