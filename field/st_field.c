@@ -41,7 +41,7 @@ struct st_field_ws {
   float *d_enc;
   /* medium activations, [ch][last_rays] */
   float *m_sh, *m_z, *m_a, *m_raw, *m_draw, *m_da;
-  /* per-thread scratch: 2 x [maxdim][ST_TILE] */
+  /* per-thread scratch: 2 x [maxdim][ST_TILE_LD] */
   float *scratch;
   /* per-thread partial gradients of groups 1..3, and transposed weights */
   float *partial;
@@ -264,7 +264,7 @@ int st_field_ws_create(st_field_ws **out, const st_field *f, size_t max_samples,
   int md = imax(f->enc_dim, imax(c->density_hidden, imax(1 + c->geo_features + f->sh_dim, c->color_hidden)));
   md = imax(md, imax(c->medium_hidden, imax(ST_MED_NCH, f->sh_dim)));
   w->maxdim = md;
-  size_t S = max_samples, R = max_rays;
+  size_t S = st_field_ws_ld(max_samples), R = max_rays;
   int ok = 1;
 #define WS_ALLOC(ptr, n) ok &= ((ptr) = xcalloc((n), sizeof(float))) != NULL
   WS_ALLOC(w->pos, 3 * S);
@@ -280,7 +280,7 @@ int st_field_ws_create(st_field_ws **out, const st_field *f, size_t max_samples,
   WS_ALLOC(w->m_raw, (size_t)ST_MED_NCH * R);
   WS_ALLOC(w->m_draw, (size_t)ST_MED_NCH * R);
   WS_ALLOC(w->m_da, (size_t)c->medium_hidden * R);
-  WS_ALLOC(w->scratch, (size_t)w->nthreads * 2 * md * ST_TILE);
+  WS_ALLOC(w->scratch, (size_t)w->nthreads * 2 * md * ST_TILE_LD);
   w->partial_stride = f->count[1] + f->count[2] + f->count[3];
   WS_ALLOC(w->partial, (size_t)w->nthreads * w->partial_stride);
   for (int g = 1; g < ST_NGROUPS; g++) WS_ALLOC(w->wt[g], f->count[g]);
@@ -312,6 +312,12 @@ void st_field_ws_free(st_field_ws *w) {
   free(w->partial);
   for (int g = 1; g < ST_NGROUPS; g++) free(w->wt[g]);
   free(w);
+}
+
+size_t st_field_ws_ld(size_t n) {
+  size_t ld = (n + 15) & ~(size_t)15;
+  if (!((ld >> 4) & 1)) ld += 16;
+  return ld;
 }
 
 /* Thread t of T gets [*n0, *n1); boundaries are multiples of 16 so that every
@@ -371,9 +377,9 @@ static const float *LB(const st_field *f, int k) { return f->p[f->layer[k].group
 static void density_tile(const st_field *f, const float *enc, size_t ld, float *A, float *B, size_t ns,
                          float *sigma) {
   const int E = f->enc_dim, H = f->cfg.density_hidden;
-  st_layer_fwd(f->simd, H, E, LW(f, 0), LB(f, 0), enc, ld, B, ST_TILE, ns);
-  relu_rows(B, ST_TILE, H, ns);
-  st_layer_fwd(f->simd, 1, H, LW(f, 1), LB(f, 1), B, ST_TILE, A, ST_TILE, ns);
+  st_layer_fwd(f->simd, H, E, LW(f, 0), LB(f, 0), enc, ld, B, ST_TILE_LD, ns);
+  relu_rows(B, ST_TILE_LD, H, ns);
+  st_layer_fwd(f->simd, 1, H, LW(f, 1), LB(f, 1), B, ST_TILE_LD, A, ST_TILE_LD, ns);
   for (size_t s = 0; s < ns; s++) sigma[s] = st_trunc_expf(A[s]);
 }
 
@@ -387,13 +393,13 @@ int st_field_density(const st_field *f, st_field_ws *ws, size_t n, const float *
 #pragma omp parallel num_threads(ws->nthreads)
   {
     int t = omp_get_thread_num();
-    float *A = ws->scratch + (size_t)t * 2 * ws->maxdim * ST_TILE, *B = A + (size_t)ws->maxdim * ST_TILE;
+    float *A = ws->scratch + (size_t)t * 2 * ws->maxdim * ST_TILE_LD, *B = A + (size_t)ws->maxdim * ST_TILE_LD;
 #pragma omp for schedule(dynamic, 4)
     for (size_t k = 0; k < ntiles; k++) {
       size_t n0 = k * ST_TILE, ns = n - n0 < ST_TILE ? n - n0 : ST_TILE;
-      /* encode into A with the tile as its own frame (ld = ST_TILE) */
-      st_hashgrid_encode(&f->hg, f->p[0], gx + n0, gy + n0, gz + n0, 0, ns, A, ST_TILE);
-      density_tile(f, A, ST_TILE, A, B, ns, sigma + n0);
+      /* encode into A with the tile as its own frame (ld = ST_TILE_LD) */
+      st_hashgrid_encode(&f->hg, f->p[0], gx + n0, gy + n0, gz + n0, 0, ns, A, ST_TILE_LD);
+      density_tile(f, A, ST_TILE_LD, A, B, ns, sigma + n0);
     }
   }
   return ST_OK;
@@ -424,7 +430,7 @@ int st_field_density_encoded(const st_field *f, st_field_ws *ws, size_t n, const
 #pragma omp parallel num_threads(ws->nthreads)
   {
     int t = omp_get_thread_num();
-    float *A = ws->scratch + (size_t)t * 2 * ws->maxdim * ST_TILE, *B = A + (size_t)ws->maxdim * ST_TILE;
+    float *A = ws->scratch + (size_t)t * 2 * ws->maxdim * ST_TILE_LD, *B = A + (size_t)ws->maxdim * ST_TILE_LD;
 #pragma omp for schedule(dynamic, 4)
     for (size_t k = 0; k < ntiles; k++) {
       size_t n0 = k * ST_TILE, ns = n - n0 < ST_TILE ? n - n0 : ST_TILE;
@@ -448,7 +454,7 @@ static int forward_impl(const st_field *f, st_field_ws *ws, size_t n, const floa
   if (n == 0) return ST_OK;
   const int E = f->enc_dim, H = c->density_hidden, D = f->dens_out, G = c->geo_features, CH = c->color_hidden;
   const int CL = c->color_layers;
-  const size_t ld = n;
+  const size_t ld = st_field_ws_ld(n);
   memcpy(ws->pos, gx, n * sizeof(float));
   memcpy(ws->pos + ld, gy, n * sizeof(float));
   memcpy(ws->pos + 2 * ld, gz, n * sizeof(float));
@@ -546,7 +552,7 @@ int st_field_backward(st_field *f, st_field_ws *ws, size_t n, const float *d_sig
   const st_field_config *c = &f->cfg;
   const int E = f->enc_dim, H = c->density_hidden, D = f->dens_out, G = c->geo_features, CH = c->color_hidden;
   const int CL = c->color_layers;
-  const size_t ld = n;
+  const size_t ld = st_field_ws_ld(n);
   for (int k = 0; k < f->n_layers; k++) {
     const st_layer_desc *L = &f->layer[k];
     st_transpose(L->O, L->I, f->p[L->group] + L->w, ws->wt[L->group] + L->w);
@@ -559,14 +565,14 @@ int st_field_backward(st_field *f, st_field_ws *ws, size_t n, const float *d_sig
     used = nt;
     size_t a, e;
     thread_range(n, t, nt, &a, &e);
-    float *A = ws->scratch + (size_t)t * 2 * ws->maxdim * ST_TILE, *B = A + (size_t)ws->maxdim * ST_TILE;
+    float *A = ws->scratch + (size_t)t * 2 * ws->maxdim * ST_TILE_LD, *B = A + (size_t)ws->maxdim * ST_TILE_LD;
     const float *dc[3] = {d_r, d_g, d_b};
     for (size_t n0 = a; n0 < e; n0 += ST_TILE) {
       size_t ns = e - n0 < ST_TILE ? e - n0 : ST_TILE;
       /* colour head: d raw = d rgb * s (1 - s) */
       for (int ch = 0; ch < 3; ch++) {
         const float *sv = ws->rgb + (size_t)ch * ld + n0;
-        float *d = A + (size_t)ch * ST_TILE;
+        float *d = A + (size_t)ch * ST_TILE_LD;
         for (size_t s = 0; s < ns; s++) d[s] = dc[ch] ? dc[ch][n0 + s] * sv[s] * (1.0f - sv[s]) : 0.0f;
       }
       float *cur = A, *nxt = B;
@@ -574,14 +580,14 @@ int st_field_backward(st_field *f, st_field_ws *ws, size_t n, const float *d_sig
         const st_layer_desc *L = &f->layer[2 + k];
         const float *in = k > 0 ? ws->hc + (size_t)(k - 1) * CH * ld + n0 : ws->dout + ld + n0;
         float *pw = partial_of(ws, f, t, 2, L->w), *pb = partial_of(ws, f, t, 2, L->b);
-        st_layer_bwd_w(f->simd, L->O, L->I, cur, ST_TILE, in, ld, ns, pw, pb);
+        st_layer_bwd_w(f->simd, L->O, L->I, cur, ST_TILE_LD, in, ld, ns, pw, pb);
         if (k > 0) {
-          st_layer_fwd(f->simd, L->I, L->O, ws->wt[2] + L->w, NULL, cur, ST_TILE, nxt, ST_TILE, ns);
-          mask_relu(nxt, ST_TILE, in, ld, L->I, ns);
+          st_layer_fwd(f->simd, L->I, L->O, ws->wt[2] + L->w, NULL, cur, ST_TILE_LD, nxt, ST_TILE_LD, ns);
+          mask_relu(nxt, ST_TILE_LD, in, ld, L->I, ns);
         } else if (G > 0) {
           /* only the geo-feature rows of the colour input need a gradient;
            * they land in rows 1..G of nxt, row 0 is the density */
-          st_layer_fwd(f->simd, G, L->O, ws->wt[2] + L->w, NULL, cur, ST_TILE, nxt + ST_TILE, ST_TILE, ns);
+          st_layer_fwd(f->simd, G, L->O, ws->wt[2] + L->w, NULL, cur, ST_TILE_LD, nxt + ST_TILE_LD, ST_TILE_LD, ns);
         }
         float *tmp = cur;
         cur = nxt;
@@ -591,13 +597,13 @@ int st_field_backward(st_field *f, st_field_ws *ws, size_t n, const float *d_sig
       for (size_t s = 0; s < ns; s++)
         cur[s] = d_sigma ? d_sigma[n0 + s] * st_trunc_expf(ws->dout[n0 + s]) : 0.0f;
       const st_layer_desc *L1 = &f->layer[1], *L0 = &f->layer[0];
-      st_layer_bwd_w(f->simd, D, H, cur, ST_TILE, ws->h1 + n0, ld, ns, partial_of(ws, f, t, 1, L1->w),
+      st_layer_bwd_w(f->simd, D, H, cur, ST_TILE_LD, ws->h1 + n0, ld, ns, partial_of(ws, f, t, 1, L1->w),
                      partial_of(ws, f, t, 1, L1->b));
-      st_layer_fwd(f->simd, H, D, ws->wt[1] + L1->w, NULL, cur, ST_TILE, nxt, ST_TILE, ns);
-      mask_relu(nxt, ST_TILE, ws->h1 + n0, ld, H, ns);
-      st_layer_bwd_w(f->simd, H, E, nxt, ST_TILE, ws->enc + n0, ld, ns, partial_of(ws, f, t, 1, L0->w),
+      st_layer_fwd(f->simd, H, D, ws->wt[1] + L1->w, NULL, cur, ST_TILE_LD, nxt, ST_TILE_LD, ns);
+      mask_relu(nxt, ST_TILE_LD, ws->h1 + n0, ld, H, ns);
+      st_layer_bwd_w(f->simd, H, E, nxt, ST_TILE_LD, ws->enc + n0, ld, ns, partial_of(ws, f, t, 1, L0->w),
                      partial_of(ws, f, t, 1, L0->b));
-      st_layer_fwd(f->simd, E, H, ws->wt[1] + L0->w, NULL, nxt, ST_TILE, ws->d_enc + n0, ld, ns);
+      st_layer_fwd(f->simd, E, H, ws->wt[1] + L0->w, NULL, nxt, ST_TILE_LD, ws->d_enc + n0, ld, ns);
     }
   }
   reduce_partials(f, ws, used, 1, 2);

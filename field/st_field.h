@@ -100,11 +100,17 @@ int st_field_forward(const st_field *f, st_field_ws *ws, size_t n, const float *
  * to enc ([st_field_enc_dim][ld], ld >= n), st_field_density_encoded is
  * st_field_density from such features (bit-identical values), and
  * st_field_forward_encoded is st_field_forward with the features already in
- * st_field_ws_encoding(ws, n) ([enc_dim][n]; NULL when n exceeds the
- * workspace) instead of computed.  gx/gy/gz must be the samples the features
- * came from (backward scatters to their cells). */
+ * st_field_ws_encoding(ws, n) ([enc_dim][st_field_ws_ld(n)]; NULL when n
+ * exceeds the workspace) instead of computed.  gx/gy/gz must be the samples
+ * the features came from (backward scatters to their cells). */
 size_t st_field_enc_dim(const st_field *f);
 float *st_field_ws_encoding(st_field_ws *ws, size_t n);
+/* Leading dimension of the workspace's per-sample activations ([ch][ld]) for
+ * a batch of n samples: n rounded up to whole 64-byte lines, made an odd
+ * number of them.  With ld = n a power-of-two batch (65,536 samples: rows
+ * 256 KiB apart) put every channel row in one cache set and the forward MLPs
+ * ran 1.7x slower (17.9 -> 10.7 ms, bench_roofline, AMD EPYC). */
+size_t st_field_ws_ld(size_t n);
 int st_field_encode(const st_field *f, st_field_ws *ws, size_t n, const float *gx, const float *gy, const float *gz,
                     float *enc, size_t ld);
 int st_field_density_encoded(const st_field *f, st_field_ws *ws, size_t n, const float *enc, size_t ld, float *sigma);

@@ -12,6 +12,12 @@
 /* Samples per inner tile: the activations of one tile (<= 128 channels x 512
  * floats) stay in L2 while a tile runs through the whole network. */
 #define ST_TILE 512
+/* Row stride of the per-thread tile scratch: 33 cache lines, not 32, because
+ * a power-of-two stride maps every channel row of a tile to the same few L1
+ * sets (rows 2 KiB apart share a set every other row) and the layer kernels,
+ * which read one vector from each of 32-64 rows at a time, evict their own
+ * inputs. */
+#define ST_TILE_LD (ST_TILE + 16)
 #define ST_LIST_SCAN ((size_t)-1)
 
 typedef struct {

@@ -125,9 +125,12 @@ int st_prepass_march(st_prepass *p, const st_field *f, st_field_ws *ws, const st
     if ((rc = st_march_rays(occ, &sc, nopen, rox, roy, roz, rdx, rdy, rdz, rnear, rfar, rng, &R->s))) return rc;
     const st_samples *s = &R->s;
     size_t ns = s->nsamples;
-    if ((rc = reserve_round(R, nopen, ns, E))) return rc;
-    if (ns && ((rc = st_field_encode(f, ws, ns, s->gx, s->gy, s->gz, R->enc, ns)) ||
-               (rc = st_field_density_encoded(f, ws, ns, R->enc, ns, R->sigma))))
+    /* features at the field workspace's padded stride (st_field_ws_ld: no
+     * power-of-two rows for the density MLP to thrash one cache set with) */
+    const size_t ld = st_field_ws_ld(ns);
+    if ((rc = reserve_round(R, nopen, ld, E))) return rc;
+    if (ns && ((rc = st_field_encode(f, ws, ns, s->gx, s->gy, s->gz, R->enc, ld)) ||
+               (rc = st_field_density_encoded(f, ws, ns, R->enc, ld, R->sigma))))
       return rc;
     if (marched) *marched += ns;
     /* compaction of the open rays is in place (k <= j) */
@@ -182,7 +185,7 @@ int st_prepass_march(st_prepass *p, const st_field *f, st_field_ws *ws, const st
   for (int r = 0; r < nround; r++) {
     const round_t *R = &p->r[r];
     const st_samples *s = &R->s;
-    size_t ld = s->nsamples;
+    size_t ld = st_field_ws_ld(s->nsamples);
     for (size_t j = 0; j < s->nrays; j++) {
       size_t i = R->ray[j], len = (size_t)R->keep[j], src = (size_t)s->ray_start[j];
       if (!len) continue;

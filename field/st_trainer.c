@@ -516,7 +516,8 @@ int st_trainer_step(st_trainer *t, st_train_stats *st) {
     float *enc = st_field_ws_encoding(t->ws, ns);
     if (!enc) return st_error_set(ST_ERR_STATE, "iteration %lld: %zu samples exceed the field workspace",
                                   (long long)t->iteration + 1, ns);
-    for (size_t e = 0; e < E; e++) memcpy(enc + e * ns, t->enc_keep + e * budget, ns * sizeof(float));
+    const size_t ld = st_field_ws_ld(ns);
+    for (size_t e = 0; e < E; e++) memcpy(enc + e * ld, t->enc_keep + e * budget, ns * sizeof(float));
     if ((rc = st_field_forward_encoded(t->field, t->ws, ns, s->gx, s->gy, s->gz, view_dep ? t->sdx : NULL,
                                        view_dep ? t->sdy : NULL, view_dep ? t->sdz : NULL, t->sigma, t->r, t->g,
                                        t->b)))
@@ -1065,8 +1066,12 @@ int st_render_view(const st_field *f, const st_occupancy *occ, const st_dataset_
     }
     /* a ray whose distortion cannot be inverted has d = 0: no samples */
     size_t ns = s.nsamples;
-    if (ns && pre) /* ws holds cap_samples >= ns */
-      memcpy(st_field_ws_encoding(ws, ns), st_prepass_features(pre), st_field_enc_dim(f) * ns * sizeof(float));
+    if (ns && pre) { /* ws holds cap_samples >= ns */
+      float *we = st_field_ws_encoding(ws, ns);
+      const size_t ld = st_field_ws_ld(ns);
+      for (size_t e = 0; e < st_field_enc_dim(f); e++)
+        memcpy(we + e * ld, st_prepass_features(pre) + e * ns, ns * sizeof(float));
+    }
     if (ns && view_dep) {
       float *nsd = realloc(sd, 3 * ns * sizeof(float));
       if (!nsd) {

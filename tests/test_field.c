@@ -548,13 +548,15 @@ ST_TEST(encode_once_paths_match) {
   st_field_zero_grad(f);
   float *we = st_field_ws_encoding(ws, NB);
   CHECK(we != NULL);
-  for (size_t e = 0; e < E; e++) memcpy(we + e * NB, enc + e * ld, NB * sizeof(float));
+  const size_t wld = st_field_ws_ld(NB);
+  CHECK(wld >= NB && wld % 16 == 0 && (wld / 16) % 2 == 1);
+  for (size_t e = 0; e < E; e++) memcpy(we + e * wld, enc + e * ld, NB * sizeof(float));
   CHECK_OK(st_field_forward_encoded(f, ws, NB, B.x, B.y, B.z, B.dx, B.dy, B.dz, s2, r1, g1, b1));
   for (int k = 0; k < NB; k++) CHECK(s0[k] == s2[k] && r0[k] == r1[k] && g0[k] == g1[k] && b0[k] == b1[k]);
   CHECK_OK(st_field_backward(f, ws, NB, B.ws, B.wr, B.wg, B.wb));
   CHECK(memcmp(g_plain, st_field_grads(f, 0), ng * sizeof *g_plain) == 0);
   /* features from other samples give other outputs (the check can fail) */
-  for (size_t e = 0; e < E; e++) memcpy(we + e * NB, enc + e * ld + 1, (NB - 1) * sizeof(float));
+  for (size_t e = 0; e < E; e++) memcpy(we + e * wld, enc + e * ld + 1, (NB - 1) * sizeof(float));
   CHECK_OK(st_field_forward_encoded(f, ws, NB, B.x, B.y, B.z, B.dx, B.dy, B.dz, s2, r1, g1, b1));
   int differ = 0;
   for (int k = 0; k < NB - 1; k++) differ |= s0[k] != s2[k];

@@ -271,7 +271,7 @@ int main(int argc, char **argv) {
       rc = 1;
       break;
     }
-    memcpy(we, enc, E * n * sizeof *enc);
+    for (size_t e = 0; e < E; e++) memcpy(we + e * st_field_ws_ld(n), enc + e * n, n * sizeof *enc);
     double t3 = now_s();
     rc |= st_field_forward_encoded(f, ws, n, gx, gy, gz, NULL, NULL, NULL, sig, r, g, b);
     double t4 = now_s();
