@@ -29,6 +29,7 @@ void st_mesh_export_config_default(st_mesh_export_config *c) {
   c->resolution = 256;
   c->surface = ST_SURFACE_DEPTH;
   c->tsdf_truncation_cells = 3.0;
+  c->min_views = 2;
   c->restrict_to_views = ST_RESTRICT_FACES;
   c->min_component_fraction = 0.02;
   c->depth_rel_tol = 0.02;
@@ -426,16 +427,83 @@ static void grid_point(const double lo[3], const int64_t nn[3], double cell, siz
   Y[0] = lo[0] + x * cell, Y[1] = lo[1] + y * cell, Y[2] = lo[2] + z * cell;
 }
 
+/* DEPTH: copies of the views' depth maps with every pixel that fewer than
+ * min_views - 1 other views confirm set to 0 (header: st_surface_source).
+ * dep[v] is NULL for a view without depth.  abs_tol in COLMAP units. */
+static int confirm_depths(const st_export_source *s, const view_geo *g, int min_views, double rel_tol,
+                          double abs_tol, float **dep, size_t *pixels, size_t *dropped) {
+  size_t tot = 0, drop = 0;
+  for (size_t v = 0; v < s->num_views; v++) {
+    const st_export_view *ev = &s->views[v];
+    dep[v] = NULL;
+    if (!ev->depth) continue;
+    const int w = g[v].w, h = g[v].h;
+    const size_t npx = (size_t)w * h;
+    if (!(dep[v] = malloc(npx * sizeof(float)))) return st_error_set(ST_ERR_NOMEM, "export: out of memory");
+    size_t t = 0, d = 0;
+#pragma omp parallel for schedule(dynamic, 4) reduction(+ : t, d)
+    for (int y = 0; y < h; y++) {
+      size_t last = v; /* neighbouring pixels are confirmed by the same view */
+      for (int x = 0; x < w; x++) {
+        size_t q = (size_t)y * w + x;
+        float dz = ev->depth[q];
+        dep[v][q] = dz;
+        if (!(dz > 0) || !isfinite(dz)) continue;
+        t++;
+        double uv[2] = {x + 0.5, y + 0.5}, dir[3], X[3];
+        if (st_camera_unproject(ev->cam, uv, dir) != ST_OK || !(dir[2] > 0)) {
+          dep[v][q] = 0, d++;
+          continue;
+        }
+        double xc[3] = {dir[0] / dir[2] * dz - g[v].t[0], dir[1] / dir[2] * dz - g[v].t[1], dz - g[v].t[2]};
+        /* x_w = R^T (x_c - t) */
+        for (int k = 0; k < 3; k++) X[k] = g[v].R[k] * xc[0] + g[v].R[3 + k] * xc[1] + g[v].R[6 + k] * xc[2];
+        int agree = 1;
+        for (size_t i = 0; i < s->num_views && agree < min_views; i++) {
+          size_t j = (last + i) % s->num_views;
+          const st_export_view *ej = &s->views[j];
+          double zj, uvj[2];
+          if (j == v || !ej->depth || !project(ej, &g[j], X, &zj, uvj)) continue;
+          float dj = ej->depth[(size_t)(int)uvj[1] * g[j].w + (int)uvj[0]];
+          if (dj > 0 && fabs(zj - dj) <= rel_tol * zj + abs_tol) agree++, last = j;
+        }
+        if (agree < min_views) dep[v][q] = 0, d++;
+      }
+    }
+    tot += t, drop += d;
+  }
+  *pixels = tot, *dropped = drop;
+  return ST_OK;
+}
+
 /* DEPTH surface (st_surface_source): the weighted mean truncated signed
  * distance of every grid point over the views, in units of mu (positive in
  * front of the surface, the free side); vals[i] = -tsdf so that "inside" is
  * vals > 0 as for a density; seen[i] = 1 where some view contributed.
  * mu_colmap: the truncation in COLMAP units (depths are z-depths in them). */
-static int fuse_depth(const st_export_source *s, const double lo[3], const int64_t nn[3], double cell,
-                      double mu_colmap, float *vals, uint8_t *seen, size_t *observed) {
+static int fuse_depth(const st_export_source *s, const st_mesh_export_config *c, const double lo[3],
+                      const int64_t nn[3], double cell, double mu_colmap, float *vals, uint8_t *seen,
+                      st_mesh_export_stats *st) {
   view_geo *g = NULL;
   int rc = make_geo(s, &g);
   if (rc) return rc;
+  float **dep = calloc(s->num_views ? s->num_views : 1, sizeof *dep);
+  if (!dep) {
+    free(g);
+    return st_error_set(ST_ERR_NOMEM, "export: out of memory");
+  }
+  if (c->min_views > 1) {
+    rc = confirm_depths(s, g, c->min_views, c->depth_rel_tol, c->depth_abs_tol_cells * mu_colmap / c->tsdf_truncation_cells,
+                        dep, &st->depth_pixels, &st->unconfirmed_pixels);
+    if (!rc && c->progress)
+      fprintf(stderr, "seathru export: %zu of %zu depth pixels confirmed by %d views\n",
+              st->depth_pixels - st->unconfirmed_pixels, st->depth_pixels, c->min_views);
+  } else {
+    for (size_t v = 0; v < s->num_views; v++)
+      for (size_t q = 0; s->views[v].depth && q < (size_t)g[v].w * g[v].h; q++)
+        st->depth_pixels += s->views[v].depth[q] > 0 && isfinite(s->views[v].depth[q]);
+  }
+  if (rc) goto done;
   const size_t np = (size_t)(nn[0] * nn[1] * nn[2]);
   size_t obs = 0;
 #pragma omp parallel for schedule(dynamic, 4096) reduction(+ : obs)
@@ -446,10 +514,11 @@ static int fuse_depth(const st_export_source *s, const double lo[3], const int64
     double D = 0, Wt = 0;
     for (size_t v = 0; v < s->num_views; v++) {
       const st_export_view *ev = &s->views[v];
-      if (!ev->depth || !project(ev, &g[v], P, &zz, uv)) continue;
+      const float *depth = dep[v] ? dep[v] : ev->depth;
+      if (!depth || !project(ev, &g[v], P, &zz, uv)) continue;
       int px = (int)uv[0], py = (int)uv[1];
-      float d = ev->depth[(size_t)py * g[v].w + px];
-      if (!(d > 0) || !isfinite(d)) continue; /* no surface on this pixel: no evidence */
+      float d = depth[(size_t)py * g[v].w + px];
+      if (!(d > 0) || !isfinite(d)) continue; /* no surface on this pixel (or unconfirmed): no evidence */
       double sd = ((double)d - zz) / mu_colmap;
       if (sd < -1) continue; /* more than mu behind what the view saw: occluded */
       double w = ev->opacity ? ev->opacity[(size_t)py * g[v].w + px] : 1.0;
@@ -461,9 +530,12 @@ static int fuse_depth(const st_export_source *s, const double lo[3], const int64
     /* unobserved points count as free space: their cells are dropped below */
     vals[i] = Wt > 0 ? (float)(-D / Wt) : -1.0f;
   }
-  *observed = obs;
+  st->observed_points = obs;
+done:
+  for (size_t v = 0; v < s->num_views; v++) free(dep[v]);
+  free(dep);
   free(g);
-  return ST_OK;
+  return rc;
 }
 
 /* DEPTH: keeps the triangles whose vertices lie in cells with all eight
@@ -502,6 +574,8 @@ int st_export_surface(const st_export_source *s, const st_mesh_export_config *c,
   if (from_depth && !s->num_views) return st_error_set(ST_ERR_ARG, "export: depth fusion needs views");
   if (from_depth && !(c->tsdf_truncation_cells >= 1 && c->tsdf_truncation_cells <= 100))
     return st_error_set(ST_ERR_ARG, "--tsdf_truncation_cells %g: must be in [1, 100]", c->tsdf_truncation_cells);
+  if (from_depth && (c->min_views < 1 || c->min_views > 1000))
+    return st_error_set(ST_ERR_ARG, "--min_views %d: must be in [1, 1000]", c->min_views);
   if (c->resolution < 8 || c->resolution > 2048)
     return st_error_set(ST_ERR_ARG, "--resolution %d: must be in [8, 2048]", c->resolution);
   double lo[3] = {-1, -1, -1}, hi[3] = {1, 1, 1};
@@ -537,8 +611,7 @@ int st_export_surface(const st_export_source *s, const st_mesh_export_config *c,
       fprintf(stderr, "seathru export: fusing %zu depth maps on a %lldx%lldx%lld grid, cell %.4g (normalised), "
                       "truncation %.3g cells\n",
               s->num_views, (long long)nn[0], (long long)nn[1], (long long)nn[2], cell, c->tsdf_truncation_cells);
-    if ((rc = fuse_depth(s, lo, nn, cell, c->tsdf_truncation_cells * cell / s->norm.scale, vals, observed,
-                         &st.observed_points)))
+    if ((rc = fuse_depth(s, c, lo, nn, cell, c->tsdf_truncation_cells * cell / s->norm.scale, vals, observed, &st)))
       goto done;
     if ((rc = st_surface_nets(vals, nn[0], nn[1], nn[2], lo, cell, 0.0f, out))) goto done;
     free(vals);

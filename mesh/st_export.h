@@ -85,13 +85,19 @@ typedef enum { ST_RESTRICT_NONE = 0, ST_RESTRICT_FACES = 1, ST_RESTRICT_CELLS = 
  *     zero crossing of the weighted mean is extracted, only in cells whose
  *     eight corners were all observed.  The depth maps are the water-resolved
  *     ones of the products (docs/depth.md), so the open-water wall the
- *     density may keep is not in the mesh. */
+ *     density may keep is not in the mesh.  Before fusion a pixel's depth is
+ *     kept only where at least min_views - 1 other views confirm it (its
+ *     point, projected into view j, lands on a surface pixel of j within the
+ *     colouring tolerance depth_rel_tol z + depth_abs_tol_cells cells):
+ *     COLMAP's fusion rule, so a depth only one view believes (a far seabed
+ *     smeared along a ray that no other view shares) leaves no surface. */
 typedef enum { ST_SURFACE_DENSITY = 0, ST_SURFACE_DEPTH = 1 } st_surface_source;
 
 typedef struct {
   int resolution;                /* grid points along the longest axis of the region (256) */
   int surface;                   /* st_surface_source (DEPTH) */
   double tsdf_truncation_cells;  /* DEPTH: mu in grid cells (3) */
+  int min_views;                 /* DEPTH: distinct views that must agree on a pixel's point (2; 1 = no test) */
   double density_threshold;      /* iso level, per normalised unit; <= 0: ln 2 / cell */
   int restrict_to_views;         /* st_restrict_mode (FACES) */
   double min_component_fraction; /* 0.02: drop components with fewer triangles than this times the largest */
@@ -112,6 +118,7 @@ typedef struct {
   size_t culled_points;  /* CELLS: grid points above iso emptied because no view saw them */
   size_t observed_points;   /* DEPTH: grid points with a fused distance */
   size_t unobserved_triangles; /* DEPTH: triangles dropped in cells with an unobserved corner */
+  size_t depth_pixels, unconfirmed_pixels; /* DEPTH: surface pixels of the views, and those min_views dropped */
   size_t clipped_triangles; /* FACES: triangles dropped because no view saw a vertex */
   size_t components_removed_triangles;
   size_t vertices_seen;  /* vertices coloured from at least one view */

@@ -406,7 +406,9 @@ ST_TEST(mesh_from_true_density) {
  * distance (st_surface_source DEPTH).  Same bounds as from the density; a
  * depth map with a fake wall in front of the surface in one view (what an
  * unresolved open-water wall would give) is outvoted by the free space the
- * other views see there, and open-water pixels (depth 0) add nothing. */
+ * other views see there and, where no other view looks through it, dropped
+ * by the multi-view confirmation (min_views); open-water pixels (depth 0)
+ * add nothing. */
 ST_TEST(mesh_from_fused_depth) {
   st_mesh_export_config c;
   if (!surface_setup(&c)) return;
@@ -430,7 +432,7 @@ ST_TEST(mesh_from_fused_depth) {
   CHECK(m.num_triangles > 1000);
   CHECK(cd < 0.01 * F.extent);
   CHECK(cd < 0.5 * cell);
-  CHECK(comp > 0.95);
+  CHECK(comp > 0.93); /* 0.963 without the multi-view confirmation, below */
   CHECK(rmse < 0.01);
   CHECK(es.unobserved_triangles > 0); /* the rim next to unobserved space is cut, not closed */
   CHECK(nmv == 0);
@@ -438,6 +440,21 @@ ST_TEST(mesh_from_fused_depth) {
   for (size_t v = 0; v < m.num_vertices; v++) up += m.normals[3 * v + 2] > 0;
   CHECK(up > 0.8 * (double)m.num_vertices);
   st_mesh_free(&m);
+  /* true depths: another view confirms almost every pixel; those it does not
+   * are where only one view looks (the rim of the covered ground), so
+   * without the test the rim comes back */
+  size_t unconf_true = es.unconfirmed_pixels, px_true = es.depth_pixels;
+  c.min_views = 1;
+  CHECK_OK(st_export_surface(&F.src, &c, &m, &es));
+  c.min_views = 2;
+  double cd1, comp1, acc1;
+  mesh_metrics(&m, &cd1, &comp1, &acc1, NULL, NULL);
+  st_mesh_free(&m);
+  printf("  multi-view confirmation: %zu of %zu depth pixels unconfirmed; without it Chamfer %.5f m, accuracy %.5f, "
+         "completeness %.4f\n", unconf_true, px_true, cd1, acc1, comp1);
+  CHECK(px_true > (size_t)(NV * W * H) / 2 && es.depth_pixels == px_true && es.unconfirmed_pixels == 0);
+  CHECK(unconf_true > 0 && unconf_true < px_true / 10);
+  CHECK(comp1 > 0.95 && comp1 > comp);
 
   /* one view's depth replaced by a flat wall 40% nearer than its true
    * surface, and another's by open water (0) everywhere */
@@ -448,15 +465,32 @@ ST_TEST(mesh_from_fused_depth) {
   for (size_t i = 0; i < (size_t)W * H; i++) wall[i] = 0.6f * zmed;
   F.views[0].depth = wall, F.views[1].depth = water;
   CHECK_OK(st_export_surface(&F.src, &c, &m, &es));
-  F.views[0].depth = saved0, F.views[1].depth = saved1;
+  size_t unconfirmed = es.unconfirmed_pixels;
   double cd2, comp2, acc2;
   mesh_metrics(&m, &cd2, &comp2, &acc2, NULL, NULL);
-  printf("  one view with a wall, one all water: Chamfer %.5f m (%.3f%%), accuracy %.5f, completeness %.4f\n", cd2,
-         100 * cd2 / F.extent, acc2, comp2);
+  st_mesh_free(&m);
+  /* the same without the confirmation: only the vote of the free space,
+   * which cannot remove the part of the wall no other view looks through */
+  c.min_views = 1;
+  CHECK_OK(st_export_surface(&F.src, &c, &m, &es));
+  mesh_metrics(&m, &cd1, &comp1, &acc1, NULL, NULL);
+  c.min_views = 2;
+  F.views[0].depth = saved0, F.views[1].depth = saved1;
+  printf("  one view with a wall, one all water: Chamfer %.5f m (%.3f%%), accuracy %.5f, completeness %.4f; "
+         "%zu pixels unconfirmed (the wall has %d); without the confirmation Chamfer %.5f m, accuracy %.5f\n",
+         cd2, 100 * cd2 / F.extent, acc2, comp2, unconfirmed, W * H, cd1, acc1);
   CHECK(cd2 < 0.01 * F.extent);
-  CHECK(comp2 > 0.9);
+  CHECK(comp2 > 0.8);
+  CHECK(comp1 > 0.9);
+  /* no other view sees a surface where the wall is: all of it goes */
+  CHECK(unconfirmed > (size_t)(W * H) * 9 / 10);
+  CHECK(acc2 < 0.5 * acc1);
   free(wall), free(water);
   st_mesh_free(&m);
+  /* a bad count is refused */
+  c.min_views = 0;
+  CHECK(st_export_surface(&F.src, &c, &m, &es) == ST_ERR_ARG);
+  c.min_views = 2;
   /* no depth anywhere: a clear error */
   for (int k = 0; k < NV; k++) F.views[k].depth = NULL;
   CHECK(st_export_surface(&F.src, &c, &m, &es) != ST_OK);

@@ -37,6 +37,7 @@ int st_cmd_export_mesh(int argc, char **argv) {
   int with_medium = 0, binary = 1, quiet = 0;
   const char *restrict_mode = "faces", *surface = "depth";
   double tsdf_trunc = 3;
+  int64_t min_views = 2;
   double min_contrast = ST_MIN_WATER_CONTRAST_DEFAULT;
   st_option opts[] = {
       {"model_path", ST_OPT_STRING, &model_path, 1, "trained model directory M (field.ckpt, sparse/)", 0},
@@ -50,6 +51,10 @@ int st_cmd_export_mesh(int argc, char **argv) {
        "(iso-surface of the object density) (depth)",
        0},
       {"tsdf_truncation_cells", ST_OPT_DOUBLE, &tsdf_trunc, 0, "--surface depth: truncation distance in grid cells (3)",
+       0},
+      {"min_views", ST_OPT_INT, &min_views, 0,
+       "--surface depth: fuse a pixel's depth only where this many distinct views agree on its point (2; 1 = all "
+       "pixels)",
        0},
       {"density_threshold", ST_OPT_DOUBLE, &density_threshold, 0,
        "--surface density: iso level, per normalised unit (default ln 2 / cell: a cell is half opaque)", 0},
@@ -96,9 +101,9 @@ int st_cmd_export_mesh(int argc, char **argv) {
                     : !strcmp(restrict_mode, "none")  ? ST_RESTRICT_NONE
                                                       : -1;
   int surface_id = !strcmp(surface, "depth") ? ST_SURFACE_DEPTH : !strcmp(surface, "density") ? ST_SURFACE_DENSITY : -1;
-  if (surface_id < 0 || !(tsdf_trunc >= 1 && tsdf_trunc <= 100)) {
-    st_error_set(ST_ERR_ARG, "--surface: '%s' is not depth|density, or --tsdf_truncation_cells %g not in [1, 100]",
-                 surface, tsdf_trunc);
+  if (surface_id < 0 || !(tsdf_trunc >= 1 && tsdf_trunc <= 100) || min_views < 1 || min_views > 1000) {
+    st_error_set(ST_ERR_ARG, "--surface: '%s' is not depth|density, or --tsdf_truncation_cells %g not in [1, 100], "
+                 "or --min_views %lld not in [1, 1000]", surface, tsdf_trunc, (long long)min_views);
     return st_cli_fail(cmd) + 1;
   }
   if (restrict_id < 0) {
@@ -131,6 +136,7 @@ int st_cmd_export_mesh(int argc, char **argv) {
   ec.restrict_to_views = restrict_id;
   ec.surface = surface_id;
   ec.tsdf_truncation_cells = tsdf_trunc;
+  ec.min_views = (int)min_views;
   ec.min_component_fraction = min_frac;
   ec.max_faces = (size_t)max_faces;
   ec.progress = !quiet;
@@ -166,10 +172,11 @@ int st_cmd_export_mesh(int argc, char **argv) {
   size_t be = 0, nmv = 0;
   if ((rc = st_mesh_manifold_stats(&mesh, &be, &nmv))) goto fail;
   printf("exported %s: %zu vertices, %zu faces (grid %lldx%lldx%lld, cell %.4g normalised = %.4g COLMAP units, iso "
-         "%.4g), %zu boundary edges, %zu non-manifold vertices, %zu/%zu vertices coloured from views%s%s, "
-         "%.1f s (%.1f s rendering)\n",
+         "%.4g), %zu boundary edges, %zu non-manifold vertices, %zu/%zu vertices coloured from views, "
+         "%zu/%zu depth pixels fused%s%s, %.1f s (%.1f s rendering)\n",
          output, mesh.num_vertices, mesh.num_triangles, (long long)es.nx, (long long)es.ny, (long long)es.nz, es.cell,
          es.cell / src->norm.scale, es.iso, be, nmv, es.vertices_seen, es.vertices_seen + es.vertices_fallback,
+         es.depth_pixels - es.unconfirmed_pixels, es.depth_pixels,
          textured ? ", texture " : "", textured ? png_path : "", now_s() - t0, t_render);
   free(texels);
   st_mesh_free(&mesh);
