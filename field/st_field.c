@@ -222,6 +222,24 @@ int st_field_set_medium_kind(st_field *f, int kind) {
   return ST_OK;
 }
 
+int st_field_set_medium_constant(st_field *f, const float med[ST_MED_NCH]) {
+  if (f->cfg.medium_kind != ST_MEDIUM_6)
+    return st_error_set(ST_ERR_ARG, "field: a constant medium needs the 6-parameter medium (kind %d)", f->cfg.medium_kind);
+  for (int c = 0; c < ST_MED_NCH; c++) {
+    double v = med[c];
+    int ok = c < ST_MED_BS_R ? (v > 0 && v < 1) : (v > 0 && isfinite(v));
+    if (!ok) return st_error_set(ST_ERR_RANGE, "field: constant medium channel %d = %g out of range", c, v);
+  }
+  float *W1 = f->p[3] + f->med_head.w, *b1 = f->p[3] + f->med_head.b;
+  memset(W1, 0, (size_t)f->med_head.O * f->med_head.I * sizeof *W1);
+  for (int c = 0; c < ST_MED_NCH; c++) {
+    double v = med[c];
+    /* sigmoid^-1 for B_inf; softplus^-1(v) = log(expm1(v)), = v + log(-expm1(-v)) for large v */
+    b1[c] = (float)(c < ST_MED_BS_R ? log(v / (1.0 - v)) : v > 20 ? v + log(-expm1(-v)) : log(expm1(v)));
+  }
+  return ST_OK;
+}
+
 size_t st_field_param_count(const st_field *f, int group) {
   return group >= 0 && group < ST_NGROUPS ? f->count[group] : 0;
 }

@@ -77,6 +77,12 @@ const st_field_config *st_field_get_config(const st_field *f);
 size_t st_field_num_params(const st_field *f);
 /* Switches the medium variant in place (the `auto` model selection). */
 int st_field_set_medium_kind(st_field *f, int kind);
+/* Makes the medium network output the constants med[ST_MED_NCH] (normalised
+ * units: B_inf in (0,1), beta_B and beta_D > 0) for every direction: head
+ * weights 0, head biases the inverse activations (logit, log(expm1)).  The
+ * field's kind must be 6.  For water known beforehand (`train
+ * --medium_path`): the trainer re-applies it after every step. */
+int st_field_set_medium_constant(st_field *f, const float med[ST_MED_NCH]);
 
 /* Workspace for up to max_samples samples and max_rays rays per call. */
 int st_field_ws_create(st_field_ws **out, const st_field *f, size_t max_samples, size_t max_rays);

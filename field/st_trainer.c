@@ -202,6 +202,17 @@ static void uncontract(const double g[3], double x[3]) {
   for (int k = 0; k < 3; k++) x[k] = y[k] / m * r;
 }
 
+/* --medium_path: known water, COLMAP units -> normalised (sigma / scale, as
+ * `render --medium_path`), written into the medium network's head. */
+static int apply_fixed_medium(st_trainer *t) {
+  if (!t->cfg.medium_fixed) return ST_OK;
+  const double scale = st_dataset_get_norm(t->ds)->scale;
+  float med[ST_MED_NCH];
+  for (int c = 0; c < ST_MED_NCH; c++)
+    med[c] = (float)(c >= ST_MED_BS_R ? t->cfg.medium_const[c] / scale : t->cfg.medium_const[c]);
+  return st_field_set_medium_constant(t->field, med);
+}
+
 static double object_radius(const st_trainer *t) {
   if (t->cfg.object_radius > 0) return fmin(t->cfg.object_radius, 2.0);
   /* In water the far shell is open water: an object there would be a
@@ -387,8 +398,12 @@ int st_trainer_create(st_trainer **out, const st_dataset *ds, const st_train_con
   t->cfg = *cfg;
   if (t->cfg.sample_budget <= 0) t->cfg.sample_budget = 64 * (int64_t)cfg->batch_rays;
   if (t->cfg.occ_update_every <= 0) t->cfg.occ_update_every = 16;
-  t->medium_kind = cfg->medium == ST_MEDIUM_AUTO ? ST_MEDIUM_6 : cfg->medium;
-  t->auto_pending = cfg->medium == ST_MEDIUM_AUTO;
+  if (cfg->medium_fixed && cfg->medium != ST_MEDIUM_AUTO && cfg->medium != ST_MEDIUM_6) {
+    free(t);
+    return st_error_set(ST_ERR_ARG, "trainer: a fixed medium is the 6-parameter model (--medium 6 or auto)");
+  }
+  t->medium_kind = cfg->medium == ST_MEDIUM_AUTO || cfg->medium_fixed ? ST_MEDIUM_6 : cfg->medium;
+  t->auto_pending = cfg->medium == ST_MEDIUM_AUTO && !cfg->medium_fixed;
   t->loss_kind = cfg->loss;
   if (t->loss_kind == ST_LOSS_AUTO)
     t->loss_kind = st_dataset_encoding(ds) == ST_ENC_SRGB && cfg->medium == ST_MEDIUM_NONE ? ST_LOSS_MSE_SRGB
@@ -407,6 +422,7 @@ int st_trainer_create(st_trainer **out, const st_dataset *ds, const st_train_con
     fc.medium_sigma_init = (float)fmin(fmax(1.0 / (sd > 0 ? sd : 1.0), 1e-3), 1e3);
   }
   if ((rc = st_field_create(&t->field, &fc))) goto fail;
+  if ((rc = apply_fixed_medium(t))) goto fail;
   if ((rc = st_field_ws_create(&t->ws, t->field, (size_t)t->cfg.sample_budget, B))) goto fail;
   if ((rc = st_occ_create(&t->occ, cfg->occ_resolution))) goto fail;
   st_occ_set_min_step(t->occ, cfg->march.dt_min);
@@ -581,6 +597,8 @@ int st_trainer_step(st_trainer *t, st_train_stats *st) {
     return st_error_wrap(rc, "iteration %lld: NaN/Inf gradient; training stopped, parameters not updated",
                          (long long)t->iteration + 1);
   if (rc) return rc;
+  /* Adam moved the head (weight decay, the hidden layer's gradient): back to the constants */
+  if ((rc = apply_fixed_medium(t))) return rc;
   t->iteration++;
 
   if (t->cfg.occ_clamp_until >= 0 && t->iteration == t->cfg.occ_clamp_until) st_occ_set_mean_clamp(t->occ, 0);

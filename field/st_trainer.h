@@ -43,6 +43,8 @@ typedef struct {
   int64_t sample_budget;    /* samples per iteration (rays beyond it are dropped), 0: 64 * batch_rays */
   uint64_t seed;            /* 0 */
   int medium;               /* ST_MEDIUM_AUTO or st_medium_kind (default auto) */
+  int medium_fixed;         /* 1: the medium is held at medium_const (COLMAP units, ST_MED_* order), kind 6 */
+  double medium_const[ST_MED_NCH];
   int loss;                 /* st_loss_kind (auto: rawnerf, mse_srgb for sRGB inputs with medium none) */
   double lr_init, lr_final; /* 1e-2 -> 1e-4 */
   int64_t lr_warmup;        /* 100 (capped at max_iterations / 8) */

@@ -478,6 +478,57 @@ ST_TEST(train_cli_outputs_and_bad_input) {
   CHECK(rc == 2);
 }
 
+/* `train --medium_path`: the water is held at the given coefficients (COLMAP
+ * units, the frame of the model: here sparse_gt's metres), so M/medium.json
+ * and every later render carry exactly them, while the object field trains;
+ * a kind other than 6 or a missing file is refused before anything is
+ * written. */
+ST_TEST(train_cli_fixed_medium) {
+  const char *w = scene();
+  const char *dir = st_test_tmpdir("fixed_medium");
+  const char *cli = st_test_cli();
+  const char *small = "--max_iterations 20 --batch_rays 256 --dt_min 0.05 --occupancy_resolution 16 "
+                      "--hash_table_log2 14 --num_threads 2 --quiet 1";
+  char p[8400], gt[8400];
+  snprintf(gt, sizeof gt, "%s/gt/medium.json", w);
+  int rc = st_test_system("%s train --workspace_path %s --input_path %s/sparse_gt/0 --linear_image_path %s/linear "
+                          "--output_path %s/m --medium_path %s --log_every 4 %s >/dev/null",
+                          cli, w, w, w, dir, gt, small);
+  CHECK(rc == 0);
+  double want[ST_MED_NCH], got[ST_MED_NCH];
+  int kind = -1;
+  CHECK_OK(st_medium_json_read(gt, want, NULL));
+  snprintf(p, sizeof p, "%s/m/medium.json", dir);
+  CHECK_OK(st_medium_json_read(p, got, &kind));
+  CHECK(kind == 6);
+  for (int c = 0; c < ST_MED_NCH; c++) CHECK_NEAR(got[c], want[c], 1e-6 * want[c]);
+  /* the object field did train: the log's loss fell */
+  snprintf(p, sizeof p, "%s/m/train_log.csv", dir);
+  FILE *f = fopen(p, "r");
+  CHECK(f != NULL);
+  double first = NAN, last = NAN;
+  char line[512];
+  while (f && fgets(line, sizeof line, f)) {
+    long it;
+    double ts, loss;
+    if (sscanf(line, "%ld,%lf,%lf", &it, &ts, &loss) == 3) {
+      if (isnan(first)) first = loss;
+      last = loss;
+    }
+  }
+  if (f) fclose(f);
+  CHECK(isfinite(first) && isfinite(last) && last < first);
+  rc = st_test_system("%s train --workspace_path %s --output_path %s/m2 --medium_path %s --medium 3 %s 2>/dev/null", cli,
+                      w, dir, gt, small);
+  snprintf(p, sizeof p, "%s/m2", dir);
+  CHECK(rc == 2 && !st_path_exists(p));
+  rc = st_test_system("%s train --workspace_path %s --output_path %s/m3 --medium_path %s/none.json %s 2>%s/e3", cli, w,
+                      dir, dir, small, dir);
+  snprintf(p, sizeof p, "%s/m3", dir);
+  CHECK(rc != 0 && !st_path_exists(p));
+  CHECK(st_test_system("grep -q 'none.json' %s/e3", dir) == 0);
+}
+
 /* train_log.csv carries the pre-pass sample count (the roofline's other
  * half); a run resumed on a log written before that column rewrites the old
  * rows under the new header instead of appending rows one field too long. */

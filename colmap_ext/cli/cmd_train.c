@@ -156,6 +156,7 @@ static int upgrade_log_header(const char *path) {
 int st_cmd_train(int argc, char **argv) {
   const char *cmd = "train";
   const char *workspace = NULL, *output = NULL, *image_path = NULL, *linear_path = NULL, *input_path = NULL;
+  const char *medium_path = NULL;
   const char *test_list = NULL, *medium = "auto", *encoding = "auto", *loss = "auto";
   double dt_min = -1, max_time = 0, lr_init = -1, lr_final = -1, prior_weight = -1, end_prior_weight = -1;
   double water_weight = 0;
@@ -178,6 +179,10 @@ int st_cmd_train(int argc, char **argv) {
       {"max_time_s", ST_OPT_DOUBLE, &max_time, 0, "stop after this many seconds (0 = no limit)", 0},
       {"max_iterations", ST_OPT_INT, &max_iter, 0, "iterations (20000); the lr schedule spans them", 0},
       {"medium", ST_OPT_STRING, &medium, 0, "auto | none | 1 | 3 | 6 (auto)", 0},
+      {"medium_path", ST_OPT_STRING, &medium_path, 0,
+       "medium.json (beta_D, beta_B, B_inf in COLMAP units, e.g. a gt/medium.json or an earlier M/medium.json): hold "
+       "the water at these values and train the object field only (medium 6)",
+       0},
       {"auto_decide_iteration", ST_OPT_INT, &auto_decide, 0,
        "medium auto: decide at this iteration (0: a quarter of the run, docs/training.md)", 0},
       {"loss", ST_OPT_STRING, &loss, 0, "auto | rawnerf | mse | mse_srgb (auto)", 0},
@@ -249,6 +254,15 @@ int st_cmd_train(int argc, char **argv) {
   if (tc.medium == -2) {
     st_error_set(ST_ERR_ARG, "--medium: '%s' is not auto|none|1|3|6", medium);
     return st_cli_fail(cmd) + 1;
+  }
+  if (medium_path) {
+    if (tc.medium != ST_MEDIUM_AUTO && tc.medium != ST_MEDIUM_6) {
+      st_error_set(ST_ERR_ARG, "--medium_path holds the 6-parameter medium: --medium '%s' contradicts it", medium);
+      return st_cli_fail(cmd) + 1;
+    }
+    if (st_medium_json_read(medium_path, tc.medium_const, NULL)) return st_cli_fail(cmd) + 1;
+    tc.medium_fixed = 1;
+    tc.medium = ST_MEDIUM_6;
   }
   tc.loss = st_loss_kind_from_name(loss);
   if (tc.loss < 0) {
