@@ -224,7 +224,8 @@ int st_field_set_medium_kind(st_field *f, int kind) {
 
 int st_field_set_medium_constant(st_field *f, const float med[ST_MED_NCH]) {
   if (f->cfg.medium_kind != ST_MEDIUM_6)
-    return st_error_set(ST_ERR_ARG, "field: a constant medium needs the 6-parameter medium (kind %d)", f->cfg.medium_kind);
+    return st_error_set(ST_ERR_ARG, "field: a constant medium needs the 6-parameter medium (kind %d)",
+                        f->cfg.medium_kind);
   for (int c = 0; c < ST_MED_NCH; c++) {
     double v = med[c];
     int ok = c < ST_MED_BS_R ? (v > 0 && v < 1) : (v > 0 && isfinite(v));

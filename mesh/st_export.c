@@ -493,8 +493,9 @@ static int fuse_depth(const st_export_source *s, const st_mesh_export_config *c,
     return st_error_set(ST_ERR_NOMEM, "export: out of memory");
   }
   if (c->min_views > 1) {
-    rc = confirm_depths(s, g, c->min_views, c->depth_rel_tol, c->depth_abs_tol_cells * mu_colmap / c->tsdf_truncation_cells,
-                        dep, &st->depth_pixels, &st->unconfirmed_pixels);
+    const double abs_tol = c->depth_abs_tol_cells * mu_colmap / c->tsdf_truncation_cells; /* as the colouring's */
+    rc = confirm_depths(s, g, c->min_views, c->depth_rel_tol, abs_tol, dep, &st->depth_pixels,
+                        &st->unconfirmed_pixels);
     if (!rc && c->progress)
       fprintf(stderr, "seathru export: %zu of %zu depth pixels confirmed by %d views\n",
               st->depth_pixels - st->unconfirmed_pixels, st->depth_pixels, c->min_views);

@@ -518,8 +518,8 @@ ST_TEST(train_cli_fixed_medium) {
   }
   if (f) fclose(f);
   CHECK(isfinite(first) && isfinite(last) && last < first);
-  rc = st_test_system("%s train --workspace_path %s --output_path %s/m2 --medium_path %s --medium 3 %s 2>/dev/null", cli,
-                      w, dir, gt, small);
+  rc = st_test_system("%s train --workspace_path %s --output_path %s/m2 --medium_path %s --medium 3 %s 2>/dev/null",
+                      cli, w, dir, gt, small);
   snprintf(p, sizeof p, "%s/m2", dir);
   CHECK(rc == 2 && !st_path_exists(p));
   rc = st_test_system("%s train --workspace_path %s --output_path %s/m3 --medium_path %s/none.json %s 2>%s/e3", cli, w,
