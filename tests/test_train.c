@@ -381,13 +381,15 @@ ST_TEST(medium_json_round_trip_units) {
   CHECK_NEAR(med[ST_MED_ATTN_R], 0.4, 1e-12);
 }
 
+/* A field small and coarse enough to train in seconds (the CLI tests). */
+#define TINY_TRAIN "--batch_rays 256 --dt_min 0.05 --occupancy_resolution 16 --hash_table_log2 14 --num_threads 2 --quiet 1"
+
 /* The CLI end to end (tiny run) and its refusals. */
 ST_TEST(train_cli_outputs_and_bad_input) {
   const char *w = scene();
   const char *dir = st_test_tmpdir("cli");
   const char *cli = st_test_cli();
-  const char *small = "--max_iterations 12 --batch_rays 256 --dt_min 0.05 --occupancy_resolution 16 "
-                      "--hash_table_log2 14 --num_threads 2 --quiet 1";
+  const char *small = "--max_iterations 12 " TINY_TRAIN;
   int rc = st_test_system("%s train --workspace_path %s --input_path %s/sparse_gt/0 --linear_image_path %s/linear "
                           "--test_image_list_path %s/test_images.txt --output_path %s/m --medium 3 %s >/dev/null",
                           cli, w, w, w, w, dir, small);
@@ -487,8 +489,7 @@ ST_TEST(train_cli_fixed_medium) {
   const char *w = scene();
   const char *dir = st_test_tmpdir("fixed_medium");
   const char *cli = st_test_cli();
-  const char *small = "--max_iterations 20 --batch_rays 256 --dt_min 0.05 --occupancy_resolution 16 "
-                      "--hash_table_log2 14 --num_threads 2 --quiet 1";
+  const char *small = "--max_iterations 20 " TINY_TRAIN;
   char p[8400], gt[8400];
   snprintf(gt, sizeof gt, "%s/gt/medium.json", w);
   int rc = st_test_system("%s train --workspace_path %s --input_path %s/sparse_gt/0 --linear_image_path %s/linear "
