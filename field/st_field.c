@@ -428,6 +428,16 @@ size_t st_field_enc_dim(const st_field *f) { return (size_t)f->enc_dim; }
 
 float *st_field_ws_encoding(st_field_ws *ws, size_t n) { return ws && n <= ws->max_samples ? ws->enc : NULL; }
 
+int st_field_ws_set_encoding(const st_field *f, st_field_ws *ws, size_t n, const float *enc, size_t ld) {
+  if (ws_check(f, ws, "field encoding")) return ST_ERR_ARG;
+  if (n > ws->max_samples || ld < n)
+    return st_error_set(ST_ERR_ARG, "field encoding: %zu samples (leading dimension %zu) for a workspace of %zu", n, ld,
+                        ws->max_samples);
+  const size_t wld = st_field_ws_ld(n);
+  for (int e = 0; e < f->enc_dim; e++) memcpy(ws->enc + (size_t)e * wld, enc + (size_t)e * ld, n * sizeof(float));
+  return ST_OK;
+}
+
 int st_field_encode(const st_field *f, st_field_ws *ws, size_t n, const float *gx, const float *gy, const float *gz,
                     float *enc, size_t ld) {
   if (n == 0) return ST_OK;

@@ -117,6 +117,10 @@ float *st_field_ws_encoding(st_field_ws *ws, size_t n);
  * 256 KiB apart) put every channel row in one cache set and the forward MLPs
  * ran 1.7x slower (17.9 -> 10.7 ms, bench_roofline, AMD EPYC). */
 size_t st_field_ws_ld(size_t n);
+/* Copies the features of n samples, enc[e * ld + i] (ld >= n), into
+ * st_field_ws_encoding(ws, n) at the workspace's own stride, ready for
+ * st_field_forward_encoded. */
+int st_field_ws_set_encoding(const st_field *f, st_field_ws *ws, size_t n, const float *enc, size_t ld);
 int st_field_encode(const st_field *f, st_field_ws *ws, size_t n, const float *gx, const float *gy, const float *gz,
                     float *enc, size_t ld);
 int st_field_density_encoded(const st_field *f, st_field_ws *ws, size_t n, const float *enc, size_t ld, float *sigma);

@@ -528,12 +528,8 @@ int st_trainer_step(st_trainer *t, st_train_stats *st) {
   if (has_med && (rc = st_medium_forward(t->field, t->ws, nr, rb->dx, rb->dy, rb->dz, t->med))) return rc;
   if (ns && t->cfg.t_min > 0) {
     /* the kept samples' features, from [E][budget] to the forward's [E][ns] */
-    const size_t E = st_field_enc_dim(t->field), budget = (size_t)t->cfg.sample_budget;
-    float *enc = st_field_ws_encoding(t->ws, ns);
-    if (!enc) return st_error_set(ST_ERR_STATE, "iteration %lld: %zu samples exceed the field workspace",
-                                  (long long)t->iteration + 1, ns);
-    const size_t ld = st_field_ws_ld(ns);
-    for (size_t e = 0; e < E; e++) memcpy(enc + e * ld, t->enc_keep + e * budget, ns * sizeof(float));
+    if ((rc = st_field_ws_set_encoding(t->field, t->ws, ns, t->enc_keep, (size_t)t->cfg.sample_budget)))
+      return st_error_wrap(rc, "iteration %lld", (long long)t->iteration + 1);
     if ((rc = st_field_forward_encoded(t->field, t->ws, ns, s->gx, s->gy, s->gz, view_dep ? t->sdx : NULL,
                                        view_dep ? t->sdy : NULL, view_dep ? t->sdz : NULL, t->sigma, t->r, t->g,
                                        t->b)))
@@ -581,7 +577,8 @@ int st_trainer_step(st_trainer *t, st_train_stats *st) {
     prior += wl;
   }
   if (ns && (rc = st_field_backward(t->field, t->ws, ns, t->d_sigma, t->d_r, t->d_g, t->d_b))) return rc;
-  if (has_med && (rc = st_medium_backward(t->field, t->ws, nr, t->d_med))) return rc;
+  /* a held medium (--medium_path) takes no gradient: its head is re-set below anyway */
+  if (has_med && !t->cfg.medium_fixed && (rc = st_medium_backward(t->field, t->ws, nr, t->d_med))) return rc;
   st_adam_config ac;
   st_adam_config_default(&ac);
   /* A time budget is a length too: the decay follows whichever of the
@@ -597,7 +594,7 @@ int st_trainer_step(st_trainer *t, st_train_stats *st) {
     return st_error_wrap(rc, "iteration %lld: NaN/Inf gradient; training stopped, parameters not updated",
                          (long long)t->iteration + 1);
   if (rc) return rc;
-  /* Adam moved the head (weight decay, the hidden layer's gradient): back to the constants */
+  /* Adam's weight decay moved the head: back to the constants */
   if ((rc = apply_fixed_medium(t))) return rc;
   t->iteration++;
 
@@ -1084,12 +1081,7 @@ int st_render_view(const st_field *f, const st_occupancy *occ, const st_dataset_
     }
     /* a ray whose distortion cannot be inverted has d = 0: no samples */
     size_t ns = s.nsamples;
-    if (ns && pre) { /* ws holds cap_samples >= ns */
-      float *we = st_field_ws_encoding(ws, ns);
-      const size_t ld = st_field_ws_ld(ns);
-      for (size_t e = 0; e < st_field_enc_dim(f); e++)
-        memcpy(we + e * ld, st_prepass_features(pre) + e * ns, ns * sizeof(float));
-    }
+    if (ns && pre && (rc = st_field_ws_set_encoding(f, ws, ns, st_prepass_features(pre), ns))) goto done;
     if (ns && view_dep) {
       float *nsd = realloc(sd, 3 * ns * sizeof(float));
       if (!nsd) {

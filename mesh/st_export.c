@@ -80,6 +80,18 @@ static int project(const st_export_view *ev, const view_geo *g, const double p[3
   return 1;
 }
 
+/* World point X of pixel (x, y) of a view (ray through the pixel centre,
+ * distortion inverted) at z-depth d: X = R^T (x_c - t).  0 if the pixel's
+ * ray cannot be formed. */
+static int backproject(const st_camera *cam, const double R[9], const double t[3], int x, int y, double d,
+                       double X[3]) {
+  double uv[2] = {x + 0.5, y + 0.5}, dir[3];
+  if (st_camera_unproject(cam, uv, dir) != ST_OK || !(dir[2] > 0)) return 0;
+  double xc[3] = {dir[0] / dir[2] * d - t[0], dir[1] / dir[2] * d - t[1], d - t[2]};
+  for (int k = 0; k < 3; k++) X[k] = R[k] * xc[0] + R[3 + k] * xc[1] + R[6 + k] * xc[2];
+  return 1;
+}
+
 static void bilinear3(const float *planes, int w, int h, double u, double v, float out[3]) {
   /* pixel centres at +0.5 */
   double x = u - 0.5, y = v - 0.5;
@@ -450,14 +462,11 @@ static int confirm_depths(const st_export_source *s, const view_geo *g, int min_
         dep[v][q] = dz;
         if (!(dz > 0) || !isfinite(dz)) continue;
         t++;
-        double uv[2] = {x + 0.5, y + 0.5}, dir[3], X[3];
-        if (st_camera_unproject(ev->cam, uv, dir) != ST_OK || !(dir[2] > 0)) {
+        double X[3];
+        if (!backproject(ev->cam, g[v].R, g[v].t, x, y, dz, X)) {
           dep[v][q] = 0, d++;
           continue;
         }
-        double xc[3] = {dir[0] / dir[2] * dz - g[v].t[0], dir[1] / dir[2] * dz - g[v].t[1], dz - g[v].t[2]};
-        /* x_w = R^T (x_c - t) */
-        for (int k = 0; k < 3; k++) X[k] = g[v].R[k] * xc[0] + g[v].R[3 + k] * xc[1] + g[v].R[6 + k] * xc[2];
         int agree = 1;
         for (size_t i = 0; i < s->num_views && agree < min_views; i++) {
           size_t j = (last + i) % s->num_views;
@@ -1019,14 +1028,11 @@ int st_export_points_from_views(const st_export_source *s, const st_points_expor
         float d = ev->depth[q];
         float op = ev->opacity ? ev->opacity[q] : 1.0f;
         if (!(d > 0) || !(op >= c->min_opacity)) continue;
-        double uv[2] = {x + 0.5, y + 0.5}, dir[3];
-        if (st_camera_unproject(ev->cam, uv, dir) != ST_OK || !(dir[2] > 0)) continue;
-        double xc[3] = {dir[0] / dir[2] * d, dir[1] / dir[2] * d, (double)d};
-        double nc[3] = {nrm[q], nrm[npx + q], nrm[2 * npx + q]};
         double xw[3], nw[3];
-        /* x_w = R^T (x_c - t), n_w = R^T n_c */
+        if (!backproject(ev->cam, R, t, x, y, d, xw)) continue;
+        double nc[3] = {nrm[q], nrm[npx + q], nrm[2 * npx + q]};
+        /* n_w = R^T n_c */
         for (int k = 0; k < 3; k++) {
-          xw[k] = R[k] * (xc[0] - t[0]) + R[3 + k] * (xc[1] - t[1]) + R[6 + k] * (xc[2] - t[2]);
           nw[k] = R[k] * nc[0] + R[3 + k] * nc[1] + R[6 + k] * nc[2];
         }
         for (int k = 0; k < 3; k++) {

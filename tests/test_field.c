@@ -550,7 +550,10 @@ ST_TEST(encode_once_paths_match) {
   CHECK(we != NULL);
   const size_t wld = st_field_ws_ld(NB);
   CHECK(wld >= NB && wld % 16 == 0 && (wld / 16) % 2 == 1);
-  for (size_t e = 0; e < E; e++) memcpy(we + e * wld, enc + e * ld, NB * sizeof(float));
+  CHECK_OK(st_field_ws_set_encoding(f, ws, NB, enc, ld));
+  for (size_t e = 0; e < E; e++) CHECK(memcmp(we + e * wld, enc + e * ld, NB * sizeof(float)) == 0);
+  CHECK(st_field_ws_set_encoding(f, ws, NB + 1, enc, ld) == ST_ERR_ARG);
+  CHECK(st_field_ws_set_encoding(f, ws, NB, enc, NB - 1) == ST_ERR_ARG);
   CHECK_OK(st_field_forward_encoded(f, ws, NB, B.x, B.y, B.z, B.dx, B.dy, B.dz, s2, r1, g1, b1));
   for (int k = 0; k < NB; k++) CHECK(s0[k] == s2[k] && r0[k] == r1[k] && g0[k] == g1[k] && b0[k] == b1[k]);
   CHECK_OK(st_field_backward(f, ws, NB, B.ws, B.wr, B.wg, B.wb));

@@ -266,12 +266,10 @@ int main(int argc, char **argv) {
     double t1 = now_s();
     rc |= st_field_density_encoded(f, ws, n, enc, n, sig);
     double t2 = now_s();
-    float *we = st_field_ws_encoding(ws, n);
-    if (!we) {
+    if (st_field_ws_set_encoding(f, ws, n, enc, n)) {
       rc = 1;
       break;
     }
-    for (size_t e = 0; e < E; e++) memcpy(we + e * st_field_ws_ld(n), enc + e * n, n * sizeof *enc);
     double t3 = now_s();
     rc |= st_field_forward_encoded(f, ws, n, gx, gy, gz, NULL, NULL, NULL, sig, r, g, b);
     double t4 = now_s();
