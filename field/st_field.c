@@ -222,6 +222,14 @@ int st_field_set_medium_kind(st_field *f, int kind) {
   return ST_OK;
 }
 
+void st_field_set_coarse_to_fine(st_field *f, double start_levels, double progress) {
+  st_hashgrid_coarse_to_fine(&f->hg, start_levels, progress);
+}
+
+float st_field_level_weight(const st_field *f, int l) {
+  return l >= 0 && l < f->hg.n_levels ? f->hg.level_weight[l] : 0.0f;
+}
+
 int st_field_set_medium_constant(st_field *f, const float med[ST_MED_NCH]) {
   if (f->cfg.medium_kind != ST_MEDIUM_6)
     return st_error_set(ST_ERR_ARG, "field: a constant medium needs the 6-parameter medium (kind %d)",

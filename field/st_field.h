@@ -83,6 +83,13 @@ int st_field_set_medium_kind(st_field *f, int kind);
  * field's kind must be 6.  For water known beforehand (`train
  * --medium_path`): the trainer re-applies it after every step. */
 int st_field_set_medium_constant(st_field *f, const float med[ST_MED_NCH]);
+/* Coarse-to-fine over the hash grid's levels (st_hashgrid_coarse_to_fine:
+ * `start_levels` on at progress 0, all at progress 1): every encoding, the
+ * forward, density, backward and input gradients, sees the weighted levels
+ * until the next call.  Training only; a loaded field has every level at 1. */
+void st_field_set_coarse_to_fine(st_field *f, double start_levels, double progress);
+/* The current weight of level l (1 outside a schedule; 0 for l out of range). */
+float st_field_level_weight(const st_field *f, int l);
 
 /* Workspace for up to max_samples samples and max_rays rays per call. */
 int st_field_ws_create(st_field_ws **out, const st_field *f, size_t max_samples, size_t max_rays);

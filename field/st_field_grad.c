@@ -116,7 +116,8 @@ static inline void cell_f64(const st_hashgrid *g, int level, const double p[3], 
     acc[1] += v * wx * sy * wz;                                                \
     acc[2] += v * wx * wy * sz;                                                \
   }                                                                            \
-  T Nf = (T)g->res[level];                                                     \
+  /* the level's coarse-to-fine weight scales its features (st_hashgrid.h) */ \
+  T Nf = (T)g->res[level] * (T)g->level_weight[level];                         \
   for (int k = 0; k < 3; k++)                                                  \
     if (live[k]) dp[k] += Nf * acc[k];
 
@@ -402,7 +403,7 @@ static void forward64(const st_field *f, const double p[3], const double *dir, f
     for (int ff = 0; ff < F; ff++) {
       double s = 0;
       for (int k = 0; k < 8; k++) s += w[k] * (double)f->p[0][(size_t)row[k] * F + ff];
-      a->enc[l * F + ff] = s;
+      a->enc[l * F + ff] = s * (double)f->hg.level_weight[l];
     }
   }
   dense64(f, &f->layer[0], a->enc, a->h1, 1);

@@ -1,6 +1,7 @@
 #include "field/st_hashgrid.h"
 
 #include <math.h>
+#include <string.h>
 
 #include "core/st_cpu.h"
 #include "core/st_error.h"
@@ -35,7 +36,18 @@ int st_hashgrid_init(st_hashgrid *g, int L, int F, int log2T, int base, int maxr
     off += g->rows[l];
   }
   g->row_offset[L] = off;
+  for (int l = 0; l < ST_HG_MAX_LEVELS; l++) g->level_weight[l] = 1.0f;
   return ST_OK;
+}
+
+void st_hashgrid_coarse_to_fine(st_hashgrid *g, double start, double progress) {
+  const int L = g->n_levels;
+  double p = progress > 0 ? (progress < 1 ? progress : 1) : 0; /* NaN -> 0 */
+  double a = start >= L ? L : start + (L - start) * p;
+  for (int l = 0; l < L; l++) {
+    double w = a - l;
+    g->level_weight[l] = (float)(w > 1 ? 1 : (w > 0 ? w : 0));
+  }
 }
 
 static inline uint32_t corner_row(const st_hashgrid *g, int l, uint32_t x, uint32_t y, uint32_t z) {
@@ -135,6 +147,11 @@ static void encode_scalar(const st_hashgrid *g, const float *table, const float 
   uint32_t rows[HG_BLOCK][8];
   float ws[HG_BLOCK][8];
   for (int l = 0; l < L; l++) {
+    const float lw = g->level_weight[l];
+    if (lw == 0.0f) {
+      for (int f = 0; f < F; f++) memset(enc + (size_t)(l * F + f) * ld + n0, 0, (n1 - n0) * sizeof(float));
+      continue;
+    }
     for (size_t b0 = n0; b0 < n1; b0 += HG_BLOCK) {
       size_t nb = n1 - b0 < HG_BLOCK ? n1 - b0 : HG_BLOCK;
       for (size_t k = 0; k < nb; k++) {
@@ -153,12 +170,14 @@ static void encode_scalar(const st_hashgrid *g, const float *table, const float 
           e0[k] = a0;
           e1[k] = a1;
         }
+        if (lw != 1.0f)
+          for (size_t k = 0; k < nb; k++) e0[k] *= lw, e1[k] *= lw;
       } else {
         for (size_t k = 0; k < nb; k++)
           for (int f = 0; f < F; f++) {
             float a = 0;
             for (int c = 0; c < 8; c++) a += ws[k][c] * table[(size_t)rows[k][c] * F + f];
-            enc[(size_t)(l * F + f) * ld + b0 + k] = a;
+            enc[(size_t)(l * F + f) * ld + b0 + k] = a * lw;
           }
       }
     }
@@ -169,6 +188,8 @@ void st_hashgrid_backward_level(const st_hashgrid *g, int l, const float *x, con
                                 const float *d_enc, size_t ld, float *grad, uint8_t *touched, uint32_t *list,
                                 size_t *count) {
   const int F = g->n_features;
+  const float lw = g->level_weight[l];
+  if (lw == 0.0f) return; /* a level that is off takes no gradient and touches no row */
   uint32_t rows[HG_BLOCK][8];
   float ws[HG_BLOCK][8], d[HG_BLOCK][ST_HG_MAX_FEATURES];
   size_t cnt = *count;
@@ -178,7 +199,7 @@ void st_hashgrid_backward_level(const st_hashgrid *g, int l, const float *x, con
       size_t s = b0 + k;
       int any = 0;
       for (int f = 0; f < F; f++) {
-        d[m][f] = d_enc[(size_t)(l * F + f) * ld + s];
+        d[m][f] = d_enc[(size_t)(l * F + f) * ld + s] * lw;
         any |= d[m][f] != 0.0f;
       }
       if (!any) continue; /* samples with no gradient (e.g. masked) touch nothing */
@@ -218,6 +239,11 @@ __attribute__((target("avx512f,avx512bw,avx512vl"))) static void encode_avx512_f
   const __m512i ev = _mm512_setr_epi32(0, 2, 4, 6, 8, 10, 12, 14, 16, 18, 20, 22, 24, 26, 28, 30);
   const __m512i od = _mm512_setr_epi32(1, 3, 5, 7, 9, 11, 13, 15, 17, 19, 21, 23, 25, 27, 29, 31);
   for (int l = 0; l < g->n_levels; l++) {
+    if (g->level_weight[l] == 0.0f) {
+      memset(enc + (size_t)(2 * l) * ld + n0, 0, (n1 - n0) * sizeof(float));
+      memset(enc + (size_t)(2 * l + 1) * ld + n0, 0, (n1 - n0) * sizeof(float));
+      continue;
+    }
     const uint32_t N = g->res[l];
     const __m512 Nf = _mm512_set1_ps((float)N);
     const __m512i Nm1 = _mm512_set1_epi32((int)(N - 1)), base = _mm512_set1_epi32((int)g->row_offset[l]);
@@ -276,8 +302,9 @@ __attribute__((target("avx512f,avx512bw,avx512vl"))) static void encode_avx512_f
         a0 = _mm512_add_ps(a0, _mm512_mul_ps(w, f0));
         a1 = _mm512_add_ps(a1, _mm512_mul_ps(w, f1));
       }
-      _mm512_mask_storeu_ps(e0 + b, m, a0);
-      _mm512_mask_storeu_ps(e1 + b, m, a1);
+      const __m512 lw = _mm512_set1_ps(g->level_weight[l]);
+      _mm512_mask_storeu_ps(e0 + b, m, _mm512_mul_ps(a0, lw));
+      _mm512_mask_storeu_ps(e1 + b, m, _mm512_mul_ps(a1, lw));
     }
   }
 }

@@ -28,6 +28,11 @@ typedef struct {
   int dense[ST_HG_MAX_LEVELS];         /* 1: direct indexing */
   uint32_t rows[ST_HG_MAX_LEVELS];     /* rows in level l */
   size_t row_offset[ST_HG_MAX_LEVELS + 1]; /* first row of level l; [L] = total rows */
+  /* Coarse-to-fine (st_hashgrid_coarse_to_fine): level l's features are
+   * scaled by level_weight[l] in the encoding and its gradients by the same
+   * weight; a level at weight 0 is not read or written at all.  1 after
+   * init, and always 1 outside training. */
+  float level_weight[ST_HG_MAX_LEVELS];
 } st_hashgrid;
 
 /* Validates the sizes (levels 1..32, features 1..8, log2 T 4..28, 1 <= base <= max). */
@@ -36,13 +41,21 @@ static inline size_t st_hashgrid_num_params(const st_hashgrid *g) {
   return g->row_offset[g->n_levels] * (size_t)g->n_features;
 }
 
+/* Level weights of a coarse-to-fine schedule (Neuralangelo, Li et al. 2023;
+ * BARF's windowed positional encoding for poses): with `a = start + (L -
+ * start) * progress` levels "on", level l gets clamp(a - l, 0, 1), so the
+ * next level fades in linearly.  progress is clamped to [0, 1]; at 1 (and
+ * with start >= L) every weight is 1.  Writes g->level_weight. */
+void st_hashgrid_coarse_to_fine(st_hashgrid *g, double start_levels, double progress);
+
 /* Corner rows (global row index) and trilinear weights of point p at level l.
  * Coordinates are clamped to [0,1]. */
 void st_hashgrid_corners(const st_hashgrid *g, int level, float x, float y, float z, uint32_t row[8], float w[8]);
 void st_hashgrid_corners_f64(const st_hashgrid *g, int level, double x, double y, double z, uint32_t row[8],
                              double w[8]);
 
-/* Encodes samples [n0, n1): scalar with software prefetch (measured faster
+/* Encodes samples [n0, n1) (features times level_weight; a level at weight 0
+ * gives zeros without touching the table): scalar with software prefetch (measured faster
  * than the AVX-512 gather variant below). */
 void st_hashgrid_encode(const st_hashgrid *g, const float *table, const float *x, const float *y, const float *z,
                         size_t n0, size_t n1, float *enc, size_t ld);
@@ -52,7 +65,8 @@ void st_hashgrid_encode(const st_hashgrid *g, const float *table, const float *x
 void st_hashgrid_encode_level(st_simd_level level, const st_hashgrid *g, const float *table, const float *x,
                               const float *y, const float *z, size_t n0, size_t n1, float *enc, size_t ld);
 
-/* Accumulates grad[row][f] += w * d_enc for every sample, for ONE level, in
+/* Accumulates grad[row][f] += level_weight * w * d_enc (nothing at weight
+ * 0) for every sample, for ONE level, in
  * sample order (so the result does not depend on threading).  Rows seen for
  * the first time (touched[row] == 0) are marked and appended to list, whose
  * length *count grows; list has room for the level's rows.  With list NULL

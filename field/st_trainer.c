@@ -85,6 +85,8 @@ void st_train_config_default(st_train_config *c) {
   c->occ_threshold = 0.01f;
   c->t_min = 1e-4;
   c->prepass_stage = ST_PREPASS_STAGE;
+  c->coarse_to_fine = 0.0;
+  c->coarse_levels = 4.0;
   c->checkpoint_every = 1000;
   c->log_every = 100;
   c->progress = 1;
@@ -461,9 +463,26 @@ static int check_finite(const float *v, size_t n) {
   return 1;
 }
 
+/* How far along the schedule a step is: whichever of the iteration count and
+ * the wall clock is further (a run stopped by --max_time_s still ends its
+ * schedules instead of stopping mid-way). */
+static double run_progress(const st_trainer *t) {
+  double p = t->cfg.max_iterations > 0 ? (double)t->iteration / (double)t->cfg.max_iterations : 0.0;
+  if (t->cfg.max_time_s > 0) p = fmax(p, st_trainer_elapsed(t) / t->cfg.max_time_s);
+  return p;
+}
+
 int st_trainer_step(st_trainer *t, st_train_stats *st) {
   const size_t B = (size_t)t->cfg.batch_rays;
   int rc;
+  /* Coarse-to-fine: the fine levels stay off while the coarse ones settle
+   * the geometry, so a surface the views barely constrain (a far seabed at
+   * grazing incidence, near the focus of expansion of a forward transect,
+   * docs/depth.md) continues the well-seen one instead of being painted
+   * wherever the first samples put it.  Set before the march: the pre-pass,
+   * the forward, the backward and the occupancy update all see one field. */
+  if (t->cfg.coarse_to_fine > 0)
+    st_field_set_coarse_to_fine(t->field, t->cfg.coarse_levels, run_progress(t) / t->cfg.coarse_to_fine);
   st_ray_batch *rb = &t->batch;
   if ((rc = st_dataset_sample_batch(t->ds, &t->rng[RNG_BATCH], B, rb))) return rc;
   st_samples *s = &t->samples;
@@ -584,8 +603,7 @@ int st_trainer_step(st_trainer *t, st_train_stats *st) {
   /* A time budget is a length too: the decay follows whichever of the
    * iteration count and the wall clock is further along, so a run stopped by
    * --max_time_s still ends at lr_final instead of mid-schedule. */
-  double progress = t->cfg.max_iterations > 0 ? (double)t->iteration / (double)t->cfg.max_iterations : 0.0;
-  if (t->cfg.max_time_s > 0) progress = fmax(progress, st_trainer_elapsed(t) / t->cfg.max_time_s);
+  double progress = run_progress(t);
   double lr = st_train_lr_progress(&t->cfg, t->iteration, progress);
   ac.lr = (float)lr;
   ac.clip_norm = (float)t->cfg.grad_clip;

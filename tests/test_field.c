@@ -91,7 +91,7 @@ static void ref_object(const st_field *f, ref_params *R, double x, double y, dou
     for (int q = 0; q < F; q++) {
       double s = 0;
       for (int k = 0; k < 8; k++) s += w[l][k] * R->P[0][(size_t)rows[l][k] * F + q];
-      enc[l * F + q] = s;
+      enc[l * F + q] = s * hg->level_weight[l];
     }
   }
   const st_layer_desc *L = f->layer;
@@ -129,7 +129,8 @@ static void ref_object(const st_field *f, ref_params *R, double x, double y, dou
   st_layer_bwd_f64(H, E, R->P[1] + L[0].w, dh, 1, enc, 1, 1, R->G[1] + L[0].w, R->G[1] + L[0].b, de);
   for (int l = 0; l < c->n_levels; l++)
     for (int k = 0; k < 8; k++)
-      for (int q = 0; q < F; q++) R->G[0][(size_t)rows[l][k] * F + q] += w[l][k] * de[l * F + q];
+      for (int q = 0; q < F; q++)
+        R->G[0][(size_t)rows[l][k] * F + q] += hg->level_weight[l] * w[l][k] * de[l * F + q];
 }
 
 /* Medium network for one ray in double, kind as configured. */
@@ -240,6 +241,14 @@ static double prod_loss(st_field *f, st_field_ws *ws, const batch *B, int backwa
   return L;
 }
 
+/* >= 0: the checks below run with the hash grid's levels weighted by a
+ * coarse-to-fine schedule at this progress (1.5 levels on at the start: at
+ * 0.5 the 4 levels weigh 1, 1, 0.75, 0) */
+static double c2f_progress = -1;
+static void apply_c2f(st_field *f) {
+  if (c2f_progress >= 0) st_field_set_coarse_to_fine(f, 1.5, c2f_progress);
+}
+
 /* (1) the double reference against double central differences */
 static void check_reference_fd(int view_dependent, int kind) {
   st_field_config c;
@@ -248,6 +257,7 @@ static void check_reference_fd(int view_dependent, int kind) {
   st_field *f;
   CHECK_OK(st_field_create(&f, &c));
   condition_params(f, 3);
+  apply_c2f(f);
   batch B;
   make_batch(&B, 11);
   ref_params R;
@@ -296,6 +306,7 @@ static void check_production_vs_reference(int view_dependent, int kind) {
   st_field *f;
   CHECK_OK(st_field_create(&f, &c));
   condition_params(f, 4);
+  apply_c2f(f);
   batch B;
   make_batch(&B, 12);
   ref_params R;
@@ -349,6 +360,25 @@ ST_TEST(production_matches_double_reference) {
   check_production_vs_reference(1, 6);
   check_production_vs_reference(0, 3);
   check_production_vs_reference(1, 1);
+}
+
+/* the same two checks with coarse-to-fine level weights (a fractional level
+ * and one switched off: its rows get no gradient) */
+ST_TEST(coarse_to_fine_gradients) {
+  c2f_progress = 0.5;
+  st_field_config c;
+  small_config(&c, 0);
+  st_field *f;
+  CHECK_OK(st_field_create(&f, &c));
+  apply_c2f(f);
+  CHECK(st_field_level_weight(f, 0) == 1.0f && st_field_level_weight(f, 1) == 1.0f);
+  CHECK(fabsf(st_field_level_weight(f, 2) - 0.75f) < 1e-6f && st_field_level_weight(f, 3) == 0.0f);
+  CHECK(st_field_level_weight(f, 4) == 0.0f && st_field_level_weight(f, -1) == 0.0f);
+  st_field_free(f);
+  check_reference_fd(0, 6);
+  check_production_vs_reference(1, 6);
+  check_production_vs_reference(0, 3);
+  c2f_progress = -1;
 }
 
 /* (3) production backward against float central differences of the production forward */

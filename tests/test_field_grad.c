@@ -144,9 +144,14 @@ static double loss64(const st_field *f, const double x[3], const double *dir, do
   return ds * s + drgb[0] * c[0] + drgb[1] * c[1] + drgb[2] * c[2];
 }
 
+/* >= 0: the object checks run under coarse-to-fine level weights at this
+ * progress (1.5 levels at the start; 0.5 gives the 4 levels 1, 1, 0.75, 0) */
+static double c2f_progress = -1;
+
 static void check_object_double_fd(int vd) {
   st_field *f = make_field(vd, ST_MEDIUM_6);
   if (!f) return;
+  if (c2f_progress >= 0) st_field_set_coarse_to_fine(f, 1.5, c2f_progress);
   st_rng r;
   st_rng_seed(&r, 3, (uint64_t)vd);
   int checked = 0;
@@ -194,6 +199,7 @@ ST_TEST(object_reference_double_fd) {
 static void check_object_float(int vd) {
   st_field *f = make_field(vd, ST_MEDIUM_6);
   if (!f) return;
+  if (c2f_progress >= 0) st_field_set_coarse_to_fine(f, 1.5, c2f_progress);
   const size_t n = 700; /* more than two tiles */
   st_rng r;
   st_rng_seed(&r, 4, (uint64_t)vd);
@@ -287,6 +293,14 @@ static void check_object_float(int vd) {
 ST_TEST(object_float_path) {
   check_object_float(0);
   check_object_float(1);
+}
+
+/* Position gradients (pose refinement) under coarse-to-fine weights. */
+ST_TEST(coarse_to_fine_input_gradients) {
+  c2f_progress = 0.5;
+  check_object_double_fd(0);
+  check_object_float(1);
+  c2f_progress = -1;
 }
 
 /* The density gradient alone points uphill of sigma (sanity of sign and

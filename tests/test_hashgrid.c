@@ -301,3 +301,70 @@ ST_TEST(simd_encode_matches_scalar) {
   free(e1);
   free(e2);
 }
+
+/* Coarse-to-fine: the schedule's weights in closed form, the encoding scaled
+ * level by level (a level at 0 is zero and its table untouched), the
+ * backward scaled by the same weight. */
+ST_TEST(coarse_to_fine_levels) {
+  st_hashgrid g;
+  CHECK_OK(st_hashgrid_init(&g, 16, 2, 12, 4, 512));
+  for (int l = 0; l < 16; l++) CHECK(g.level_weight[l] == 1.0f);
+  st_hashgrid_coarse_to_fine(&g, 4, 0.0);
+  for (int l = 0; l < 16; l++) CHECK(g.level_weight[l] == (l < 4 ? 1.0f : 0.0f));
+  st_hashgrid_coarse_to_fine(&g, 4, 0.55); /* a = 4 + 12 * 0.55 = 10.6 */
+  for (int l = 0; l < 16; l++) {
+    float want = l < 10 ? 1.0f : l == 10 ? 0.6f : 0.0f;
+    CHECK_MSG(fabsf(g.level_weight[l] - want) < 1e-6f, "level %d: %g, want %g", l, g.level_weight[l], want);
+  }
+  st_hashgrid_coarse_to_fine(&g, 4, 2.0);
+  for (int l = 0; l < 16; l++) CHECK(g.level_weight[l] == 1.0f);
+  st_hashgrid_coarse_to_fine(&g, 4, NAN); /* NaN progress is the start */
+  CHECK(g.level_weight[3] == 1.0f && g.level_weight[4] == 0.0f);
+
+  enum { N = 200 };
+  const size_t np = st_hashgrid_num_params(&g), rows = g.row_offset[16];
+  float *table = malloc(np * sizeof(float)), *grad = calloc(np, sizeof(float)), *grad1 = calloc(np, sizeof(float));
+  float x[N], y[N], z[N], e1[32 * N], ew[32 * N], d[32 * N];
+  uint8_t *touched = calloc(rows, 1);
+  st_rng r;
+  st_rng_seed(&r, 5, 2);
+  for (size_t k = 0; k < np; k++) table[k] = 2.0f * st_rng_f32(&r) - 1.0f;
+  for (int k = 0; k < N; k++) x[k] = st_rng_f32(&r), y[k] = st_rng_f32(&r), z[k] = st_rng_f32(&r);
+  for (int k = 0; k < 32 * N; k++) d[k] = 2.0f * st_rng_f32(&r) - 1.0f;
+  st_hashgrid_coarse_to_fine(&g, 4, 2.0);
+  st_hashgrid_encode(&g, table, x, y, z, 0, N, e1, N);
+  for (int l = 0; l < 16; l++) {
+    size_t cnt = 0;
+    st_hashgrid_backward_level(&g, l, x, y, z, N, d, N, grad1, touched, NULL, &cnt);
+  }
+  memset(touched, 0, rows);
+  st_hashgrid_coarse_to_fine(&g, 4, 0.55);
+  for (int lvl = 0; lvl <= (int)st_cpu_simd_hw(); lvl++) {
+    for (int k = 0; k < 32 * N; k++) ew[k] = NAN;
+    st_hashgrid_encode_level((st_simd_level)lvl, &g, table, x, y, z, 0, N, ew, N);
+    double worst = 0;
+    for (int l = 0; l < 16; l++)
+      for (int k = 0; k < 2 * N; k++) {
+        double want = (double)g.level_weight[l] * e1[(size_t)l * 2 * N + k];
+        worst = fmax(worst, fabs(ew[(size_t)l * 2 * N + k] - want));
+      }
+    CHECK_MSG(worst < 1e-6, "%s: weighted encoding off by %g", st_simd_name((st_simd_level)lvl), worst);
+  }
+  for (int l = 0; l < 16; l++) {
+    size_t cnt = 0;
+    st_hashgrid_backward_level(&g, l, x, y, z, N, d, N, grad, touched, NULL, &cnt);
+  }
+  double worst = 0;
+  size_t touched_off = 0;
+  for (int l = 0; l < 16; l++)
+    for (size_t row = g.row_offset[l]; row < g.row_offset[l + 1]; row++) {
+      if (l > 10) touched_off += touched[row];
+      for (int f = 0; f < 2; f++)
+        worst = fmax(worst, fabs(grad[row * 2 + f] - (double)g.level_weight[l] * grad1[row * 2 + f]));
+    }
+  printf("  coarse-to-fine at a = 10.6: weighted encoding exact, gradient max error %.3g, %zu rows of off levels touched\n",
+         worst, touched_off);
+  CHECK(worst < 1e-5);
+  CHECK(touched_off == 0);
+  free(table), free(grad), free(grad1), free(touched);
+}

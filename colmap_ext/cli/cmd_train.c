@@ -165,6 +165,7 @@ int st_cmd_train(int argc, char **argv) {
   const char *pixel_cache = NULL;
   int64_t max_iter = -1, num_threads = 0, seed = 0, batch = -1, ckpt_every = -1, log_every = -1, stop_at = 0;
   int64_t occ_res = -1, hash_log2 = -1, auto_decide = 0, prepass_stage = -1;
+  double coarse_to_fine = -1, coarse_levels = -1;
   int resume = 0, quiet = 0, view_dep = 0, refine_poses = 0;
   int64_t refine_rounds = 2, refine_pixels = 512, refine_iters = 10;
   int refine_tracks_first = 1;
@@ -213,6 +214,12 @@ int st_cmd_train(int argc, char **argv) {
       {"prepass_stage", ST_OPT_INT, &prepass_stage, 0,
        "early termination: samples a ray per density round before the full field (16; 0: march every ray to its far "
        "bound first)",
+       0},
+      {"coarse_to_fine", ST_OPT_DOUBLE, &coarse_to_fine, 0,
+       "fraction of the run over which the hash grid's finer levels fade in, coarse first (0: off, all levels from the "
+       "start)",
+       0},
+      {"coarse_to_fine_levels", ST_OPT_DOUBLE, &coarse_levels, 0, "hash grid levels on from the start of --coarse_to_fine (4)",
        0},
       {"dt_min", ST_OPT_DOUBLE, &dt_min, 0, "smallest march step, normalised units (0.0034)", 0},
       {"hash_table_log2", ST_OPT_INT, &hash_log2, 0, "log2 of the hash table rows per level (19)", 0},
@@ -283,6 +290,12 @@ int st_cmd_train(int argc, char **argv) {
                              "--refine_max_iterations positive");
     return st_cli_fail(cmd) + 1;
   }
+  if (!(coarse_to_fine == -1 || (coarse_to_fine >= 0 && coarse_to_fine <= 1)) ||
+      !(coarse_levels == -1 || (coarse_levels >= 1 && coarse_levels <= 32))) {
+    st_error_set(ST_ERR_ARG, "--coarse_to_fine must be in [0, 1] (a fraction of the run), --coarse_to_fine_levels in "
+                             "[1, 32]");
+    return st_cli_fail(cmd) + 1;
+  }
   if (!workspace && (!image_path && !linear_path)) {
     st_error_set(ST_ERR_ARG, "need --workspace_path (or --image_path/--linear_image_path and --input_path)");
     return st_cli_fail(cmd) + 1;
@@ -297,6 +310,8 @@ int st_cmd_train(int argc, char **argv) {
   if (seed_iterations >= 0) tc.seed_iterations = seed_iterations;
   if (auto_decide > 0) tc.auto_decide_iteration = auto_decide;
   if (prepass_stage >= 0) tc.prepass_stage = (int)prepass_stage;
+  if (coarse_to_fine >= 0) tc.coarse_to_fine = coarse_to_fine;
+  if (coarse_levels > 0) tc.coarse_levels = coarse_levels;
   if (ckpt_every >= 0) tc.checkpoint_every = ckpt_every;
   if (log_every > 0) tc.log_every = log_every;
   if (occ_res > 0) tc.occ_resolution = (int)occ_res;
