@@ -77,7 +77,7 @@ void st_train_config_default(st_train_config *c) {
   c->water_kappa = 0.1;
   c->seed_iterations = 0;
   c->grad_clip = 0;
-  c->occ_resolution = 64;
+  c->occ_resolution = 0; /* auto: st_train_occ_resolution */
   c->occ_update_every = 16;
   c->occ_warmup = 4;
   c->occ_clamp_until = -1;
@@ -426,7 +426,7 @@ int st_trainer_create(st_trainer **out, const st_dataset *ds, const st_train_con
   if ((rc = st_field_create(&t->field, &fc))) goto fail;
   if ((rc = apply_fixed_medium(t))) goto fail;
   if ((rc = st_field_ws_create(&t->ws, t->field, (size_t)t->cfg.sample_budget, B))) goto fail;
-  if ((rc = st_occ_create(&t->occ, cfg->occ_resolution))) goto fail;
+  if ((rc = st_occ_create(&t->occ, st_train_occ_resolution(cfg)))) goto fail;
   st_occ_set_min_step(t->occ, cfg->march.dt_min);
   if ((size_t)t->cfg.sample_budget < st_occ_batch(t->occ)) st_occ_set_batch(t->occ, (size_t)t->cfg.sample_budget);
   t->mcfg = cfg->march;
@@ -461,6 +461,18 @@ static int check_finite(const float *v, size_t n) {
   for (size_t i = 0; i < n; i++)
     if (!isfinite(v[i])) return 0;
   return 1;
+}
+
+int st_train_occ_resolution(const st_train_config *c) {
+  if (c->occ_resolution > 0) return c->occ_resolution;
+  /* Session 9 (docs/training.md, 600 s on one core): 128^3 in water cuts the
+   * samples a ray from ~55 to ~36 (cells of 0.03 instead of 0.06 normalised
+   * units hug the seabed), so more iterations fit and the field is better
+   * for it (sim-underwater test PSNR 29.9 -> 32.4 dB, clean 18.4 -> 20.9,
+   * open water resolved 0.54 -> 0.86; reef-b-eq7 clean on the surface
+   * 16.9 -> 17.9); in air the whole contracted space is visible and the
+   * finer grid's updates cost what it saves (fern 21.98 -> 21.73 dB). */
+  return c->medium == ST_MEDIUM_NONE ? 64 : 128;
 }
 
 /* How far along the schedule a step is: whichever of the iteration count and

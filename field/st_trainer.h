@@ -54,7 +54,7 @@ typedef struct {
   double water_kappa;       /* 0.1: its Geman-McClure scale (relative colour error) */
   int64_t seed_iterations;  /* 0: Adam steps fitting the initial density to the SfM points (water only, seed_density) */
   double grad_clip;         /* global-norm clip, 0: off */
-  int occ_resolution;       /* 64 */
+  int occ_resolution;       /* 0: auto (st_train_occ_resolution: 64 with medium none, else 128) */
   int occ_update_every;     /* 16 */
   int64_t occ_clamp_until;  /* -1 (never): iteration from which the occupancy threshold is absolute (st_occ_set_mean_clamp) */
   int64_t occ_warmup;       /* 4: first grid update (before it all cells are occupied), then every occ_update_every */
@@ -73,6 +73,9 @@ typedef struct {
 } st_train_config;
 
 void st_train_config_default(st_train_config *c);
+/* The occupancy grid resolution a config trains with (occ_resolution, or
+ * its auto value). */
+int st_train_occ_resolution(const st_train_config *c);
 
 typedef struct {
   int64_t iteration;   /* completed iterations */

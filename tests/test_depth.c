@@ -102,6 +102,7 @@ enum { CLI_NIMG = 6, CLI_W = 64, CLI_H = 48 };
 static int train_small(const char *root, const char *ws, const char *model_dir) {
   int rc = st_test_system("'%s' train --workspace_path '%s' --input_path '%s/sparse_gt/0' --linear_image_path "
                           "'%s/linear' --output_path '%s' --max_iterations %d --batch_rays %d --medium 6 --quiet 1 "
+                          "--occupancy_resolution 64 "
                           "> '%s/train.log' 2>&1",
                           st_test_cli(), ws, ws, ws, model_dir, TRAIN_ITERS, TRAIN_BATCH, root);
   CHECK_MSG(rc == 0, "train failed (%d), see %s/train.log", rc, root);

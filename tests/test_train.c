@@ -311,6 +311,21 @@ ST_TEST(train_resume_is_bit_exact) {
   st_dataset_free(ds);
 }
 
+/* The occupancy grid's auto resolution: 128 in water (and for auto, which
+ * starts in water), 64 in air, an explicit value as given. */
+ST_TEST(train_occupancy_resolution_auto) {
+  st_train_config c;
+  st_train_config_default(&c);
+  CHECK(c.occ_resolution == 0 && c.medium == ST_MEDIUM_AUTO);
+  CHECK(st_train_occ_resolution(&c) == 128);
+  c.medium = ST_MEDIUM_6;
+  CHECK(st_train_occ_resolution(&c) == 128);
+  c.medium = ST_MEDIUM_NONE;
+  CHECK(st_train_occ_resolution(&c) == 64);
+  c.occ_resolution = 32;
+  CHECK(st_train_occ_resolution(&c) == 32);
+}
+
 ST_TEST(train_lr_schedule_and_medium_rule) {
   st_train_config c;
   st_train_config_default(&c);

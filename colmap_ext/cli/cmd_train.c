@@ -205,7 +205,8 @@ int st_cmd_train(int argc, char **argv) {
        "weight of the same prior on each ray's final object transmittance (1e-1)", 0},
       {"seed_iterations", ST_OPT_INT, &seed_iterations, 0,
        "steps fitting the initial density to the SfM points, water only (0: off)", 0},
-      {"occupancy_resolution", ST_OPT_INT, &occ_res, 0, "occupancy grid cells per axis (64)", 0},
+      {"occupancy_resolution", ST_OPT_INT, &occ_res, 0,
+       "occupancy grid cells per axis (0: auto, 128 in water and with --medium auto, 64 with --medium none)", 0},
       {"object_radius", ST_OPT_DOUBLE, &object_radius, 0,
        "contracted radius (L-inf, 1 = the normalised box, 2 = infinity) beyond which the object field is empty (0: auto, "
        "2 in air, 1.5 in water)",
