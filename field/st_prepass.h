@@ -3,7 +3,7 @@
  * the object transmittance falls below t_min spends most network
  * evaluations behind the first opaque surface (session 5's roofline: nine
  * pre-pass samples per kept one).  Instead every ray is marched a few
- * samples at a time (rounds of `stage` samples, doubling up to 256), the
+ * samples at a time (rounds of `stage` samples, growing by half up to 256), the
  * density runs on that round only, and only the rays still transparent are
  * marched on.  The kept samples and their hash-grid features are returned,
  * so each kept sample is encoded exactly once and nothing behind the cut is
@@ -23,7 +23,7 @@ extern "C" {
 
 typedef struct st_prepass st_prepass;
 
-/* Samples a ray in the first round (later rounds double it, up to 256). */
+/* Samples a ray in the first round (later rounds grow by half, up to 256). */
 #define ST_PREPASS_STAGE 16
 
 /* Scratch for one caller (trainer, one render); buffers grow on use. */
