@@ -55,8 +55,8 @@ void st_hashgrid_corners_f64(const st_hashgrid *g, int level, double x, double y
                              double w[8]);
 
 /* Encodes samples [n0, n1) (features times level_weight; a level at weight 0
- * gives zeros without touching the table): scalar with software prefetch (measured faster
- * than the AVX-512 gather variant below). */
+ * gives zeros without touching the table): scalar with software prefetch
+ * (measured faster than the AVX-512 gather variant below). */
 void st_hashgrid_encode(const st_hashgrid *g, const float *table, const float *x, const float *y, const float *z,
                         size_t n0, size_t n1, float *enc, size_t ld);
 

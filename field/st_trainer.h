@@ -61,7 +61,7 @@ typedef struct {
   float occ_decay, occ_threshold; /* 0.95, 0.01 */
   double object_radius;     /* 0: auto (2 = all contracted space in air, 1.5 in water); contracted |x|_inf where object cells may be */
   double t_min;             /* 1e-4: early ray termination in training (density pre-pass), 0: off */
-  double coarse_to_fine;    /* 0 (off): fraction of the run over which the hash-grid levels fade in (st_hashgrid_coarse_to_fine) */
+  double coarse_to_fine;    /* 0 (off): fraction of the run over which the hash-grid levels fade in */
   double coarse_levels;     /* 4: levels on from the start of a coarse-to-fine schedule */
   int prepass_stage;        /* 16: samples a ray per round of the staged pre-pass (st_prepass.h); 0: march to far, then cut */
   int64_t auto_decide_iteration; /* medium auto: decision point, 0: max_iterations / 4 (or a quarter of max_time_s, after >= 100 iterations) */

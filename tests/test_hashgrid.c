@@ -362,7 +362,8 @@ ST_TEST(coarse_to_fine_levels) {
       for (int f = 0; f < 2; f++)
         worst = fmax(worst, fabs(grad[row * 2 + f] - (double)g.level_weight[l] * grad1[row * 2 + f]));
     }
-  printf("  coarse-to-fine at a = 10.6: weighted encoding exact, gradient max error %.3g, %zu rows of off levels touched\n",
+  printf("  coarse-to-fine at a = 10.6: weighted encoding exact, gradient max error %.3g, %zu rows of off levels "
+         "touched\n",
          worst, touched_off);
   CHECK(worst < 1e-5);
   CHECK(touched_off == 0);

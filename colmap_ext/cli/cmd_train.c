@@ -220,8 +220,8 @@ int st_cmd_train(int argc, char **argv) {
        "fraction of the run over which the hash grid's finer levels fade in, coarse first (0: off, all levels from the "
        "start)",
        0},
-      {"coarse_to_fine_levels", ST_OPT_DOUBLE, &coarse_levels, 0, "hash grid levels on from the start of --coarse_to_fine (4)",
-       0},
+      {"coarse_to_fine_levels", ST_OPT_DOUBLE, &coarse_levels, 0,
+       "hash grid levels on from the start of --coarse_to_fine (4)", 0},
       {"dt_min", ST_OPT_DOUBLE, &dt_min, 0, "smallest march step, normalised units (0.0034)", 0},
       {"hash_table_log2", ST_OPT_INT, &hash_log2, 0, "log2 of the hash table rows per level (19)", 0},
       {"density_bias_init", ST_OPT_DOUBLE, &density_bias, 0,
