@@ -488,11 +488,11 @@ int st_trainer_step(st_trainer *t, st_train_stats *st) {
   const size_t B = (size_t)t->cfg.batch_rays;
   int rc;
   /* Coarse-to-fine: the fine levels stay off while the coarse ones settle
-   * the geometry, so a surface the views barely constrain (a far seabed at
-   * grazing incidence, near the focus of expansion of a forward transect,
-   * docs/depth.md) continues the well-seen one instead of being painted
-   * wherever the first samples put it.  Set before the march: the pre-pass,
-   * the forward, the backward and the occupancy update all see one field. */
+   * the geometry (meant for surfaces the views barely constrain; on the far
+   * seabed of sim-underwater it moved the depth error rather than removing
+   * it, docs/training.md, hence off by default).  Set before the march: the
+   * pre-pass, the forward, the backward and the occupancy update all see one
+   * field. */
   if (t->cfg.coarse_to_fine > 0)
     st_field_set_coarse_to_fine(t->field, t->cfg.coarse_levels, run_progress(t) / t->cfg.coarse_to_fine);
   st_ray_batch *rb = &t->batch;
