@@ -111,6 +111,7 @@ void st_ba_options_default(st_ba_options *o) {
   o->parameter_tolerance = 1e-12;
   o->num_threads = 0;
   o->verbose = 0;
+  o->max_time_s = 0;
 }
 
 int st_ba_create(st_ba **out, size_t num_poses, double *qvec, double *tvec) {
@@ -204,6 +205,7 @@ int st_ba_solve(st_ba *ba, const st_ba_options *opts, st_ba_summary *summary) {
       for (double *x : ba->points) ba->problem.SetParameterBlockConstant(x);
     ceres::Solver::Options o;
     o.max_num_iterations = opts->max_iterations;
+    if (opts->max_time_s > 0) o.max_solver_time_in_seconds = opts->max_time_s;
     o.function_tolerance = opts->function_tolerance;
     o.gradient_tolerance = opts->gradient_tolerance;
     o.parameter_tolerance = opts->parameter_tolerance;

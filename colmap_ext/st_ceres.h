@@ -31,6 +31,7 @@ typedef struct {
   double parameter_tolerance;/* 1e-12 */
   int num_threads;           /* 0: all cores */
   int verbose;               /* Ceres' per-iteration log on stdout */
+  double max_time_s;         /* 0: none; else Ceres stops after the iteration that passes it */
 } st_ba_options;
 
 typedef struct {

@@ -552,7 +552,7 @@ static double restore_scale(size_t N, size_t NP, const double *q0, const double 
  * move (the skip rule's reference). */
 static int build_and_solve(st_pose_problem **P, const st_model *model, st_camera *cams, int64_t **pidx, double *q,
                            double *t, double *xyz, const st_pose_refine_options *o, double wp, int hold_poses,
-                           st_ba_summary *sum) {
+                           double t_start, st_ba_summary *sum) {
   const size_t N = model->num_images;
   st_ba *ba = NULL;
   int rc = st_ba_create(&ba, N, q, t);
@@ -582,6 +582,12 @@ static int build_and_solve(st_pose_problem **P, const st_model *model, st_camera
     bo.max_iterations = o->max_iterations;
     bo.num_threads = o->num_threads;
     bo.verbose = o->verbose;
+    if (o->max_time_s > 0) {
+      /* what is left of the call's budget; at least a moment, so that a
+       * solve still reports its initial cost */
+      double left = o->max_time_s - (st_now_seconds_() - t_start);
+      bo.max_time_s = left > 1e-3 ? left : 1e-3;
+    }
     rc = st_ba_solve(ba, &bo, sum);
   }
   st_ba_free(ba);
@@ -717,7 +723,7 @@ int st_pose_refine_model(const st_field *f, const st_occupancy *occ, const st_da
     }
     memcpy(xr, xyz, 3 * NP * sizeof(double));
     st_ba_summary sum;
-    rc = build_and_solve(P, model, cams, pidx, q, t, xr, o, wp, 1, &sum);
+    rc = build_and_solve(P, model, cams, pidx, q, t, xr, o, wp, 1, t0, &sum);
     free(xr);
     if (rc) goto done;
     ref_cost = sum.final_cost;
@@ -727,7 +733,7 @@ int st_pose_refine_model(const st_field *f, const st_occupancy *occ, const st_da
   for (int round = 0; round < (o->rounds > 0 ? o->rounds : 1); round++) {
     rep->images[0].fixed = 1;
     st_ba_summary sum;
-    if ((rc = build_and_solve(P, model, cams, pidx, q, t, xyz, o, wp, 0, &sum))) goto done;
+    if ((rc = build_and_solve(P, model, cams, pidx, q, t, xyz, o, wp, 0, t0, &sum))) goto done;
     if (round == 0 && ref_cost < 0) ref_cost = sum.initial_cost;
     /* free points leave the scale to the field (restore_scale) */
     if (o->reprojection_weight > 0 && o->photometric_weight > 0 && NP > 0 && N > 1) {

@@ -98,6 +98,8 @@ typedef struct {
                                  with the points re-fitted (docs/poses.md, "Skip rule") */
   int rawnerf;                /* 1 */
   int num_threads;            /* 0: all */
+  double max_time_s;          /* 0: none; else the Ceres solves of one call stop once the call has taken it
+                                 (checked between iterations, so one iteration may overrun) */
   uint64_t seed;              /* pixel draw */
   int verbose;
   st_march_config march;

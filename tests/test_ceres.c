@@ -4,6 +4,7 @@
 #include <math.h>
 #include <stdlib.h>
 #include <string.h>
+#include <time.h>
 
 #include "colmap_ext/st_ceres.h"
 #include "colmap_ext/st_model.h"
@@ -184,6 +185,50 @@ ST_TEST(callback_residuals_with_analytic_jacobians) {
   double sgn = q[0] * qt[0] < 0 ? -1 : 1;
   for (int k = 0; k < 4; k++) CHECK_NEAR(q[k] * sgn, qt[k], 1e-8);
   CHECK(u[0].calls > 1);
+}
+
+/* rot_residual that takes 20 ms a call: a solver that ignores its time
+ * limit runs every iteration. */
+static int slow_rot_residual(void *user, const double q[4], const double t[3], double *r, double *J_q, double *J_t) {
+  struct timespec ts = {0, 20 * 1000 * 1000};
+  nanosleep(&ts, NULL);
+  return rot_residual(user, q, t, r, J_q, J_t);
+}
+
+static int solve_rotation(double max_time_s, int *iterations, double *final_cost) {
+  double axis[3] = {0.3, -1, 0.5}, qt[4], R[9];
+  axis_angle_quat(axis, 2.5, qt); /* far from the start: several iterations */
+  st_quat_to_rotmat(qt, R);
+  rot_user u[3] = {{{1, 0, 0}, {0}, 0}, {{0, 1, 0}, {0}, 0}, {{0, 0, 1}, {0}, 0}};
+  for (int i = 0; i < 3; i++)
+    for (int k = 0; k < 3; k++) u[i].target[k] = R[3 * k] * u[i].v[0] + R[3 * k + 1] * u[i].v[1] + R[3 * k + 2] * u[i].v[2];
+  double q[4] = {1, 0, 0, 0}, t[3] = {0, 0, 0};
+  st_ba *ba;
+  int rc = st_ba_create(&ba, 1, q, t);
+  for (int i = 0; i < 3 && !rc; i++) rc = st_ba_add_pose_residuals(ba, 0, 3, slow_rot_residual, &u[i], 0);
+  st_ba_options o;
+  st_ba_options_default(&o);
+  o.num_threads = 1;
+  o.max_time_s = max_time_s;
+  st_ba_summary s;
+  if (!rc) rc = st_ba_solve(ba, &o, &s);
+  st_ba_free(ba);
+  *iterations = s.iterations;
+  *final_cost = s.final_cost;
+  return rc;
+}
+
+ST_TEST(time_limit_stops_the_solve) {
+  int it_free = 0, it_lim = 0;
+  double c_free = 0, c_lim = 0;
+  CHECK_OK(solve_rotation(0, &it_free, &c_free));
+  CHECK_OK(solve_rotation(0.05, &it_lim, &c_lim));
+  /* each iteration evaluates the 3 residual blocks at >= 60 ms: a 50 ms
+   * limit is passed by the first one */
+  CHECK(it_free >= 4);
+  CHECK(it_lim <= 2);
+  CHECK(c_free < 1e-12);
+  CHECK(c_lim > c_free);
 }
 
 ST_TEST(rejects_bad_poses) {

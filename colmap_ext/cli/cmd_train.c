@@ -164,7 +164,7 @@ int st_cmd_train(int argc, char **argv) {
   double density_bias = NAN, medium_sigma = -1, object_radius = 0, t_min = -1, max_pixel_mb = 0;
   const char *pixel_cache = NULL;
   int64_t max_iter = -1, num_threads = 0, seed = 0, batch = -1, ckpt_every = -1, log_every = -1, stop_at = 0;
-  int64_t occ_res = -1, hash_log2 = -1, auto_decide = 0, prepass_stage = -1;
+  int64_t occ_res = -1, hash_log2 = -1, hash_maxres = -1, auto_decide = 0, prepass_stage = -1;
   double coarse_to_fine = -1, coarse_levels = -1;
   int resume = 0, quiet = 0, view_dep = 0, refine_poses = 0;
   int64_t refine_rounds = 2, refine_pixels = 512, refine_iters = 10;
@@ -224,6 +224,8 @@ int st_cmd_train(int argc, char **argv) {
        "hash grid levels on from the start of --coarse_to_fine (4)", 0},
       {"dt_min", ST_OPT_DOUBLE, &dt_min, 0, "smallest march step, normalised units (0.0034)", 0},
       {"hash_table_log2", ST_OPT_INT, &hash_log2, 0, "log2 of the hash table rows per level (19)", 0},
+      {"hash_max_resolution", ST_OPT_INT, &hash_maxres, 0,
+       "cells per axis of the finest hash-grid level over the contracted cube [-2, 2]^3 (2048)", 0},
       {"density_bias_init", ST_OPT_DOUBLE, &density_bias, 0,
        "initial log object density per normalised unit (0; negative starts the field transparent)", 0},
       {"medium_sigma_init", ST_OPT_DOUBLE, &medium_sigma, 0,
@@ -239,7 +241,7 @@ int st_cmd_train(int argc, char **argv) {
        0},
       {"refine_poses_rounds", ST_OPT_INT, &refine_rounds, 0,
        "pose refinement rounds, round k at k/(2 (R+1)) of the budget (2: at 1/6 and 1/3; the time they take counts "
-       "against --max_time_s)",
+       "against --max_time_s, and each photometric round stops after max_time_s / (4 (R+1)))",
        0},
       {"refine_tracks_first", ST_OPT_BOOL, &refine_tracks_first, 0,
        "with --refine_poses: before training, a round 0 on the SfM tracks alone (points held; no field needed) (1)",
@@ -321,6 +323,7 @@ int st_cmd_train(int argc, char **argv) {
   if (object_radius > 0) tc.object_radius = object_radius;
   if (t_min >= 0) tc.t_min = t_min;
   if (hash_log2 > 0) tc.field.log2_table_size = (int)hash_log2;
+  if (hash_maxres > 0) tc.field.max_resolution = (int)hash_maxres;
   if (!isnan(density_bias)) tc.field.density_bias_init = (float)density_bias;
   if (medium_sigma > 0) tc.field.medium_sigma_init = (float)medium_sigma;
   tc.max_time_s = max_time;
@@ -402,6 +405,11 @@ int st_cmd_train(int argc, char **argv) {
   po.min_gain = refine_min_gain;
   po.num_threads = (int)num_threads;
   po.verbose = !quiet;
+  /* under a time budget a photometric round may take a quarter of a
+   * training segment (all rounds together < 1/4 of the budget): on a slow
+   * CPU one Ceres iteration over every training view can take tens of
+   * seconds, and unbounded rounds once ate a 300 s budget whole */
+  if (max_time > 0 && rounds) po.max_time_s = max_time / (4.0 * (rounds + 1));
   /* round 0: the poses against the SfM points alone, before the field is
    * trained on them (every iteration on wrong poses is partly wasted, and
    * a field fitted to them keeps some of it); poses that already minimise
