@@ -13,9 +13,9 @@
 #include "colmap_ext/st_model.h"
 #include "colmap_ext/st_model_priv.h"
 #include "core/st_error.h"
+#include "core/st_mem.h"
 
 #include <inttypes.h>
-#include <sys/mman.h>
 #include <stdlib.h>
 #include <string.h>
 
@@ -30,22 +30,10 @@ typedef struct {
   size_t left;
 } rd;
 
-/* Zeroed record array; a large one is 2 MiB aligned and marked for
- * transparent huge pages, which cuts the page faults of first touch (about
- * half the read time of a million-point model) by 512x.  Still free()-able. */
-static void *records_calloc(size_t n, size_t size) {
-  if (n == 0) n = 1;
-  if (n > SIZE_MAX / size) return NULL;
-  size_t bytes = n * size;
-  if (bytes < (8u << 20)) return calloc(n, size);
-  void *p = NULL;
-  if (posix_memalign(&p, 2u << 20, bytes) != 0) return NULL;
-#ifdef MADV_HUGEPAGE
-  madvise(p, bytes & ~(size_t)((2u << 20) - 1), MADV_HUGEPAGE);
-#endif
-  memset(p, 0, bytes);
-  return p;
-}
+/* Zeroed record arrays come from st_mem_calloc: a large one on transparent
+ * huge pages cuts the page faults of first touch (about half the read time
+ * of a million-point model) by 512x. */
+#define records_calloc st_mem_calloc
 
 static uint64_t le64(const uint8_t *p) {
   uint64_t v = 0;

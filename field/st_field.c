@@ -15,6 +15,7 @@
 #include <string.h>
 
 #include "core/st_error.h"
+#include "core/st_mem.h"
 #include "core/st_rng.h"
 #include "field/st_field_priv.h"
 #include "field/st_mlp.h"
@@ -98,7 +99,7 @@ static int check_config(const st_field_config *c) {
 
 /* ------------------------------------------------------------------ create */
 
-static void *xcalloc(size_t n, size_t sz) { return n ? calloc(n, sz) : calloc(1, 1); }
+static void *xcalloc(size_t n, size_t sz) { return st_mem_calloc(n, sz); }
 
 static st_layer_desc add_layer(size_t *cursor, int group, int O, int I) {
   st_layer_desc d = {O, I, group, *cursor, *cursor + (size_t)O * I};
@@ -342,9 +343,15 @@ void st_field_ws_free(st_field_ws *w) {
 }
 
 size_t st_field_ws_ld(size_t n) {
-  size_t ld = (n + 15) & ~(size_t)15;
-  if (!((ld >> 4) & 1)) ld += 16;
-  return ld;
+  /* whole 64-byte lines, their count = 33 (mod 64) as the tile scratch's
+   * 528 floats: an odd count keeps the rows out of one cache set, and one
+   * near the middle of the 64 lines of a 4 KiB page keeps consecutive rows
+   * apart within the page (a count of 1 (mod 64), which the earlier "next
+   * odd count" rule gave for every power-of-two batch, ran the 64x64 layer
+   * at 35-47 GFLOP/s against 56-69 for counts of 15-47, AVX2, AMD EPYC) */
+  size_t lines = (n + 15) / 16;
+  lines += (33 + 64 - lines % 64) % 64;
+  return lines * 16;
 }
 
 /* Thread t of T gets [*n0, *n1); boundaries are multiples of 16 so that every

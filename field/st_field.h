@@ -119,10 +119,12 @@ int st_field_forward(const st_field *f, st_field_ws *ws, size_t n, const float *
 size_t st_field_enc_dim(const st_field *f);
 float *st_field_ws_encoding(st_field_ws *ws, size_t n);
 /* Leading dimension of the workspace's per-sample activations ([ch][ld]) for
- * a batch of n samples: n rounded up to whole 64-byte lines, made an odd
- * number of them.  With ld = n a power-of-two batch (65,536 samples: rows
- * 256 KiB apart) put every channel row in one cache set and the forward MLPs
- * ran 1.7x slower (17.9 -> 10.7 ms, bench_roofline, AMD EPYC). */
+ * a batch of n samples: n rounded up to whole 64-byte lines, padded to a
+ * count of lines = 33 (mod 64) (at most 4 KiB a row more).  With ld = n a
+ * power-of-two batch (65,536 samples: rows 256 KiB apart) put every channel
+ * row in one cache set and the forward MLPs ran 1.7x slower (17.9 -> 10.7
+ * ms, bench_roofline, AMD EPYC); a count of 1 (mod 64) still cost up to 2x
+ * on the AVX2 kernels (docs/benchmarks.md, session 10). */
 size_t st_field_ws_ld(size_t n);
 /* Copies the features of n samples, enc[e * ld + i] (ld >= n), into
  * st_field_ws_encoding(ws, n) at the workspace's own stride, ready for

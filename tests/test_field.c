@@ -579,7 +579,7 @@ ST_TEST(encode_once_paths_match) {
   float *we = st_field_ws_encoding(ws, NB);
   CHECK(we != NULL);
   const size_t wld = st_field_ws_ld(NB);
-  CHECK(wld >= NB && wld % 16 == 0 && (wld / 16) % 2 == 1);
+  CHECK(wld >= NB && wld % 16 == 0 && (wld / 16) % 64 == 33 && wld < NB + 16 * 64);
   CHECK_OK(st_field_ws_set_encoding(f, ws, NB, enc, ld));
   for (size_t e = 0; e < E; e++) CHECK(memcmp(we + e * wld, enc + e * ld, NB * sizeof(float)) == 0);
   CHECK(st_field_ws_set_encoding(f, ws, NB + 1, enc, ld) == ST_ERR_ARG);
