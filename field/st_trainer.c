@@ -78,7 +78,7 @@ void st_train_config_default(st_train_config *c) {
   c->seed_iterations = 0;
   c->grad_clip = 0;
   c->occ_resolution = 0; /* auto: st_train_occ_resolution */
-  c->occ_update_every = 16;
+  c->occ_update_every = 0; /* auto: st_train_occ_update_every */
   c->occ_warmup = 4;
   c->occ_clamp_until = -1;
   c->occ_decay = 0.95f;
@@ -399,7 +399,7 @@ int st_trainer_create(st_trainer **out, const st_dataset *ds, const st_train_con
   t->ds = ds;
   t->cfg = *cfg;
   if (t->cfg.sample_budget <= 0) t->cfg.sample_budget = 64 * (int64_t)cfg->batch_rays;
-  if (t->cfg.occ_update_every <= 0) t->cfg.occ_update_every = 16;
+  t->cfg.occ_update_every = st_train_occ_update_every(&t->cfg);
   if (cfg->medium_fixed && cfg->medium != ST_MEDIUM_AUTO && cfg->medium != ST_MEDIUM_6) {
     free(t);
     return st_error_set(ST_ERR_ARG, "trainer: a fixed medium is the 6-parameter model (--medium 6 or auto)");
@@ -473,6 +473,20 @@ int st_train_occ_resolution(const st_train_config *c) {
    * 16.9 -> 17.9); in air the whole contracted space is visible and the
    * finer grid's updates cost what it saves (fern 21.98 -> 21.73 dB). */
   return c->medium == ST_MEDIUM_NONE ? 64 : 128;
+}
+
+int st_train_occ_update_every(const st_train_config *c) {
+  if (c->occ_update_every > 0) return (int)c->occ_update_every;
+  /* Session 10 (docs/training.md, 600 s on one core beside another run): an
+   * update evaluates about half the grid's cells, so its cost grows with
+   * res^3.  At 64^3 (air) updating every 4 iterations cost ~5% and let the
+   * march shed the young field's empty cells sooner (all 4096 rays of a
+   * batch inside the sample budget by iteration 300 instead of ~330;
+   * 909 against 714-766 iterations; fern 22.31 dB against 21.89-22.01); at
+   * 128^3 (water) it cost more than it saved (sim-underwater 1174 against
+   * 1277 iterations, test 33.98 against 34.42 dB, clean 21.37 against
+   * 22.11): every 16 there, as instant-ngp. */
+  return st_train_occ_resolution(c) <= 64 ? 4 : 16;
 }
 
 /* How far along the schedule a step is: whichever of the iteration count and

@@ -55,7 +55,7 @@ typedef struct {
   int64_t seed_iterations;  /* 0: Adam steps fitting the initial density to the SfM points (water only, seed_density) */
   double grad_clip;         /* global-norm clip, 0: off */
   int occ_resolution;       /* 0: auto (st_train_occ_resolution: 64 with medium none, else 128) */
-  int occ_update_every;     /* 16 */
+  int occ_update_every;     /* 0: auto (st_train_occ_update_every: 4 at 64^3 or coarser, else 16) */
   int64_t occ_clamp_until;  /* -1 (never): iteration from which the occupancy threshold is absolute (st_occ_set_mean_clamp) */
   int64_t occ_warmup;       /* 4: first grid update (before it all cells are occupied), then every occ_update_every */
   float occ_decay, occ_threshold; /* 0.95, 0.01 */
@@ -76,6 +76,10 @@ void st_train_config_default(st_train_config *c);
 /* The occupancy grid resolution a config trains with (occ_resolution, or
  * its auto value). */
 int st_train_occ_resolution(const st_train_config *c);
+/* Iterations between occupancy grid updates a config trains with
+ * (occ_update_every, or its auto value: 4 for grids of 64^3 cells or fewer,
+ * else 16). */
+int st_train_occ_update_every(const st_train_config *c);
 
 typedef struct {
   int64_t iteration;   /* completed iterations */

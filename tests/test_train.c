@@ -37,6 +37,7 @@ static void small_config(st_train_config *tc, int64_t iters) {
   tc->march.dt_min = 0.03f;
   tc->occ_resolution = 32;
   tc->occ_warmup = 16;
+  tc->occ_update_every = 16; /* the floors below were set with it */
   tc->medium = ST_MEDIUM_6;
   tc->lr_init = 1e-2;
   tc->lr_final = 1e-3;
@@ -324,6 +325,44 @@ ST_TEST(train_occupancy_resolution_auto) {
   CHECK(st_train_occ_resolution(&c) == 64);
   c.occ_resolution = 32;
   CHECK(st_train_occ_resolution(&c) == 32);
+}
+
+/* The grid's auto update interval: every 4 iterations at 64^3 and coarser,
+ * every 16 finer; the trainer really updates on it (first at occ_warmup). */
+ST_TEST(train_occupancy_update_interval_auto) {
+  st_train_config c;
+  st_train_config_default(&c);
+  CHECK(c.occ_update_every == 0);
+  CHECK(st_train_occ_update_every(&c) == 16);
+  c.medium = ST_MEDIUM_NONE;
+  CHECK(st_train_occ_update_every(&c) == 4);
+  c.occ_resolution = 128;
+  CHECK(st_train_occ_update_every(&c) == 16);
+  c.occ_update_every = 7;
+  CHECK(st_train_occ_update_every(&c) == 7);
+  omp_set_num_threads(2);
+  st_dataset *ds = NULL;
+  CHECK_OK(load_scene(&ds, 0));
+  if (!ds) return;
+  const int res[2] = {32, 96}, want[2] = {1 + (13 - 4) / 4, 1};
+  for (int k = 0; k < 2; k++) {
+    st_train_config tc;
+    small_config(&tc, 100);
+    tc.stop_at_iteration = 13;
+    tc.occ_resolution = res[k];
+    tc.occ_warmup = 4;
+    tc.occ_update_every = 0;
+    st_trainer *t = NULL;
+    CHECK_OK(st_trainer_create(&t, ds, &tc));
+    if (!t) break;
+    st_train_stats st;
+    CHECK_OK(st_trainer_run(t, NULL, NULL, &st));
+    CHECK(st_trainer_iteration(t) == 13);
+    /* updates at 4, 8, 12 (every 4) and at 4 alone (every 16) */
+    CHECK(st_occ_update_count(st_trainer_occupancy(t)) == want[k]);
+    st_trainer_free(t);
+  }
+  st_dataset_free(ds);
 }
 
 ST_TEST(train_lr_schedule_and_medium_rule) {

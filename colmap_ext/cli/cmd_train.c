@@ -164,7 +164,7 @@ int st_cmd_train(int argc, char **argv) {
   double density_bias = NAN, medium_sigma = -1, object_radius = 0, t_min = -1, max_pixel_mb = 0;
   const char *pixel_cache = NULL;
   int64_t max_iter = -1, num_threads = 0, seed = 0, batch = -1, ckpt_every = -1, log_every = -1, stop_at = 0;
-  int64_t occ_res = -1, hash_log2 = -1, hash_maxres = -1, auto_decide = 0, prepass_stage = -1;
+  int64_t occ_res = -1, occ_every = -1, hash_log2 = -1, hash_maxres = -1, auto_decide = 0, prepass_stage = -1;
   double coarse_to_fine = -1, coarse_levels = -1;
   int resume = 0, quiet = 0, view_dep = 0, refine_poses = 0;
   int64_t refine_rounds = 2, refine_pixels = 512, refine_iters = 10;
@@ -207,6 +207,8 @@ int st_cmd_train(int argc, char **argv) {
        "steps fitting the initial density to the SfM points, water only (0: off)", 0},
       {"occupancy_resolution", ST_OPT_INT, &occ_res, 0,
        "occupancy grid cells per axis (0: auto, 128 in water and with --medium auto, 64 with --medium none)", 0},
+      {"occupancy_update_every", ST_OPT_INT, &occ_every, 0, "iterations between occupancy grid updates (0: auto, 4 with a grid of 64^3 cells or fewer, as --medium none "
+       "has, else 16)", 0},
       {"object_radius", ST_OPT_DOUBLE, &object_radius, 0,
        "contracted radius (L-inf, 1 = the normalised box, 2 = infinity) beyond which the object field is empty (0: auto, "
        "2 in air, 1.5 in water)",
@@ -318,6 +320,7 @@ int st_cmd_train(int argc, char **argv) {
   if (ckpt_every >= 0) tc.checkpoint_every = ckpt_every;
   if (log_every > 0) tc.log_every = log_every;
   if (occ_res > 0) tc.occ_resolution = (int)occ_res;
+  if (occ_every > 0) tc.occ_update_every = occ_every;
   tc.field.view_dependent = view_dep;
   if (dt_min > 0) tc.march.dt_min = (float)dt_min;
   if (object_radius > 0) tc.object_radius = object_radius;
