@@ -1,12 +1,14 @@
 /* Large zeroed buffers on transparent huge pages.
  *
- * The hash tables (tens of MB, read and written at random), their Adam
- * moments and the field's per-batch activations (rows ~256 KB apart) touch far
- * more 4 KB pages than the TLBs hold: on a Zen 3 core a random hash-table read
- * misses the 2048-entry L2 TLB nearly always and pays a page walk.  Where the
- * kernel's THP mode is "madvise" (Debian's default) nothing is backed by 2 MB
- * pages unless asked; st_mem_calloc asks for buffers of 2 MB and more.  The
- * result is an ordinary heap pointer: free() releases it. */
+ * The field's per-batch activations keep one channel a row, rows ~256 KB
+ * apart at 65,536 samples, so a layer reading 64 input rows touches 64 4 KB
+ * pages at once; on 2 MB pages the forward MLPs took 22-23 ms instead of
+ * 30 and the backward 102-105 instead of 114-116 (bench_roofline, Zen 3,
+ * docs/benchmarks.md session 10; the hash-grid encode, random reads over
+ * 48 MB, did not move measurably).  Where the kernel's THP mode is
+ * "madvise" (Debian's default) nothing is backed by 2 MB pages unless
+ * asked; st_mem_calloc asks for buffers of 2 MB and more.  The result is an
+ * ordinary heap pointer: free() releases it. */
 #ifndef ST_MEM_H
 #define ST_MEM_H
 

@@ -479,10 +479,11 @@ int st_train_occ_update_every(const st_train_config *c) {
   if (c->occ_update_every > 0) return (int)c->occ_update_every;
   /* Session 10 (docs/training.md, 600 s on one core beside another run): an
    * update evaluates about half the grid's cells, so its cost grows with
-   * res^3.  At 64^3 (air) updating every 4 iterations cost ~5% and let the
+   * res^3.  At 64^3 (air: 131k-262k density samples an update, under one
+   * iteration's ~300k pre-pass samples) updating every 4 iterations let the
    * march shed the young field's empty cells sooner (all 4096 rays of a
-   * batch inside the sample budget by iteration 300 instead of ~330;
-   * 909 against 714-766 iterations; fern 22.31 dB against 21.89-22.01); at
+   * batch inside the sample budget by iteration 300 instead of 400; 909
+   * against 714-766 iterations; fern 22.31 dB against 21.89-22.01); at
    * 128^3 (water) it cost more than it saved (sim-underwater 1174 against
    * 1277 iterations, test 33.98 against 34.42 dB, clean 21.37 against
    * 22.11): every 16 there, as instant-ngp. */
