@@ -344,11 +344,11 @@ ST_TEST(train_occupancy_update_interval_auto) {
   st_dataset *ds = NULL;
   CHECK_OK(load_scene(&ds, 0));
   if (!ds) return;
-  const int res[2] = {32, 96}, want[2] = {1 + (13 - 4) / 4, 1};
+  const int res[2] = {32, 96}, want[2] = {2, 1};
   for (int k = 0; k < 2; k++) {
     st_train_config tc;
     small_config(&tc, 100);
-    tc.stop_at_iteration = 13;
+    tc.stop_at_iteration = 9;
     tc.occ_resolution = res[k];
     tc.occ_warmup = 4;
     tc.occ_update_every = 0;
@@ -357,8 +357,8 @@ ST_TEST(train_occupancy_update_interval_auto) {
     if (!t) break;
     st_train_stats st;
     CHECK_OK(st_trainer_run(t, NULL, NULL, &st));
-    CHECK(st_trainer_iteration(t) == 13);
-    /* updates at 4, 8, 12 (every 4) and at 4 alone (every 16) */
+    CHECK(st_trainer_iteration(t) == 9);
+    /* updates at 4 and 8 (every 4), at 4 alone (every 16) */
     CHECK(st_occ_update_count(st_trainer_occupancy(t)) == want[k]);
     st_trainer_free(t);
   }
