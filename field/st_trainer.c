@@ -482,8 +482,9 @@ int st_train_occ_update_every(const st_train_config *c) {
    * res^3.  At 64^3 (air: 131k-262k density samples an update, under one
    * iteration's ~300k pre-pass samples) updating every 4 iterations let the
    * march shed the young field's empty cells sooner (all 4096 rays of a
-   * batch inside the sample budget by iteration 300 instead of 400; 909
-   * against 714-766 iterations; fern 22.31 dB against 21.89-22.01); at
+   * batch inside the sample budget by iteration 300 instead of 400); one
+   * binary, side by side: fern 22.66 dB / SSIM 0.650 against 22.33 / 0.633
+   * at 1008 against 998 iterations; at
    * 128^3 (water) it cost more than it saved (sim-underwater 1174 against
    * 1277 iterations, test 33.98 against 34.42 dB, clean 21.37 against
    * 22.11): every 16 there, as instant-ngp. */
