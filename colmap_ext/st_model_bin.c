@@ -30,11 +30,6 @@ typedef struct {
   size_t left;
 } rd;
 
-/* Zeroed record arrays come from st_mem_calloc: a large one on transparent
- * huge pages cuts the page faults of first touch (about half the read time
- * of a million-point model) by 512x. */
-#define records_calloc st_mem_calloc
-
 static uint64_t le64(const uint8_t *p) {
   uint64_t v = 0;
   for (int k = 7; k >= 0; k--) v = (v << 8) | p[k];
@@ -132,7 +127,10 @@ int st_model__parse_images_bin(const uint8_t *buf, size_t len, const char *what,
   size_t cnt = 0;
   int rc = read_count(&r, what, "image", IMG_MIN_BYTES, &cnt);
   if (rc) return rc;
-  st_image_rec *ims = records_calloc(cnt, sizeof *ims);
+  /* st_mem_calloc: a large record array on transparent huge pages cuts the
+   * page faults of first touch (about half the read time of a million-point
+   * model) by 512x */
+  st_image_rec *ims = st_mem_calloc(cnt, sizeof *ims);
   if (!ims) return st_error_set(ST_ERR_NOMEM, "%s: out of memory for %zu images", what, cnt);
   size_t done = 0;
   for (size_t i = 0; i < cnt && rc == ST_OK; i++) {
@@ -203,7 +201,7 @@ int st_model__parse_points_bin(const uint8_t *buf, size_t len, const char *what,
   size_t cnt = 0;
   int rc = read_count(&r, what, "point3D", PT_MIN_BYTES, &cnt);
   if (rc) return rc;
-  st_point3d *pts = records_calloc(cnt, sizeof *pts);
+  st_point3d *pts = st_mem_calloc(cnt, sizeof *pts);
   if (!pts) return st_error_set(ST_ERR_NOMEM, "%s: out of memory for %zu points", what, cnt);
   size_t done = 0;
   for (size_t i = 0; i < cnt && rc == ST_OK; i++) {

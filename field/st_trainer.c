@@ -484,10 +484,9 @@ int st_train_occ_update_every(const st_train_config *c) {
    * march shed the young field's empty cells sooner (all 4096 rays of a
    * batch inside the sample budget by iteration 300 instead of 400); one
    * binary, side by side: fern 22.66 dB / SSIM 0.650 against 22.33 / 0.633
-   * at 1008 against 998 iterations; at
-   * 128^3 (water) it cost more than it saved (sim-underwater 1174 against
-   * 1277 iterations, test 33.98 against 34.42 dB, clean 21.37 against
-   * 22.11): every 16 there, as instant-ngp. */
+   * at 1008 against 998 iterations; at 128^3 (water) it cost more than it
+   * saved (sim-underwater 1174 against 1277 iterations, test 33.98 against
+   * 34.42 dB, clean 21.37 against 22.11): every 16 there, as instant-ngp. */
   return st_train_occ_resolution(c) <= 64 ? 4 : 16;
 }
 

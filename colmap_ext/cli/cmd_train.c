@@ -207,8 +207,10 @@ int st_cmd_train(int argc, char **argv) {
        "steps fitting the initial density to the SfM points, water only (0: off)", 0},
       {"occupancy_resolution", ST_OPT_INT, &occ_res, 0,
        "occupancy grid cells per axis (0: auto, 128 in water and with --medium auto, 64 with --medium none)", 0},
-      {"occupancy_update_every", ST_OPT_INT, &occ_every, 0, "iterations between occupancy grid updates (0: auto, 4 with a grid of 64^3 cells or fewer, as --medium none "
-       "has, else 16)", 0},
+      {"occupancy_update_every", ST_OPT_INT, &occ_every, 0,
+       "iterations between occupancy grid updates (0: auto, 4 with a grid of 64^3 cells or fewer, as --medium none "
+       "has, else 16)",
+       0},
       {"object_radius", ST_OPT_DOUBLE, &object_radius, 0,
        "contracted radius (L-inf, 1 = the normalised box, 2 = infinity) beyond which the object field is empty (0: auto, "
        "2 in air, 1.5 in water)",
