@@ -432,7 +432,7 @@ int st_field_density(const st_field *f, st_field_ws *ws, size_t n, const float *
     for (size_t k = 0; k < ntiles; k++) {
       size_t n0 = k * ST_TILE, ns = n - n0 < ST_TILE ? n - n0 : ST_TILE;
       /* encode into A with the tile as its own frame (ld = ST_TILE_LD) */
-      st_hashgrid_encode(&f->hg, f->p[0], gx + n0, gy + n0, gz + n0, 0, ns, A, ST_TILE_LD);
+      st_hashgrid_encode_level(f->simd, &f->hg, f->p[0], gx + n0, gy + n0, gz + n0, 0, ns, A, ST_TILE_LD);
       density_tile(f, A, ST_TILE_LD, A, B, ns, sigma + n0);
     }
   }
@@ -462,7 +462,7 @@ int st_field_encode(const st_field *f, st_field_ws *ws, size_t n, const float *g
 #pragma omp parallel for schedule(dynamic, 4) num_threads(ws->nthreads)
   for (size_t k = 0; k < ntiles; k++) {
     size_t n0 = k * ST_TILE, ns = n - n0 < ST_TILE ? n - n0 : ST_TILE;
-    st_hashgrid_encode(&f->hg, f->p[0], gx, gy, gz, n0, n0 + ns, enc, ld);
+    st_hashgrid_encode_level(f->simd, &f->hg, f->p[0], gx, gy, gz, n0, n0 + ns, enc, ld);
   }
   return ST_OK;
 }
@@ -510,7 +510,7 @@ static int forward_impl(const st_field *f, st_field_ws *ws, size_t n, const floa
     thread_range(n, t, nt, &a, &e);
     for (size_t n0 = a; n0 < e; n0 += ST_TILE) {
       size_t ns = e - n0 < ST_TILE ? e - n0 : ST_TILE;
-      if (!encoded) st_hashgrid_encode(&f->hg, f->p[0], gx, gy, gz, n0, n0 + ns, ws->enc, ld);
+      if (!encoded) st_hashgrid_encode_level(f->simd, &f->hg, f->p[0], gx, gy, gz, n0, n0 + ns, ws->enc, ld);
       st_layer_fwd(f->simd, H, E, LW(f, 0), LB(f, 0), ws->enc + n0, ld, ws->h1 + n0, ld, ns);
       relu_rows(ws->h1 + n0, ld, H, ns);
       st_layer_fwd(f->simd, D, H, LW(f, 1), LB(f, 1), ws->h1 + n0, ld, ws->dout + n0, ld, ns);
@@ -661,8 +661,9 @@ int st_field_backward(st_field *f, st_field_ws *ws, size_t n, const float *d_sig
     int scan = f->list_count[l] == ST_LIST_SCAN || (f->list_count[l] + 8 * n) > rows / 8;
     if (scan && f->list_count[l] != ST_LIST_SCAN) f->list_count[l] = ST_LIST_SCAN;
     size_t dummy = 0;
-    st_hashgrid_backward_level(hg, l, ws->pos, ws->pos + ld, ws->pos + 2 * ld, n, ws->d_enc, ld, f->g[0], f->touched,
-                               scan ? NULL : f->list + hg->row_offset[l], scan ? &dummy : &f->list_count[l]);
+    st_hashgrid_backward_level_at(f->simd, hg, l, ws->pos, ws->pos + ld, ws->pos + 2 * ld, n, ws->d_enc, ld, f->g[0],
+                                  f->touched, scan ? NULL : f->list + hg->row_offset[l],
+                                  scan ? &dummy : &f->list_count[l]);
   }
   return ST_OK;
 }

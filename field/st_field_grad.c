@@ -176,7 +176,7 @@ int st_field_input_grad(const st_field *f, size_t n, const float *gx, const floa
     for (size_t ti = 0; ti < ntiles; ti++) {
       size_t n0 = ti * GT, ns = n - n0 < GT ? n - n0 : GT;
       /* ---- forward (same kernels and order as st_field_forward) ---- */
-      st_hashgrid_encode(&f->hg, f->p[0], gx + n0, gy + n0, gz + n0, 0, ns, enc, GT);
+      st_hashgrid_encode_level(f->simd, &f->hg, f->p[0], gx + n0, gy + n0, gz + n0, 0, ns, enc, GT);
       st_layer_fwd(f->simd, H, E, LW(f, 0), LB(f, 0), enc, GT, h1, GT, ns);
       for (int h = 0; h < H; h++)
         for (size_t s = 0; s < ns; s++) h1[(size_t)h * GT + s] = fmaxf(h1[(size_t)h * GT + s], 0.0f);

@@ -55,15 +55,25 @@ void st_hashgrid_corners_f64(const st_hashgrid *g, int level, double x, double y
                              double w[8]);
 
 /* Encodes samples [n0, n1) (features times level_weight; a level at weight 0
- * gives zeros without touching the table): scalar with software prefetch
- * (measured faster than the AVX-512 gather variant below). */
+ * gives zeros without touching the table): the scalar reference, software
+ * prefetch in blocks of 32 samples. */
 void st_hashgrid_encode(const st_hashgrid *g, const float *table, const float *x, const float *y, const float *z,
                         size_t n0, size_t n1, float *enc, size_t ld);
 
-/* The same with an explicit SIMD level: ST_SIMD_AVX512 with F = 2 uses
- * 64-bit gathers, anything else the scalar path (tests compare and time them). */
+/* The same with an explicit SIMD level, bitwise equal to the reference:
+ * with F = 2, ST_SIMD_AVX512 / ST_SIMD_AVX2 compute the corners 16 / 8
+ * samples at a time and keep the scalar loads and sums (1.6x the
+ * reference's rate on AMD Zen 5, test_hashgrid prints it); anything else is
+ * the reference. */
 void st_hashgrid_encode_level(st_simd_level level, const st_hashgrid *g, const float *table, const float *x,
                               const float *y, const float *z, size_t n0, size_t n1, float *enc, size_t ld);
+
+/* The AVX-512 variant with 64-bit gathers of the rows (F = 2; FMA, so it
+ * differs from the reference by rounding).  Not used in production: no
+ * faster than the loads it replaces on the CPUs measured (test_hashgrid
+ * times it).  Returns 0 and writes nothing where it cannot run. */
+int st_hashgrid_encode_gather(const st_hashgrid *g, const float *table, const float *x, const float *y,
+                              const float *z, size_t n0, size_t n1, float *enc, size_t ld);
 
 /* Accumulates grad[row][f] += level_weight * w * d_enc (nothing at weight
  * 0) for every sample, for ONE level, in
@@ -75,6 +85,13 @@ void st_hashgrid_encode_level(st_simd_level level, const st_hashgrid *g, const f
 void st_hashgrid_backward_level(const st_hashgrid *g, int level, const float *x, const float *y, const float *z,
                                 size_t n, const float *d_enc, size_t ld, float *grad, uint8_t *touched,
                                 uint32_t *list, size_t *count);
+
+/* The same with an explicit SIMD level: with F = 2, ST_SIMD_AVX512 /
+ * ST_SIMD_AVX2 compute the corners 16 / 8 samples at a time (2.5x the
+ * reference's rate on AMD Zen 5); results bitwise equal to the above. */
+void st_hashgrid_backward_level_at(st_simd_level simd, const st_hashgrid *g, int level, const float *x, const float *y,
+                                   const float *z, size_t n, const float *d_enc, size_t ld, float *grad,
+                                   uint8_t *touched, uint32_t *list, size_t *count);
 
 #ifdef __cplusplus
 }

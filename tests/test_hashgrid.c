@@ -257,23 +257,35 @@ ST_TEST(simd_encode_matches_scalar) {
     y[N - 1 - k] = special[k];
     z[100 + k] = special[k];
   }
-  for (int lvl = 1; lvl <= (int)st_cpu_simd_hw(); lvl++) {
+  /* lvl 1..hw: the SIMD levels, which must give the reference's bits;
+   * hw + 1: the gather variant, within rounding */
+  for (int lvl = 1; lvl <= (int)st_cpu_simd_hw() + 1; lvl++) {
+    int gather = lvl > (int)st_cpu_simd_hw();
     size_t ranges[][2] = {{0, N}, {3, 20}, {5, 6}, {N - 13, N}};
     double worst = 0;
     for (int q = 0; q < 4; q++) {
       size_t a = ranges[q][0], b = ranges[q][1];
       st_hashgrid_encode_level(ST_SIMD_SCALAR, &g, table, x, y, z, a, b, e1, N);
       for (size_t k = 0; k < (size_t)N * 32; k++) e2[k] = 777.0f;
-      st_hashgrid_encode_level((st_simd_level)lvl, &g, table, x, y, z, a, b, e2, N);
+      if (gather) {
+        if (!st_hashgrid_encode_gather(&g, table, x, y, z, a, b, e2, N)) goto no_gather;
+      } else {
+        st_hashgrid_encode_level((st_simd_level)lvl, &g, table, x, y, z, a, b, e2, N);
+      }
       for (int c = 0; c < 32; c++) {
         for (size_t n = a; n < b; n++) worst = fmax(worst, fabs(e1[c * N + n] - e2[c * N + n]));
         if (a > 0) CHECK(e2[c * N + a - 1] == 777.0f);
         if (b < N) CHECK(e2[c * N + b] == 777.0f);
       }
     }
-    printf("  encode %s vs scalar: max abs diff %.3g (features in [-0.5, 0.5])\n", st_simd_name(lvl), worst);
-    CHECK(worst < 1e-6);
+    printf("  encode %s vs scalar: max abs diff %.3g (features in [-0.5, 0.5])\n",
+           gather ? "avx512 gather" : st_simd_name(lvl), worst);
+    if (gather)
+      CHECK(worst < 1e-6);
+    else
+      CHECK_MSG(worst == 0, "%s encoding is not the reference's bits", st_simd_name(lvl));
   }
+no_gather:
   for (int kind = 0; kind < 2; kind++) {
     if (kind == 1) /* points along rays: 256 per ray, step 1/512 */
       for (int ray = 0; ray < N / 256; ray++) {
@@ -285,15 +297,21 @@ ST_TEST(simd_encode_matches_scalar) {
           z[ray * 256 + k] = o[2] + k / 512.0f * d[2];
         }
       }
-    for (int lvl = 0; lvl <= (int)st_cpu_simd_hw(); lvl += 2) {
+    for (int lvl = 0; lvl <= (int)st_cpu_simd_hw() + 1; lvl++) {
+      int gather = lvl > (int)st_cpu_simd_hw();
       double best = 1e30;
       for (int rep = 0; rep < 5; rep++) {
         double t0 = now_s();
-        st_hashgrid_encode_level((st_simd_level)lvl, &g, table, x, y, z, 0, N, e1, N);
+        if (gather) {
+          if (!st_hashgrid_encode_gather(&g, table, x, y, z, 0, N, e1, N)) break;
+        } else {
+          st_hashgrid_encode_level((st_simd_level)lvl, &g, table, x, y, z, 0, N, e1, N);
+        }
         best = fmin(best, now_s() - t0);
       }
-      printf("  encode 16 levels, %d %s points, 1 thread, %s: %.0f points/s\n", N,
-             kind ? "ray-ordered" : "uniform random", st_simd_name(lvl), N / best);
+      if (best < 1e30)
+        printf("  encode 16 levels, %d %s points, 1 thread, %s: %.0f points/s\n", N,
+               kind ? "ray-ordered" : "uniform random", gather ? "avx512 gather" : st_simd_name(lvl), N / best);
     }
   }
   free(table);
@@ -368,4 +386,74 @@ ST_TEST(coarse_to_fine_levels) {
   CHECK(worst < 1e-5);
   CHECK(touched_off == 0);
   free(table), free(grad), free(grad1), free(touched);
+}
+
+/* The SIMD scatters against the scalar one, bitwise: gradients, flags, the
+ * row list and its length, in list and flag-only mode, on dense and hashed
+ * levels, at every SIMD level of the CPU, with a level weight below 1, zero gradients (skipped samples), NaN
+ * and out-of-range points, and block tails (n not a multiple of 32). */
+ST_TEST(simd_backward_matches_scalar) {
+  st_hashgrid g;
+  CHECK_OK(st_hashgrid_init(&g, 16, 2, 14, 4, 2048));
+  g.level_weight[15] = 0.375f;
+  enum { N = 20000 };
+  const size_t np = st_hashgrid_num_params(&g), rows = g.row_offset[16];
+  float *x = malloc(sizeof(float) * N * 3), *y = x + N, *z = y + N, *d = malloc(sizeof(float) * N * 32);
+  float *g1 = calloc(np, sizeof(float)), *g2 = calloc(np, sizeof(float));
+  uint8_t *t1 = calloc(rows, 1), *t2 = calloc(rows, 1);
+  uint32_t *l1 = malloc(sizeof(uint32_t) * rows), *l2 = malloc(sizeof(uint32_t) * rows);
+  st_rng r;
+  st_rng_seed(&r, 11, 3);
+  for (int k = 0; k < 3 * N; k++) x[k] = 1.2f * st_rng_f32(&r) - 0.1f;
+  for (int k = 0; k < 32 * N; k++) d[k] = st_rng_f32(&r) < 0.2f ? 0.0f : 2.0f * st_rng_f32(&r) - 1.0f;
+  float special[] = {0.0f, 1.0f, -0.5f, 1.5f, NAN, INFINITY, -INFINITY, 0.99999994f, 1e-30f};
+  for (int k = 0; k < 9; k++) x[k] = special[k], y[N - 1 - k] = special[k], z[100 + k] = special[k];
+  size_t ns[] = {N, 31, 33, 5};
+  int levels_run = 0;
+  for (int lvl = ST_SIMD_AVX2; lvl <= (int)st_cpu_simd_hw(); lvl++)
+    for (int q = 0; q < 4; q++)
+      for (int mode = 0; mode < 2; mode++) {
+        memset(g1, 0, np * sizeof(float)), memset(g2, 0, np * sizeof(float));
+        memset(t1, 0, rows), memset(t2, 0, rows);
+        size_t diff = 0, tdiff = 0, ldiff = 0;
+        for (int l = 0; l < 16; l++) {
+          size_t c1 = 0, c2 = 0;
+          uint32_t *a1 = mode ? l1 + g.row_offset[l] : NULL, *a2 = mode ? l2 + g.row_offset[l] : NULL;
+          st_hashgrid_backward_level(&g, l, x, y, z, ns[q], d, N, g1, t1, a1, &c1);
+          st_hashgrid_backward_level_at((st_simd_level)lvl, &g, l, x, y, z, ns[q], d, N, g2, t2, a2, &c2);
+          ldiff += c1 != c2;
+          if (mode && c1 == c2) ldiff += memcmp(a1, a2, c1 * sizeof(uint32_t)) != 0;
+        }
+        diff = memcmp(g1, g2, np * sizeof(float)) != 0;
+        tdiff = memcmp(t1, t2, rows) != 0;
+        CHECK_MSG(!diff && !tdiff && !ldiff, "%s, n %zu, %s mode: gradients %s, flags %s, lists %s",
+                  st_simd_name((st_simd_level)lvl), ns[q], mode ? "list" : "flag", diff ? "differ" : "equal",
+                  tdiff ? "differ" : "equal", ldiff ? "differ" : "equal");
+        levels_run++;
+      }
+  if (levels_run == 0) printf("  no AVX2 on this CPU: only the scalar scatter ran\n");
+  /* timing (printed, not asserted): points along rays as in training */
+  for (int ray = 0; ray < N / 250; ray++) {
+    float o[3] = {st_rng_f32(&r), st_rng_f32(&r), st_rng_f32(&r)}, dir[3];
+    for (int k = 0; k < 3; k++) dir[k] = st_rng_f32(&r) - 0.5f;
+    for (int k = 0; k < 250; k++) {
+      x[ray * 250 + k] = o[0] + k / 512.0f * dir[0];
+      y[ray * 250 + k] = o[1] + k / 512.0f * dir[1];
+      z[ray * 250 + k] = o[2] + k / 512.0f * dir[2];
+    }
+  }
+  for (int lvl = 0; lvl <= (int)st_cpu_simd_hw(); lvl++) {
+    double best = 1e30;
+    for (int rep = 0; rep < 5; rep++) {
+      double t0 = now_s();
+      for (int l = 0; l < 16; l++) {
+        size_t c = 0;
+        st_hashgrid_backward_level_at((st_simd_level)lvl, &g, l, x, y, z, N, d, N, g2, t2, NULL, &c);
+      }
+      best = fmin(best, now_s() - t0);
+    }
+    printf("  scatter 16 levels, %d ray-ordered points, 1 thread, %s: %.0f points/s\n", N,
+           st_simd_name((st_simd_level)lvl), N / best);
+  }
+  free(x), free(d), free(g1), free(g2), free(t1), free(t2), free(l1), free(l2);
 }
