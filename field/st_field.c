@@ -250,6 +250,15 @@ int st_field_set_medium_constant(st_field *f, const float med[ST_MED_NCH]) {
   return ST_OK;
 }
 
+int st_field_set_medium_color(st_field *f, const float rgb[3]) {
+  for (int c = 0; c < 3; c++)
+    if (!(rgb[c] > 0 && rgb[c] < 1))
+      return st_error_set(ST_ERR_RANGE, "field: medium colour channel %d = %g outside (0, 1)", c, (double)rgb[c]);
+  float *b1 = f->p[3] + f->med_head.b;
+  for (int c = 0; c < 3; c++) b1[ST_MED_CMED_R + c] = (float)log(rgb[c] / (1.0 - rgb[c]));
+  return ST_OK;
+}
+
 size_t st_field_param_count(const st_field *f, int group) {
   return group >= 0 && group < ST_NGROUPS ? f->count[group] : 0;
 }

@@ -83,6 +83,10 @@ int st_field_set_medium_kind(st_field *f, int kind);
  * field's kind must be 6.  For water known beforehand (`train
  * --medium_path`): the trainer re-applies it after every step. */
 int st_field_set_medium_constant(st_field *f, const float med[ST_MED_NCH]);
+/* Sets where c_med (B_inf) starts, per channel (each in (0, 1)): the head
+ * biases of the three c_med outputs become logit(rgb); weights are kept.
+ * For a fresh field (the trainer's data-driven start). */
+int st_field_set_medium_color(st_field *f, const float rgb[3]);
 /* Coarse-to-fine over the hash grid's levels (st_hashgrid_coarse_to_fine:
  * `start_levels` on at progress 0, all at progress 1): every encoding, the
  * forward, density, backward and input gradients, sees the weighted levels

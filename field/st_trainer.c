@@ -92,6 +92,7 @@ void st_train_config_default(st_train_config *c) {
   c->progress = 1;
   st_field_config_default(&c->field);
   c->field.medium_sigma_init = 0.0f; /* auto: 1 / st_dataset_scene_depth */
+  c->field.medium_cmed_init = 0.0f;  /* auto: per-channel median of the training pixels, at most 0.2 */
   st_march_config_default(&c->march);
 }
 
@@ -213,6 +214,43 @@ static int apply_fixed_medium(st_trainer *t) {
   for (int c = 0; c < ST_MED_NCH; c++)
     med[c] = (float)(c >= ST_MED_BS_R ? t->cfg.medium_const[c] / scale : t->cfg.medium_const[c]);
   return st_field_set_medium_constant(t->field, med);
+}
+
+static int cmp_float(const void *a, const void *b) {
+  float x = *(const float *)a, y = *(const float *)b;
+  return (x > y) - (x < y);
+}
+
+/* Twice the per-channel median of ST_CMED_RAYS training pixels, drawn with
+ * their own rng stream (the training batches are unchanged), capped at
+ * ST_CMED_MAX and clamped below at 0.002 so that the logit stays finite. */
+#define ST_CMED_RAYS 65536
+#define ST_CMED_MAX 0.2f
+static int pixel_median_capped(const st_dataset *ds, uint64_t seed, float rgb[3]) {
+  st_rng r;
+  st_rng_seed(&r, seed, 101);
+  st_ray_batch b;
+  st_ray_batch_init(&b);
+  int rc = st_ray_batch_reserve(&b, ST_CMED_RAYS);
+  if (!rc) rc = st_dataset_sample_batch(ds, &r, ST_CMED_RAYS, &b);
+  float *v = rc ? NULL : malloc(sizeof(float) * b.n);
+  if (!rc && !v) rc = st_error_set(ST_ERR_NOMEM, "trainer: out of memory");
+  for (int c = 0; !rc && c < 3; c++) {
+    size_t n = 0;
+    for (size_t i = 0; i < b.n; i++) {
+      float x = b.rgb[(size_t)c * b.cap + i];
+      if (isfinite(x)) v[n++] = x;
+    }
+    float q = 0.2f;
+    if (n) {
+      qsort(v, n, sizeof(float), cmp_float);
+      q = n % 2 ? v[n / 2] : 0.5f * (v[n / 2 - 1] + v[n / 2]);
+    }
+    rgb[c] = fminf(fmaxf(2.0f * q, 0.002f), ST_CMED_MAX);
+  }
+  free(v);
+  st_ray_batch_free(&b);
+  return rc;
 }
 
 static double object_radius(const st_trainer *t) {
@@ -423,7 +461,24 @@ int st_trainer_create(st_trainer **out, const st_dataset *ds, const st_train_con
     double sd = st_dataset_scene_depth(ds);
     fc.medium_sigma_init = (float)fmin(fmax(1.0 / (sd > 0 ? sd : 1.0), 1e-3), 1e3);
   }
+  /* B_inf starts at the per-channel median of the training pixels, at most
+   * 0.2 (the old fixed start).  In dark water 0.2 was 4-20x the water
+   * (reef-b-cycles: median 0.010 0.038 0.046): the object field darkened the
+   * open water with walls first and kept them (test 39.2 dB, depth AbsRel
+   * 0.31 at 600 s); started at or below the water it makes the surfaces
+   * opaque and the medium fills the rest (45-46.6 dB, AbsRel 0.09-0.11).
+   * Where 0.2 is already below the typical pixel, the start is unchanged
+   * (docs/training.md, session 11). */
+  float cmed[3] = {0};
+  const int cmed_auto = !(fc.medium_cmed_init > 0) && t->medium_kind != ST_MEDIUM_NONE;
+  if (cmed_auto) {
+    if ((rc = pixel_median_capped(ds, cfg->seed, cmed))) goto fail;
+    fc.medium_cmed_init = (cmed[0] + cmed[1] + cmed[2]) / 3.0f;
+  } else if (!(fc.medium_cmed_init > 0)) {
+    fc.medium_cmed_init = 0.2f; /* in air: unused */
+  }
   if ((rc = st_field_create(&t->field, &fc))) goto fail;
+  if (cmed_auto && (rc = st_field_set_medium_color(t->field, cmed))) goto fail;
   if ((rc = apply_fixed_medium(t))) goto fail;
   if ((rc = st_field_ws_create(&t->ws, t->field, (size_t)t->cfg.sample_budget, B))) goto fail;
   if ((rc = st_occ_create(&t->occ, st_train_occ_resolution(cfg)))) goto fail;

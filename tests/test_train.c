@@ -365,6 +365,82 @@ ST_TEST(train_occupancy_update_interval_auto) {
   st_dataset_free(ds);
 }
 
+/* Dark, murky water (the default scene's: B_inf 0.05 0.18 0.30, beta up to
+ * 0.4 / m), so that its pixels' median is mostly the water's colour. */
+static const char *dark_scene(void) {
+  static char dir[4096];
+  if (dir[0]) return dir;
+  snprintf(dir, sizeof dir, "%s/ws", st_test_tmpdir("dark_scene"));
+  int rc = st_test_system("%s simulate --output_path %s --num_images 6 --width 64 --height 48 --B_inf 0.01,0.03,0.04 "
+                          "--beta_D 1,1,1 --beta_B 1,1,1 --quiet 1",
+                          st_test_cli(), dir);
+  CHECK_MSG(rc == 0, "seathru simulate failed (%d)", rc);
+  return dir;
+}
+
+/* B_inf starts at twice the per-channel median of the training pixels,
+ * capped at 0.2 (the trainer draws 65,536 of them; the exact median over
+ * every pixel here is within sampling error of it): the default scene hits
+ * the cap, the dark one does not.  An explicit medium_cmed_init wins. */
+ST_TEST(train_medium_colour_starts_at_pixel_median) {
+  for (int sc = 0; sc < 2; sc++) {
+    st_dataset *ds = NULL;
+    CHECK_OK(st_test_load_sim(&ds, sc ? dark_scene() : scene(), 0));
+    if (!ds) return;
+    size_t total = 0, nt = st_dataset_num_train(ds);
+    float *all[3] = {NULL, NULL, NULL};
+    for (size_t i = 0; i < nt; i++) {
+      float *px = NULL;
+      int w = 0, h = 0;
+      CHECK_OK(st_dataset_image_pixels(ds, st_dataset_train_image(ds, i), &px, &w, &h));
+      if (!px) break;
+      size_t n = (size_t)w * h;
+      for (int c = 0; c < 3; c++) {
+        all[c] = realloc(all[c], sizeof(float) * (total + n));
+        memcpy(all[c] + total, px + (size_t)c * n, sizeof(float) * n);
+      }
+      total += n;
+      free(px);
+    }
+    double want[3], below_cap = 0;
+    for (int c = 0; c < 3; c++) {
+      qsort(all[c], total, sizeof(float), cmp_f);
+      want[c] = fmin(all[c][(total - 1) / 2] + all[c][total / 2], 0.2); /* 2 x median */
+      below_cap = fmax(below_cap, 0.2 - want[c]);
+      free(all[c]);
+    }
+    printf("  %s scene: twice the pixels' median, capped at 0.2: %.4f %.4f %.4f\n", sc ? "dark" : "default", want[0],
+           want[1], want[2]);
+    if (sc == 0)
+      CHECK(below_cap == 0);
+    else
+      CHECK(below_cap > 0.05); /* else the test could not tell the start from the old 0.2 */
+    enum { NR = 8 };
+    float dx[NR], dy[NR], dz[NR], med[ST_MED_NCH * NR];
+    for (int k = 0; k < NR; k++) {
+      double a = 0.7 * k;
+      dx[k] = (float)(0.6 * cos(a)), dy[k] = (float)(0.6 * sin(a)), dz[k] = 0.8f;
+    }
+    for (int pass = 0; pass < 2; pass++) {
+      st_train_config tc;
+      small_config(&tc, 10);
+      if (pass == 1) tc.field.medium_cmed_init = 0.3f;
+      st_trainer *t = NULL;
+      CHECK_OK(st_trainer_create(&t, ds, &tc));
+      if (!t) break;
+      st_field_ws *ws = NULL;
+      CHECK_OK(st_field_ws_create(&ws, st_trainer_field(t), 16, NR));
+      CHECK_OK(st_medium_forward(st_trainer_field(t), ws, NR, dx, dy, dz, med));
+      for (int k = 0; k < NR; k++)
+        for (int c = 0; c < 3; c++)
+          CHECK_CLOSE(med[(ST_MED_CMED_R + c) * NR + k], pass ? 0.3 : want[c], 0.05, 0.003);
+      st_field_ws_free(ws);
+      st_trainer_free(t);
+    }
+    st_dataset_free(ds);
+  }
+}
+
 ST_TEST(train_lr_schedule_and_medium_rule) {
   st_train_config c;
   st_train_config_default(&c);

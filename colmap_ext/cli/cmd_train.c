@@ -161,7 +161,7 @@ int st_cmd_train(int argc, char **argv) {
   double dt_min = -1, max_time = 0, lr_init = -1, lr_final = -1, prior_weight = -1, end_prior_weight = -1;
   double water_weight = 0;
   int seed_iterations = -1;
-  double density_bias = NAN, medium_sigma = -1, object_radius = 0, t_min = -1, max_pixel_mb = 0;
+  double density_bias = NAN, medium_sigma = -1, medium_cmed = -1, object_radius = 0, t_min = -1, max_pixel_mb = 0;
   const char *pixel_cache = NULL;
   int64_t max_iter = -1, num_threads = 0, seed = 0, batch = -1, ckpt_every = -1, log_every = -1, stop_at = 0;
   int64_t occ_res = -1, occ_every = -1, hash_log2 = -1, hash_maxres = -1, auto_decide = 0, prepass_stage = -1;
@@ -234,6 +234,10 @@ int st_cmd_train(int argc, char **argv) {
        "initial log object density per normalised unit (0; negative starts the field transparent)", 0},
       {"medium_sigma_init", ST_OPT_DOUBLE, &medium_sigma, 0,
        "initial beta_D, beta_B per normalised unit (0: auto, 1 / the typical SfM viewing distance)", 0},
+      {"medium_cmed_init", ST_OPT_DOUBLE, &medium_cmed, 0,
+       "initial B_inf (c_med) in every channel, in (0, 1) (0: auto, the per-channel median of the training pixels, "
+       "at most 0.2)",
+       0},
       {"view_dependent", ST_OPT_BOOL, &view_dep, 0, "object colour depends on the view direction (0)", 0},
       {"checkpoint_every", ST_OPT_INT, &ckpt_every, 0, "checkpoint period in iterations (1000)", 0},
       {"log_every", ST_OPT_INT, &log_every, 0, "log/CSV period in iterations (100)", 0},
@@ -331,6 +335,7 @@ int st_cmd_train(int argc, char **argv) {
   if (hash_maxres > 0) tc.field.max_resolution = (int)hash_maxres;
   if (!isnan(density_bias)) tc.field.density_bias_init = (float)density_bias;
   if (medium_sigma > 0) tc.field.medium_sigma_init = (float)medium_sigma;
+  if (medium_cmed > 0) tc.field.medium_cmed_init = (float)medium_cmed;
   tc.max_time_s = max_time;
   tc.stop_at_iteration = stop_at;
   tc.seed = (uint64_t)seed;
