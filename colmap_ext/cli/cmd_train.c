@@ -235,8 +235,8 @@ int st_cmd_train(int argc, char **argv) {
       {"medium_sigma_init", ST_OPT_DOUBLE, &medium_sigma, 0,
        "initial beta_D, beta_B per normalised unit (0: auto, 1 / the typical SfM viewing distance)", 0},
       {"medium_cmed_init", ST_OPT_DOUBLE, &medium_cmed, 0,
-       "initial B_inf (c_med) in every channel, in (0, 1) (0: auto, the per-channel median of the training pixels, "
-       "at most 0.2)",
+       "initial B_inf (c_med) in every channel, in (0, 1) (0: auto, twice the per-channel median of the training "
+       "pixels, at most 0.2)",
        0},
       {"view_dependent", ST_OPT_BOOL, &view_dep, 0, "object colour depends on the view direction (0)", 0},
       {"checkpoint_every", ST_OPT_INT, &ckpt_every, 0, "checkpoint period in iterations (1000)", 0},
