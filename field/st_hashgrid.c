@@ -338,8 +338,9 @@ ST_AVX512_EXACT static inline lvl16 lvl16_init(const st_hashgrid *g, int l) {
 }
 
 /* Corner rows and weights of 16 samples (lanes of m; others read as the
- * point 0), stored at rows[c * HG_BLOCK + 0..15], ws[c * HG_BLOCK + 0..15]: corners_fast lane by
- * lane, the same operations in the same order, so bitwise the same. */
+ * point 0), stored at rows[c * HG_BLOCK + 0..15], ws[c * HG_BLOCK + 0..15]:
+ * corners_fast lane by lane, the same operations in the same order, so
+ * bitwise the same. */
 ST_AVX512_EXACT static inline void corners16(const lvl16 *L, const float *x, const float *y, const float *z,
                                              __mmask16 m, uint32_t *rows, float *ws) {
   ST_NO_FP_CONTRACT_BODY
@@ -379,14 +380,15 @@ ST_AVX512_EXACT static inline void corners16(const lvl16 *L, const float *x, con
       row = _mm512_add_epi32(L->base, _mm512_add_epi32(ax[c & 1], _mm512_add_epi32(ay[(c >> 1) & 1], az[c >> 2])));
     else
       row = _mm512_add_epi32(
-          L->base, _mm512_and_si512(_mm512_xor_si512(ax[c & 1], _mm512_xor_si512(ay[(c >> 1) & 1], az[c >> 2])), L->mask));
+          L->base,
+          _mm512_and_si512(_mm512_xor_si512(ax[c & 1], _mm512_xor_si512(ay[(c >> 1) & 1], az[c >> 2])), L->mask));
     _mm512_storeu_si512((void *)(rows + c * HG_BLOCK), row);
     _mm512_storeu_ps(ws + c * HG_BLOCK, _mm512_mul_ps(_mm512_mul_ps(wx[c & 1], wy[(c >> 1) & 1]), wz[c >> 2]));
   }
 }
 
 /* AVX-512 encoding for F = 2 without gathers: corners16 for 32 samples, the
- * 64 rows prefetched, then the scalar weighted sums in encode_scalar's order
+ * block's corner rows prefetched, then the scalar weighted sums in encode_scalar's order
  * (bitwise equal to it, tested).  The corner arithmetic was the scalar
  * loop's cost where the tables are cached. */
 ST_AVX512_EXACT static void encode_avx512_rows_f2(const st_hashgrid *g, const float *table, const float *x,
@@ -456,7 +458,8 @@ ST_AVX512_EXACT static void backward_avx512_f2(const st_hashgrid *g, int l, cons
       __m512 d0 = _mm512_mul_ps(_mm512_maskz_loadu_ps(m, dp0 + b), lw);
       __m512 d1 = _mm512_mul_ps(_mm512_maskz_loadu_ps(m, dp1 + b), lw);
       /* NEQ unordered: a NaN gradient is "nonzero" as in the scalar test */
-      __mmask16 a = _mm512_mask_cmp_ps_mask(m, d0, zero, _CMP_NEQ_UQ) | _mm512_mask_cmp_ps_mask(m, d1, zero, _CMP_NEQ_UQ);
+      __mmask16 a =
+          _mm512_mask_cmp_ps_mask(m, d0, zero, _CMP_NEQ_UQ) | _mm512_mask_cmp_ps_mask(m, d1, zero, _CMP_NEQ_UQ);
       act |= (uint32_t)a << (16 * h);
       if (!a) continue;
       _mm512_storeu_ps(dd[0] + 16 * h, d0);
@@ -683,7 +686,7 @@ int st_hashgrid_encode_gather(const st_hashgrid *g, const float *table, const fl
     return 1;
   }
 #endif
-  (void)table, (void)x, (void)y, (void)z, (void)n0, (void)n1, (void)enc, (void)ld;
+  (void)g, (void)table, (void)x, (void)y, (void)z, (void)n0, (void)n1, (void)enc, (void)ld;
   return 0;
 }
 

@@ -92,7 +92,7 @@ void st_train_config_default(st_train_config *c) {
   c->progress = 1;
   st_field_config_default(&c->field);
   c->field.medium_sigma_init = 0.0f; /* auto: 1 / st_dataset_scene_depth */
-  c->field.medium_cmed_init = 0.0f;  /* auto: per-channel median of the training pixels, at most 0.2 */
+  c->field.medium_cmed_init = 0.0f;  /* auto: 2 x the pixels' per-channel median, at most 0.2 */
   st_march_config_default(&c->march);
 }
 
@@ -461,14 +461,14 @@ int st_trainer_create(st_trainer **out, const st_dataset *ds, const st_train_con
     double sd = st_dataset_scene_depth(ds);
     fc.medium_sigma_init = (float)fmin(fmax(1.0 / (sd > 0 ? sd : 1.0), 1e-3), 1e3);
   }
-  /* B_inf starts at the per-channel median of the training pixels, at most
-   * 0.2 (the old fixed start).  In dark water 0.2 was 4-20x the water
+  /* B_inf starts at twice the per-channel median of the training pixels, at
+   * most 0.2 (the old fixed start).  In dark water 0.2 was 4-20x the water
    * (reef-b-cycles: median 0.010 0.038 0.046): the object field darkened the
    * open water with walls first and kept them (test 39.2 dB, depth AbsRel
-   * 0.31 at 600 s); started at or below the water it makes the surfaces
-   * opaque and the medium fills the rest (45-46.6 dB, AbsRel 0.09-0.11).
-   * Where 0.2 is already below the typical pixel, the start is unchanged
-   * (docs/training.md, session 11). */
+   * 0.31 at 600 s); started near or below the water it makes the surfaces
+   * opaque and the medium fills the rest (44-46.6 dB, AbsRel 0.09-0.11).
+   * Starts below 0.2 cost ~1 dB on sim-underwater (pixels' median 0.11 0.25
+   * 0.30), so brighter scenes keep 0.2 (docs/training.md, session 11). */
   float cmed[3] = {0};
   const int cmed_auto = !(fc.medium_cmed_init > 0) && t->medium_kind != ST_MEDIUM_NONE;
   if (cmed_auto) {
