@@ -317,6 +317,66 @@ __attribute__((target("avx512f,avx512bw,avx512vl"))) static void encode_avx512_f
 #endif
 #define ST_AVX512_EXACT __attribute__((target("avx512f,avx512bw,avx512vl") ST_NO_FP_CONTRACT_ATTR))
 
+/* The scalar halves shared by the AVX-512 and AVX2 kernels, inlined into
+ * each (contraction off there, so the reference's rounding).  Out of line, at
+ * the baseline ISA, they lost the speed-up (Zen 5: scatter 5.0 -> 1.25 M
+ * points/s, encode 6.0 -> 3.4 M): the compiler's code for these loops inside
+ * the AVX-512/AVX2 functions is part of it.
+ * sum_block_f2: encode one block of nb samples from its stored corners (rows
+ * and weights [8][HG_BLOCK]), prefetching the rows first. */
+__attribute__((always_inline ST_NO_FP_CONTRACT_ATTR)) static inline void sum_block_f2(
+    size_t nb, const uint32_t (*rows)[HG_BLOCK], const float (*ws)[HG_BLOCK], const float *table, float lw, float *e0,
+    float *e1) {
+  ST_NO_FP_CONTRACT_BODY
+  for (size_t k = 0; k < nb; k++)
+    for (int c = 0; c < 8; c++) __builtin_prefetch(table + (size_t)rows[c][k] * 2, 0, 0);
+  for (size_t k = 0; k < nb; k++) {
+    float a0 = 0, a1 = 0;
+    for (int c = 0; c < 8; c++) {
+      const float *t = table + (size_t)rows[c][k] * 2;
+      a0 += ws[c][k] * t[0];
+      a1 += ws[c][k] * t[1];
+    }
+    e0[k] = a0;
+    e1[k] = a1;
+  }
+  if (lw != 1.0f)
+    for (size_t k = 0; k < nb; k++) e0[k] *= lw, e1[k] *= lw;
+}
+
+/* scatter_block_f2: the read-modify-writes of the samples set in act, in
+ * sample order, with flags and the first-touch row list as
+ * st_hashgrid_backward_level does them; returns the new list length. */
+__attribute__((always_inline ST_NO_FP_CONTRACT_ATTR)) static inline size_t scatter_block_f2(
+    uint32_t act, const uint32_t (*rows)[HG_BLOCK], const float (*ws)[HG_BLOCK], const float (*dd)[HG_BLOCK],
+    float *grad, uint8_t *touched, uint32_t *list, size_t cnt) {
+  ST_NO_FP_CONTRACT_BODY
+  for (uint32_t q = act; q; q &= q - 1) {
+    int k = __builtin_ctz(q);
+    for (int c = 0; c < 8; c++) {
+      __builtin_prefetch(grad + (size_t)rows[c][k] * 2, 1, 0);
+      __builtin_prefetch(touched + rows[c][k], 1, 0);
+    }
+  }
+  for (uint32_t q = act; q; q &= q - 1) {
+    int k = __builtin_ctz(q);
+    const float e0 = dd[0][k], e1 = dd[1][k];
+    for (int c = 0; c < 8; c++) {
+      uint32_t r = rows[c][k];
+      float *gr = grad + (size_t)r * 2, w = ws[c][k];
+      gr[0] += w * e0;
+      gr[1] += w * e1;
+      if (!list) {
+        touched[r] = 1;
+      } else if (!touched[r]) {
+        touched[r] = 1;
+        list[cnt++] = r;
+      }
+    }
+  }
+  return cnt;
+}
+
 /* One level's constants for corners16. */
 typedef struct {
   __m512 Nf;
@@ -413,20 +473,7 @@ ST_AVX512_EXACT static void encode_avx512_rows_f2(const st_hashgrid *g, const fl
         __mmask16 m = rem >= 16 ? (__mmask16)0xffff : (__mmask16)((1u << rem) - 1u);
         corners16(&L, x + b0 + h, y + b0 + h, z + b0 + h, m, &rows[0][h], &ws[0][h]);
       }
-      for (size_t k = 0; k < nb; k++)
-        for (int c = 0; c < 8; c++) __builtin_prefetch(table + (size_t)rows[c][k] * 2, 0, 0);
-      for (size_t k = 0; k < nb; k++) {
-        float a0 = 0, a1 = 0;
-        for (int c = 0; c < 8; c++) {
-          const float *t = table + (size_t)rows[c][k] * 2;
-          a0 += ws[c][k] * t[0];
-          a1 += ws[c][k] * t[1];
-        }
-        e0[b0 + k] = a0;
-        e1[b0 + k] = a1;
-      }
-      if (lw != 1.0f)
-        for (size_t k = 0; k < nb; k++) e0[b0 + k] *= lw, e1[b0 + k] *= lw;
+      sum_block_f2(nb, (const uint32_t(*)[HG_BLOCK])rows, (const float(*)[HG_BLOCK])ws, table, lw, e0 + b0, e1 + b0);
     }
   }
 }
@@ -466,29 +513,8 @@ ST_AVX512_EXACT static void backward_avx512_f2(const st_hashgrid *g, int l, cons
       _mm512_storeu_ps(dd[1] + 16 * h, d1);
       corners16(&L, x + b, y + b, z + b, m, &rows[0][16 * h], &ws[0][16 * h]);
     }
-    for (uint32_t q = act; q; q &= q - 1) {
-      int k = __builtin_ctz(q);
-      for (int c = 0; c < 8; c++) {
-        __builtin_prefetch(grad + (size_t)rows[c][k] * 2, 1, 0);
-        __builtin_prefetch(touched + rows[c][k], 1, 0);
-      }
-    }
-    for (uint32_t q = act; q; q &= q - 1) {
-      int k = __builtin_ctz(q);
-      const float e0 = dd[0][k], e1 = dd[1][k];
-      for (int c = 0; c < 8; c++) {
-        uint32_t r = rows[c][k];
-        float *gr = grad + (size_t)r * 2, w = ws[c][k];
-        gr[0] += w * e0;
-        gr[1] += w * e1;
-        if (!list) {
-          touched[r] = 1;
-        } else if (!touched[r]) {
-          touched[r] = 1;
-          list[cnt++] = r;
-        }
-      }
-    }
+    cnt = scatter_block_f2(act, (const uint32_t(*)[HG_BLOCK])rows, (const float(*)[HG_BLOCK])ws,
+                           (const float(*)[HG_BLOCK])dd, grad, touched, list, cnt);
   }
   *count = cnt;
 }
@@ -569,20 +595,7 @@ ST_AVX2_EXACT static void encode_avx2_rows_f2(const st_hashgrid *g, const float 
       size_t nb = n1 - b0 < HG_BLOCK ? n1 - b0 : HG_BLOCK;
       for (size_t h = 0; h < nb; h += 8)
         corners8(g, l, x + b0 + h, y + b0 + h, z + b0 + h, tail_mask8(nb - h), &rows[0][h], &ws[0][h]);
-      for (size_t k = 0; k < nb; k++)
-        for (int c = 0; c < 8; c++) __builtin_prefetch(table + (size_t)rows[c][k] * 2, 0, 0);
-      for (size_t k = 0; k < nb; k++) {
-        float a0 = 0, a1 = 0;
-        for (int c = 0; c < 8; c++) {
-          const float *t = table + (size_t)rows[c][k] * 2;
-          a0 += ws[c][k] * t[0];
-          a1 += ws[c][k] * t[1];
-        }
-        e0[b0 + k] = a0;
-        e1[b0 + k] = a1;
-      }
-      if (lw != 1.0f)
-        for (size_t k = 0; k < nb; k++) e0[b0 + k] *= lw, e1[b0 + k] *= lw;
+      sum_block_f2(nb, (const uint32_t(*)[HG_BLOCK])rows, (const float(*)[HG_BLOCK])ws, table, lw, e0 + b0, e1 + b0);
     }
   }
 }
@@ -614,29 +627,8 @@ ST_AVX2_EXACT static void backward_avx2_f2(const st_hashgrid *g, int l, const fl
       _mm256_storeu_ps(dd[1] + 8 * h, d1);
       corners8(g, l, x + b, y + b, z + b, m, &rows[0][8 * h], &ws[0][8 * h]);
     }
-    for (uint32_t q = act; q; q &= q - 1) {
-      int k = __builtin_ctz(q);
-      for (int c = 0; c < 8; c++) {
-        __builtin_prefetch(grad + (size_t)rows[c][k] * 2, 1, 0);
-        __builtin_prefetch(touched + rows[c][k], 1, 0);
-      }
-    }
-    for (uint32_t q = act; q; q &= q - 1) {
-      int k = __builtin_ctz(q);
-      const float e0 = dd[0][k], e1 = dd[1][k];
-      for (int c = 0; c < 8; c++) {
-        uint32_t r = rows[c][k];
-        float *gr = grad + (size_t)r * 2, w = ws[c][k];
-        gr[0] += w * e0;
-        gr[1] += w * e1;
-        if (!list) {
-          touched[r] = 1;
-        } else if (!touched[r]) {
-          touched[r] = 1;
-          list[cnt++] = r;
-        }
-      }
-    }
+    cnt = scatter_block_f2(act, (const uint32_t(*)[HG_BLOCK])rows, (const float(*)[HG_BLOCK])ws,
+                           (const float(*)[HG_BLOCK])dd, grad, touched, list, cnt);
   }
   *count = cnt;
 }
