@@ -9,6 +9,7 @@
  * marched past a full sample budget (1024 doubled the young field's pre-pass) */
 #define MARCH_CHUNK ((size_t)256)
 
+#include "colmap_ext/st_bounds.h"
 #include "core/st_error.h"
 #include "core/st_fs.h"
 #include "field/st_depth.h"
@@ -216,11 +217,6 @@ static int apply_fixed_medium(st_trainer *t) {
   return st_field_set_medium_constant(t->field, med);
 }
 
-static int cmp_float(const void *a, const void *b) {
-  float x = *(const float *)a, y = *(const float *)b;
-  return (x > y) - (x < y);
-}
-
 /* Twice the per-channel median of ST_CMED_RAYS training pixels, drawn with
  * their own rng stream (the training batches are unchanged), capped at
  * ST_CMED_MAX and clamped below at 0.002 so that the logit stays finite. */
@@ -233,7 +229,7 @@ static int pixel_median_capped(const st_dataset *ds, uint64_t seed, float rgb[3]
   st_ray_batch_init(&b);
   int rc = st_ray_batch_reserve(&b, ST_CMED_RAYS);
   if (!rc) rc = st_dataset_sample_batch(ds, &r, ST_CMED_RAYS, &b);
-  float *v = rc ? NULL : malloc(sizeof(float) * b.n);
+  double *v = rc ? NULL : malloc(sizeof(double) * (b.n ? b.n : 1));
   if (!rc && !v) rc = st_error_set(ST_ERR_NOMEM, "trainer: out of memory");
   for (int c = 0; !rc && c < 3; c++) {
     size_t n = 0;
@@ -241,11 +237,7 @@ static int pixel_median_capped(const st_dataset *ds, uint64_t seed, float rgb[3]
       float x = b.rgb[(size_t)c * b.cap + i];
       if (isfinite(x)) v[n++] = x;
     }
-    float q = 0.2f;
-    if (n) {
-      qsort(v, n, sizeof(float), cmp_float);
-      q = n % 2 ? v[n / 2] : 0.5f * (v[n / 2 - 1] + v[n / 2]);
-    }
+    const float q = n ? (float)st_percentile(v, n, 50.0) : ST_CMED_MAX;
     rgb[c] = fminf(fmaxf(2.0f * q, 0.002f), ST_CMED_MAX);
   }
   free(v);
