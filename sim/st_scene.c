@@ -22,6 +22,7 @@ struct st_scene {
   float *vcol;     /* 3 per vertex, linear, mesh scenes with colours */
   size_t nv, nt, cap_v, cap_t;
   double lo[3], hi[3], median_z;
+  double spot_mean[6]; /* mean coverage of each spot kind (spot_fill) */
 };
 
 /* ---------- hashing and band-limited value noise ---------- */
@@ -84,13 +85,43 @@ static inline double smooth(double a, double b, double x) {
   return t * t * (3 - 2 * t);
 }
 
+/* The spot kinds of the materials: threshold of the noise above which a
+ * spot shows, and its frequency per metre (albedo below). */
+enum { SPOT_PEBBLE, SPOT_SHELL, SPOT_PINK, SPOT_GREEN, SPOT_PIT, SPOT_CORAL, SPOT_KINDS };
+static const double k_spot_th[SPOT_KINDS] = {0.66, 0.72, 0.60, 0.64, 0.68, 0.58};
+#define SPOT_EDGE 0.06
+
+static inline double spot_value(double th, double v) { return smooth(th, th + SPOT_EDGE, v); }
+
+/* Mean coverage of each spot kind: the average of spot_value over the value
+ * noise's distribution.  A pixel integrates the albedo over its footprint,
+ * so a spot pattern finer than the footprint must fade to this mean for a
+ * surface point to keep its average colour at every range: with a fixed
+ * 0.08 (sessions 1-11) the spots' true 12-31% coverage faded to 8% between
+ * 2 and 5 m, the average albedo changed with range, and the fitted medium
+ * coefficients absorbed the change (docs/simulator.md).  Estimated on 2^18
+ * points of a low-discrepancy sequence over 2^18 lattice cells: the
+ * spread of spot_value is below 0.5, so the error is about 1e-3. */
+static void spot_fill(st_scene *s) {
+  const int n = 1 << 18;
+  double sum[SPOT_KINDS] = {0};
+  /* R3 sequence (Roberts): quasi-random fractional positions */
+  const double a1 = 0.8191725133961645, a2 = 0.6710436067037893, a3 = 0.5497004779019703;
+  for (int i = 0; i < n; i++) {
+    double x = 64.0 * fmod(0.5 + a1 * i, 1.0), y = 64.0 * fmod(0.5 + a2 * i, 1.0), z = 64.0 * fmod(0.5 + a3 * i, 1.0);
+    double v = vnoise(x, y, z, 0x5907u);
+    for (int k = 0; k < SPOT_KINDS; k++) sum[k] += spot_value(k_spot_th[k], v);
+  }
+  for (int k = 0; k < SPOT_KINDS; k++) s->spot_mean[k] = sum[k] / n;
+}
+
 /* Blobs where the noise exceeds a threshold; under the footprint limit they
  * fade to their mean coverage so far surfaces average instead of aliasing. */
-static double spots(const double p[3], double f, double th, double w, uint32_t s) {
+static double spots(const st_scene *sc, const double p[3], double f, int kind, double w, uint32_t s) {
   double b = band(1.0 / f, w);
-  double mean = 0.08;
+  double mean = sc->spot_mean[kind];
   if (b <= 0) return mean;
-  double v = smooth(th, th + 0.06, vnoise(p[0] * f, p[1] * f, p[2] * f, s));
+  double v = spot_value(k_spot_th[kind], vnoise(p[0] * f, p[1] * f, p[2] * f, s));
   return b * v + (1 - b) * mean;
 }
 
@@ -101,7 +132,7 @@ static inline void mix3(double c[3], const double t[3], double a) {
 static const double k_palette[6][3] = {{0.85, 0.42, 0.18}, {0.55, 0.28, 0.62}, {0.82, 0.74, 0.28},
                                        {0.88, 0.40, 0.52}, {0.20, 0.62, 0.55}, {0.90, 0.86, 0.78}};
 
-static void albedo(int mat, int pal, const double p[3], double w, uint32_t s, double c[3]) {
+static void albedo(const st_scene *sc, int mat, int pal, const double p[3], double w, uint32_t s, double c[3]) {
   switch (mat) {
   case MAT_SAND: {
     static const double base[3] = {0.62, 0.55, 0.40}, pebble[3] = {0.16, 0.14, 0.12}, shell[3] = {0.92, 0.90, 0.84},
@@ -109,8 +140,8 @@ static void albedo(int mat, int pal, const double p[3], double w, uint32_t s, do
     double n = fbm(p, 1.0, 7, 0.62, w, s + 11);
     for (int k = 0; k < 3; k++) c[k] = base[k] * (1.0 + 0.45 * n);
     mix3(c, algae, 0.6 * smooth(0.58, 0.72, vnoise(p[0] * 0.4, p[1] * 0.4, p[2] * 0.4, s + 13)));
-    mix3(c, pebble, 0.85 * spots(p, 7.0, 0.66, w, s + 17));
-    mix3(c, shell, 0.75 * spots(p, 13.0, 0.72, w, s + 19));
+    mix3(c, pebble, 0.85 * spots(sc, p, 7.0, SPOT_PEBBLE, w, s + 17));
+    mix3(c, shell, 0.75 * spots(sc, p, 13.0, SPOT_SHELL, w, s + 19));
     break;
   }
   case MAT_ROCK: {
@@ -118,9 +149,9 @@ static void albedo(int mat, int pal, const double p[3], double w, uint32_t s, do
                         pit[3] = {0.06, 0.06, 0.06};
     double n = fbm(p, 2.0, 6, 0.6, w, s + 23);
     for (int k = 0; k < 3; k++) c[k] = base[k] * (1.0 + 0.6 * n);
-    mix3(c, pink, 0.85 * spots(p, 5.0, 0.6, w, s + 29));
-    mix3(c, green, 0.75 * spots(p, 9.0, 0.64, w, s + 31));
-    mix3(c, pit, 0.7 * spots(p, 20.0, 0.68, w, s + 37));
+    mix3(c, pink, 0.85 * spots(sc, p, 5.0, SPOT_PINK, w, s + 29));
+    mix3(c, green, 0.75 * spots(sc, p, 9.0, SPOT_GREEN, w, s + 31));
+    mix3(c, pit, 0.7 * spots(sc, p, 20.0, SPOT_PIT, w, s + 37));
     break;
   }
   case MAT_CORAL:
@@ -129,7 +160,7 @@ static void albedo(int mat, int pal, const double p[3], double w, uint32_t s, do
     double n = fbm(p, 4.0, 5, 0.6, w, s + 41);
     for (int k = 0; k < 3; k++) c[k] = base[k] * (1.0 + 0.4 * n);
     double dark[3] = {base[0] * 0.25, base[1] * 0.25, base[2] * 0.25};
-    mix3(c, dark, 0.85 * spots(p, 26.0, 0.58, w, s + 43));
+    mix3(c, dark, 0.85 * spots(sc, p, 26.0, SPOT_CORAL, w, s + 43));
     break;
   }
   }
@@ -295,6 +326,7 @@ int st_scene_create_reef(st_scene **out, uint64_t seed, double y0, double y1) {
     return st_error_set(ST_ERR_ARG, "reef: bad transect extent [%g, %g]", y0, y1);
   st_scene *s = calloc(1, sizeof *s);
   if (!s) return st_error_set(ST_ERR_NOMEM, "scene: out of memory");
+  spot_fill(s);
   s->kind = ST_SCENE_REEF;
   s->seed = (uint32_t)(seed ^ (seed >> 32));
   int rc = ST_OK;
@@ -365,6 +397,7 @@ int st_scene_create_flat(st_scene **out, uint64_t seed) {
   *out = NULL;
   st_scene *s = calloc(1, sizeof *s);
   if (!s) return st_error_set(ST_ERR_NOMEM, "scene: out of memory");
+  spot_fill(s);
   s->kind = ST_SCENE_FLAT;
   s->seed = (uint32_t)(seed ^ (seed >> 32));
   s->lo[0] = s->lo[1] = -1e30, s->hi[0] = s->hi[1] = 1e30;
@@ -387,6 +420,7 @@ int st_scene_create_mesh(st_scene **out, const char *path, uint64_t seed) {
     st_mesh_free(&m);
     return st_error_set(ST_ERR_NOMEM, "scene: out of memory");
   }
+  spot_fill(s);
   s->kind = ST_SCENE_MESH;
   s->seed = (uint32_t)(seed ^ (seed >> 32));
   s->pos = m.positions, m.positions = NULL;
@@ -474,7 +508,7 @@ int st_scene_trace(const st_scene *s, const double org[3], const double dir[3], 
     double cosi = fabs(n[0] * dir[0] + n[1] * dir[1] + n[2] * dir[2]);
     if (cosi < 0.1) cosi = 0.1;
     double w = t * footprint_per_m / cosi;
-    albedo(mat, pal, p, w, s->seed, c);
+    albedo(s, mat, pal, p, w, s->seed, c);
   }
   double sh = shade(n);
   for (int k = 0; k < 3; k++) rgb[k] = (float)(c[k] * sh);

@@ -14,6 +14,7 @@
 #include "mesh/st_meshio.h"
 #include "sim/st_align.h"
 #include "sim/st_bvh.h"
+#include "sim/st_scene.h"
 #include "sim/st_sim.h"
 #include "tests/st_test.h"
 
@@ -221,6 +222,42 @@ ST_TEST(test_flat_depth_closed_form) {
   CHECK_MSG(worst < 2e-6, "worst relative depth error %g", worst);
   CHECK(hits > 0 && misses > 0);
   st_model_free(&m);
+}
+
+/* A pixel integrates the albedo over its footprint, so a surface point keeps
+ * its average colour at every range: the reef's textures seen with a
+ * footprint of 1 m (every spot and noise octave faded to its mean) average
+ * the same colour as with a footprint of 10 um (full detail), over the same
+ * surface points.  Spots fading to a fixed 0.08 instead of their 12-31%
+ * coverage (sessions 1-11) made the far sand ~5% brighter, a change with
+ * range that the medium fit absorbed (docs/simulator.md). */
+ST_TEST(test_texture_mean_independent_of_footprint) {
+  st_scene *sc = NULL;
+  CHECK_OK(st_scene_create_reef(&sc, 3, 0.0, 6.0));
+  if (st_test_failed_now()) return;
+  st_rng r;
+  st_rng_seed(&r, 7, 1);
+  double sum_fine[3] = {0}, sum_coarse[3] = {0};
+  int n = 0;
+  for (int i = 0; i < 60000; i++) {
+    double org[3] = {-3.5 + 7.0 * st_rng_f64(&r), -1.0 + 14.0 * st_rng_f64(&r), 5.0}, dir[3] = {0, 0, -1};
+    double t1 = 0, t2 = 0;
+    float c1[3], c2[3];
+    /* footprint w = range * footprint_per_m (straight down: obliquity ~1) */
+    int h1 = st_scene_trace(sc, org, dir, 1e-5 / 5.0, &t1, c1);
+    int h2 = st_scene_trace(sc, org, dir, 1.0 / 5.0, &t2, c2);
+    CHECK(h1 == h2 && t1 == t2);
+    if (!h1) continue;
+    n++;
+    for (int k = 0; k < 3; k++) sum_fine[k] += c1[k], sum_coarse[k] += c2[k];
+  }
+  CHECK(n > 50000);
+  for (int k = 0; k < 3; k++) {
+    double rel = (sum_coarse[k] - sum_fine[k]) / sum_fine[k];
+    CHECK_MSG(fabs(rel) < 0.01, "channel %d: mean albedo with a 1 m footprint differs by %.2f%% from the fine one", k,
+              100 * rel);
+  }
+  st_scene_free(sc);
 }
 
 /* sparse_gt parses; its points project (through the camera module) to the
