@@ -462,7 +462,8 @@ int st_trainer_create(st_trainer **out, const st_dataset *ds, const st_train_con
    * Starts below 0.2 cost ~1 dB on sim-underwater (pixels' median 0.11 0.25
    * 0.30), so brighter scenes keep 0.2 (docs/training.md, session 11). */
   float cmed[3] = {0};
-  const int cmed_auto = !(fc.medium_cmed_init > 0) && t->medium_kind != ST_MEDIUM_NONE;
+  /* (a held medium replaces the head's start: no pixels to draw) */
+  const int cmed_auto = !(fc.medium_cmed_init > 0) && t->medium_kind != ST_MEDIUM_NONE && !cfg->medium_fixed;
   if (cmed_auto) {
     if ((rc = pixel_median_capped(ds, cfg->seed, cmed))) goto fail;
     fc.medium_cmed_init = (cmed[0] + cmed[1] + cmed[2]) / 3.0f;
@@ -472,6 +473,21 @@ int st_trainer_create(st_trainer **out, const st_dataset *ds, const st_train_con
   if ((rc = st_field_create(&t->field, &fc))) goto fail;
   if (cmed_auto && (rc = st_field_set_medium_color(t->field, cmed))) goto fail;
   if ((rc = apply_fixed_medium(t))) goto fail;
+  if (cfg->progress && t->medium_kind != ST_MEDIUM_NONE) {
+    /* the start moves the fitted water (docs/training.md, session 12): say where it is */
+    const double sc = st_dataset_get_norm(ds)->scale;
+    double m[ST_MED_NCH];
+    for (int c = 0; c < ST_MED_NCH; c++)
+      m[c] = cfg->medium_fixed ? cfg->medium_const[c]
+             : c >= ST_MED_BS_R                     ? fc.medium_sigma_init * sc
+             : cmed_auto                            ? cmed[c]
+                                                    : fc.medium_cmed_init;
+    fprintf(stderr,
+            "seathru train: medium %s beta_D %.3g %.3g %.3g, beta_B %.3g %.3g %.3g, B_inf %.3g %.3g %.3g (1/COLMAP "
+            "unit)\n",
+            cfg->medium_fixed ? "held at" : "starts at", m[ST_MED_ATTN_R], m[ST_MED_ATTN_G], m[ST_MED_ATTN_B],
+            m[ST_MED_BS_R], m[ST_MED_BS_G], m[ST_MED_BS_B], m[ST_MED_CMED_R], m[ST_MED_CMED_G], m[ST_MED_CMED_B]);
+  }
   if ((rc = st_field_ws_create(&t->ws, t->field, (size_t)t->cfg.sample_budget, B))) goto fail;
   if ((rc = st_occ_create(&t->occ, st_train_occ_resolution(cfg)))) goto fail;
   st_occ_set_min_step(t->occ, cfg->march.dt_min);

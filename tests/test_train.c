@@ -611,7 +611,8 @@ ST_TEST(train_cli_outputs_and_bad_input) {
 }
 
 /* `train --medium_path`: the water is held at the given coefficients (COLMAP
- * units, the frame of the model: here sparse_gt's metres), so M/medium.json
+ * units, the frame of the model: here sparse_gt's metres; the start line on
+ * stderr says so), so M/medium.json
  * and every later render carry exactly them, while the object field trains;
  * a kind other than 6 or a missing file is refused before anything is
  * written. */
@@ -623,9 +624,12 @@ ST_TEST(train_cli_fixed_medium) {
   char p[8400], gt[8400];
   snprintf(gt, sizeof gt, "%s/gt/medium.json", w);
   int rc = st_test_system("%s train --workspace_path %s --input_path %s/sparse_gt/0 --linear_image_path %s/linear "
-                          "--output_path %s/m --medium_path %s --log_every 4 %s >/dev/null",
-                          cli, w, w, w, dir, gt, small);
+                          "--output_path %s/m --medium_path %s --log_every 4 %s --quiet 0 >/dev/null 2>%s/e0",
+                          cli, w, w, w, dir, gt, small, dir);
   CHECK(rc == 0);
+  /* the start line names the held water, in the model's units */
+  CHECK(st_test_system("grep -q 'medium held at beta_D 0.4 0.2 0.12, beta_B 0.3 0.16 0.1, B_inf 0.05 0.18 0.3' "
+                       "%s/e0", dir) == 0);
   double want[ST_MED_NCH], got[ST_MED_NCH];
   int kind = -1;
   CHECK_OK(st_medium_json_read(gt, want, NULL));
