@@ -1022,6 +1022,9 @@ int st_export_points_from_views(const st_export_source *s, const st_points_expor
     nrm = nn;
     if ((rc = st_dense_normals_from_depth(ev->cam, ev->depth, nrm))) break;
     size_t npx = (size_t)w * h;
+    double C[3]; /* camera centre -R^T t, for the range cut */
+    for (int k = 0; k < 3; k++) C[k] = -(R[k] * t[0] + R[3 + k] * t[1] + R[6 + k] * t[2]);
+    const double r2max = c->max_range > 0 ? c->max_range * c->max_range : INFINITY;
     for (int y = 0; y < h; y += stride)
       for (int x = 0; x < w; x += stride) {
         size_t q = (size_t)y * w + x;
@@ -1030,6 +1033,8 @@ int st_export_points_from_views(const st_export_source *s, const st_points_expor
         if (!(d > 0) || !(op >= c->min_opacity)) continue;
         double xw[3], nw[3];
         if (!backproject(ev->cam, R, t, x, y, d, xw)) continue;
+        const double ex = xw[0] - C[0], ey = xw[1] - C[1], ez = xw[2] - C[2];
+        if (ex * ex + ey * ey + ez * ez > r2max) continue;
         double nc[3] = {nrm[q], nrm[npx + q], nrm[2 * npx + q]};
         /* n_w = R^T n_c */
         for (int k = 0; k < 3; k++) {

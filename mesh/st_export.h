@@ -181,6 +181,7 @@ typedef struct {
   int min_views;       /* 2: voxels seen by fewer distinct views are floaters */
   float min_opacity;   /* 0.5: pixels less opaque carry no point */
   int stride;          /* 1: every pixel; k: every k-th row and column */
+  double max_range;    /* COLMAP units; > 0: surfaces farther from the view's camera give no point (0: off) */
   int progress;
 } st_points_export_config;
 

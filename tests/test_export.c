@@ -655,6 +655,27 @@ ST_TEST(transform_read_and_apply) {
   CHECK(nz * nrm[2] > 0);
 }
 
+static int cmp_double(const void *a, const void *b) {
+  double x = *(const double *)a, y = *(const double *)b;
+  return (x > y) - (x < y);
+}
+
+/* distance from p to the nearest training camera centre (-R^T t) */
+static double nearest_camera(const double p[3]) {
+  double best = INFINITY;
+  for (size_t v = 0; v < F.src.num_views; v++) {
+    const st_image_rec *im = F.src.views[v].im;
+    double R[9], e2 = 0;
+    st_quat_to_rotmat(im->qvec, R);
+    for (int k = 0; k < 3; k++) {
+      double Ck = -(R[k] * im->tvec[0] + R[3 + k] * im->tvec[1] + R[6 + k] * im->tvec[2]);
+      e2 += (p[k] - Ck) * (p[k] - Ck);
+    }
+    best = fmin(best, sqrt(e2));
+  }
+  return best;
+}
+
 ST_TEST(points_from_views) {
   if (!setup()) {
     CHECK_MSG(0, "fixture: %s", st_error_message());
@@ -689,6 +710,25 @@ ST_TEST(points_from_views) {
   c.min_views = 1;
   CHECK_OK(st_export_points_from_views(&F.src, &c, &pc1));
   CHECK(pc1.n > pc.n);
+  /* --max_range: a point survives only through a view whose camera is within
+   * the range of it (the voxel's mean within a voxel diagonal of the cut) */
+  double *near = malloc(sizeof(double) * (pc1.n ? pc1.n : 1));
+  for (size_t i = 0; near && i < pc1.n; i++) near[i] = nearest_camera(pc1.xyz + 3 * i);
+  if (near) {
+    qsort(near, pc1.n, sizeof(double), cmp_double);
+    st_point_cloud pcr;
+    c.max_range = near[pc1.n / 2];
+    CHECK_OK(st_export_points_from_views(&F.src, &c, &pcr));
+    size_t beyond = 0;
+    for (size_t i = 0; i < pcr.n; i++) beyond += nearest_camera(pcr.xyz + 3 * i) > c.max_range + sqrt(3.0) * vox;
+    printf("  --max_range %.3f (median nearest-camera range): %zu of %zu points kept, %zu beyond\n", c.max_range, pcr.n,
+           pc1.n, beyond);
+    CHECK(beyond == 0);
+    CHECK(pcr.n > pc1.n / 4 && pcr.n < pc1.n);
+    st_point_cloud_free(&pcr);
+    c.max_range = 0;
+  }
+  free(near);
   st_point_cloud_free(&pc1);
 
   /* transform + offset, PLY (binary, ASCII) and LAS agree */

@@ -5,6 +5,7 @@
 #include "field/st_render.h"
 #include "mesh/st_export.h"
 
+#include <math.h>
 #include <omp.h>
 #include <stdio.h>
 #include <stdlib.h>
@@ -25,7 +26,7 @@ int st_cmd_export_points(int argc, char **argv) {
   const char *source = "views";
   double view_scale = 1;
   int64_t resolution = 256, num_threads = 0, max_views = 0, min_views = 2, stride = 1;
-  double voxel = 0, min_opacity = 0.5, offset[3] = {0, 0, 0};
+  double voxel = 0, min_opacity = 0.5, offset[3] = {0, 0, 0}, max_range = 0;
   int with_medium = 0, binary = 1, quiet = 0;
   double min_contrast = ST_MIN_WATER_CONTRAST_DEFAULT;
   st_option opts[] = {
@@ -38,6 +39,8 @@ int st_cmd_export_points(int argc, char **argv) {
       {"voxel_size", ST_OPT_DOUBLE, &voxel, 0, "merge grid, COLMAP units (default 1/512 of the normalised box)", 0},
       {"min_views", ST_OPT_INT, &min_views, 0, "drop voxels seen by fewer distinct views (2)", 0},
       {"min_opacity", ST_OPT_DOUBLE, &min_opacity, 0, "pixels less opaque give no point (0.5)", 0},
+      {"max_range", ST_OPT_DOUBLE, &max_range, 0,
+       "surfaces farther than this from the view's camera (COLMAP units) give no point (0 = off)", 0},
       {"stride", ST_OPT_INT, &stride, 0, "use every k-th pixel row and column (1)", 0},
       {"resolution", ST_OPT_INT, &resolution, 0, "--source surface: grid points along the longest axis (256)", 0},
       {"transform", ST_OPT_STRING, &transform_path, 0,
@@ -67,8 +70,9 @@ int st_cmd_export_points(int argc, char **argv) {
     return st_cli_fail(cmd) + 1;
   }
   if (min_views < 1 || stride < 1 || voxel < 0 || max_views < 0 || num_threads < 0 || resolution < 8 ||
-      resolution > 2048) {
-    st_error_set(ST_ERR_ARG, "--min_views, --stride >= 1; --voxel_size, --max_views >= 0; --resolution in [8,2048]");
+      resolution > 2048 || !(max_range >= 0) || !isfinite(max_range)) {
+    st_error_set(ST_ERR_ARG, "--min_views, --stride >= 1; --voxel_size, --max_views, --max_range >= 0 (finite); "
+                             "--resolution in [8,2048]");
     return st_cli_fail(cmd) + 1;
   }
   if (num_threads > 0) omp_set_num_threads((int)num_threads);
@@ -100,6 +104,7 @@ int st_cmd_export_points(int argc, char **argv) {
     pcfg.voxel_size = voxel;
     pcfg.min_views = (int)min_views;
     pcfg.min_opacity = (float)min_opacity;
+    pcfg.max_range = max_range;
     pcfg.stride = (int)stride;
     pcfg.progress = !quiet;
     if ((rc = st_export_points_from_views(src, &pcfg, &pc))) goto fail;
