@@ -11,6 +11,10 @@
 
 enum { MAT_SAND = 0, MAT_ROCK = 1, MAT_CORAL = 2, MAT_VCOLOR = 3 };
 
+/* The spot kinds of the materials (albedo below): each shows where a value
+ * noise exceeds its threshold (k_spot_th). */
+enum { SPOT_PEBBLE, SPOT_SHELL, SPOT_PINK, SPOT_GREEN, SPOT_PIT, SPOT_CORAL, SPOT_KINDS };
+
 struct st_scene {
   st_scene_kind kind;
   uint32_t seed;
@@ -22,7 +26,7 @@ struct st_scene {
   float *vcol;     /* 3 per vertex, linear, mesh scenes with colours */
   size_t nv, nt, cap_v, cap_t;
   double lo[3], hi[3], median_z;
-  double spot_mean[6]; /* mean coverage of each spot kind (spot_fill) */
+  double spot_mean[SPOT_KINDS]; /* mean coverage of each spot kind (spot_fill) */
 };
 
 /* ---------- hashing and band-limited value noise ---------- */
@@ -85,9 +89,7 @@ static inline double smooth(double a, double b, double x) {
   return t * t * (3 - 2 * t);
 }
 
-/* The spot kinds of the materials: threshold of the noise above which a
- * spot shows, and its frequency per metre (albedo below). */
-enum { SPOT_PEBBLE, SPOT_SHELL, SPOT_PINK, SPOT_GREEN, SPOT_PIT, SPOT_CORAL, SPOT_KINDS };
+/* thresholds per spot kind; a spot's edge is SPOT_EDGE of noise wide */
 static const double k_spot_th[SPOT_KINDS] = {0.66, 0.72, 0.60, 0.64, 0.68, 0.58};
 #define SPOT_EDGE 0.06
 
@@ -98,8 +100,9 @@ static inline double spot_value(double th, double v) { return smooth(th, th + SP
  * so a spot pattern finer than the footprint must fade to this mean for a
  * surface point to keep its average colour at every range: with a fixed
  * 0.08 (sessions 1-11) the spots' true 12-31% coverage faded to 8% between
- * 2 and 5 m, the average albedo changed with range, and the fitted medium
- * coefficients absorbed the change (docs/simulator.md).  Estimated on 2^18
+ * 2 and 5 m and the average albedo changed with range, which a medium fit
+ * can read as attenuation (docs/simulator.md; it was not what biases the
+ * fitted coefficients, docs/training.md).  Estimated on 2^18
  * points of a low-discrepancy sequence over 2^18 lattice cells: the
  * spread of spot_value is below 0.5, so the error is about 1e-3. */
 static void spot_fill(st_scene *s) {

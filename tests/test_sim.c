@@ -230,7 +230,7 @@ ST_TEST(test_flat_depth_closed_form) {
  * the same colour as with a footprint of 10 um (full detail), over the same
  * surface points.  Spots fading to a fixed 0.08 instead of their 12-31%
  * coverage (sessions 1-11) made the far sand ~5% brighter, a change with
- * range that the medium fit absorbed (docs/simulator.md). */
+ * range that a medium fit can read as attenuation (docs/simulator.md). */
 ST_TEST(test_texture_mean_independent_of_footprint) {
   st_scene *sc = NULL;
   CHECK_OK(st_scene_create_reef(&sc, 3, 0.0, 6.0));
