@@ -1022,8 +1022,8 @@ int st_export_points_from_views(const st_export_source *s, const st_points_expor
     nrm = nn;
     if ((rc = st_dense_normals_from_depth(ev->cam, ev->depth, nrm))) break;
     size_t npx = (size_t)w * h;
-    double C[3]; /* camera centre -R^T t, for the range cut */
-    for (int k = 0; k < 3; k++) C[k] = -(R[k] * t[0] + R[3 + k] * t[1] + R[6 + k] * t[2]);
+    double C[3]; /* for the range cut */
+    st_image_center(ev->im, C);
     const double r2max = c->max_range > 0 ? c->max_range * c->max_range : INFINITY;
     for (int y = 0; y < h; y += stride)
       for (int x = 0; x < w; x += stride) {

@@ -660,18 +660,13 @@ static int cmp_double(const void *a, const void *b) {
   return (x > y) - (x < y);
 }
 
-/* distance from p to the nearest training camera centre (-R^T t) */
+/* distance from p to the nearest training camera centre */
 static double nearest_camera(const double p[3]) {
   double best = INFINITY;
   for (size_t v = 0; v < F.src.num_views; v++) {
-    const st_image_rec *im = F.src.views[v].im;
-    double R[9], e2 = 0;
-    st_quat_to_rotmat(im->qvec, R);
-    for (int k = 0; k < 3; k++) {
-      double Ck = -(R[k] * im->tvec[0] + R[3 + k] * im->tvec[1] + R[6 + k] * im->tvec[2]);
-      e2 += (p[k] - Ck) * (p[k] - Ck);
-    }
-    best = fmin(best, sqrt(e2));
+    double C[3];
+    st_image_center(F.src.views[v].im, C);
+    best = fmin(best, sqrt((p[0] - C[0]) * (p[0] - C[0]) + (p[1] - C[1]) * (p[1] - C[1]) + (p[2] - C[2]) * (p[2] - C[2])));
   }
   return best;
 }
