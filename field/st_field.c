@@ -118,6 +118,13 @@ static void init_layer(st_field *f, const st_layer_desc *d, st_rng *r, int relu,
   memset(f->p[d->group] + d->b, 0, sizeof(float) * d->O);
 }
 
+/* The medium head's inverse activations, for biases that make it output a
+ * given c_med (sigmoid) or sigma (softplus): logit(v), and softplus^-1(v) =
+ * log(expm1(v)), written v + log(-expm1(-v)) for large v so that expm1
+ * cannot overflow. */
+static float inv_sigmoid(double v) { return (float)log(v / (1.0 - v)); }
+static float inv_softplus(double v) { return (float)(v > 20 ? v + log(-expm1(-v)) : log(expm1(v))); }
+
 int st_field_create(st_field **out, const st_field_config *cfg) {
   *out = NULL;
   int rc = check_config(cfg);
@@ -183,14 +190,10 @@ int st_field_create(st_field **out, const st_field_config *cfg) {
   st_rng_seed(&r, cfg->seed, 4);
   init_layer(f, &f->med_hidden, &r, 0, 1.0f);
   init_layer(f, &f->med_head, &r, 0, ST_MED_HEAD_SCALE);
-  /* inverse activations: logit(c) and softplus^-1(s) = log(expm1(s)) */
   float *bh = f->p[3] + f->med_head.b;
-  double cm = cfg->medium_cmed_init, s = cfg->medium_sigma_init;
   for (int c = 0; c < 3; c++) {
-    bh[ST_MED_CMED_R + c] = (float)log(cm / (1.0 - cm));
-    float sb = (float)(s > 30 ? s : log(expm1(s)));
-    bh[ST_MED_BS_R + c] = sb;
-    bh[ST_MED_ATTN_R + c] = sb;
+    bh[ST_MED_CMED_R + c] = inv_sigmoid(cfg->medium_cmed_init);
+    bh[ST_MED_BS_R + c] = bh[ST_MED_ATTN_R + c] = inv_softplus(cfg->medium_sigma_init);
   }
   *out = f;
   return ST_OK;
@@ -242,11 +245,7 @@ int st_field_set_medium_constant(st_field *f, const float med[ST_MED_NCH]) {
   }
   float *W1 = f->p[3] + f->med_head.w, *b1 = f->p[3] + f->med_head.b;
   memset(W1, 0, (size_t)f->med_head.O * f->med_head.I * sizeof *W1);
-  for (int c = 0; c < ST_MED_NCH; c++) {
-    double v = med[c];
-    /* sigmoid^-1 for B_inf; softplus^-1(v) = log(expm1(v)), = v + log(-expm1(-v)) for large v */
-    b1[c] = (float)(c < ST_MED_BS_R ? log(v / (1.0 - v)) : v > 20 ? v + log(-expm1(-v)) : log(expm1(v)));
-  }
+  for (int c = 0; c < ST_MED_NCH; c++) b1[c] = c < ST_MED_BS_R ? inv_sigmoid(med[c]) : inv_softplus(med[c]);
   return ST_OK;
 }
 
@@ -255,7 +254,7 @@ int st_field_set_medium_color(st_field *f, const float rgb[3]) {
     if (!(rgb[c] > 0 && rgb[c] < 1))
       return st_error_set(ST_ERR_RANGE, "field: medium colour channel %d = %g outside (0, 1)", c, (double)rgb[c]);
   float *b1 = f->p[3] + f->med_head.b;
-  for (int c = 0; c < 3; c++) b1[ST_MED_CMED_R + c] = (float)log(rgb[c] / (1.0 - rgb[c]));
+  for (int c = 0; c < 3; c++) b1[ST_MED_CMED_R + c] = inv_sigmoid(rgb[c]);
   return ST_OK;
 }
 
