@@ -461,29 +461,17 @@ static void backward_ray(const gin *in, const double *d_rgb_d, const float *d_rg
   *prior_sum = psum;
 }
 
-static int backward_gen(const gin *in, const double *d_rgb_d, const float *d_rgb_f, const st_render_prior *prior,
-                        const ggrad *gr, double *prior_loss, const char *fn) {
-  if (prior_loss) *prior_loss = 0.0;
-  double prior_weight = prior ? prior->sample_weight : 0.0, end_weight = prior ? prior->end_weight : 0.0;
-  if (isnan(prior_weight) || isnan(end_weight)) return st_error_set(ST_ERR_ARG, "%s: a prior weight is NaN", fn);
-  int rc = validate_all(in, fn);
-  if (rc) return rc;
+/* Runs f over every ray in parallel, each thread with scratch for 3 n_max + 1
+ * doubles (n_max the most samples of a ray); per-ray values go to out[nrays]
+ * (may be NULL), which the callers reduce in ray order, so the sums do not
+ * depend on the thread count. */
+typedef double (*ray_fn)(const gin *in, size_t r, double *scratch, const void *ctx);
+static int for_rays_scratch(const gin *in, ray_fn f, const void *ctx, double *out, const char *fn) {
   size_t nr = in->nrays;
-  if (nr == 0) return ST_OK;
-  int64_t nmax = 0, ntot = in->ray_start[nr] - in->ray_start[0];
+  int64_t nmax = 0;
   for (size_t r = 0; r < nr; r++) {
     int64_t n = in->ray_start[r + 1] - in->ray_start[r];
     if (n > nmax) nmax = n;
-  }
-  int prior_on = prior_weight != 0.0 && ntot > 0;
-  double pscale = prior_on ? prior_weight / (double)ntot : 0.0;
-  double escale = end_weight / (double)nr;
-  /* per-ray prior sums, reduced afterwards in ray order: independent of the
-   * thread count */
-  double *psum = NULL;
-  if (prior_on || escale != 0.0) {
-    psum = malloc(nr * sizeof *psum);
-    if (!psum) return st_error_set(ST_ERR_NOMEM, "%s: %zu rays", fn, nr);
   }
   int nomem = 0;
 #pragma omp parallel if (nr > 256)
@@ -495,23 +483,56 @@ static int backward_gen(const gin *in, const double *d_rgb_d, const float *d_rgb
     }
 #pragma omp for schedule(dynamic, 64)
     for (size_t r = 0; r < nr; r++) {
-      double ps = 0.0;
-      if (scratch) backward_ray(in, d_rgb_d, d_rgb_f, pscale, prior_on, escale, gr, scratch, r, &ps);
-      if (psum) psum[r] = ps;
+      double v = scratch ? f(in, r, scratch, ctx) : 0.0;
+      if (out) out[r] = v;
     }
     free(scratch);
   }
-  if (nomem) {
-    free(psum);
-    return st_error_set(ST_ERR_NOMEM, "%s: scratch for %lld samples per ray", fn, (long long)nmax);
+  if (nomem) return st_error_set(ST_ERR_NOMEM, "%s: scratch for %lld samples per ray", fn, (long long)nmax);
+  return ST_OK;
+}
+
+typedef struct {
+  const double *d_rgb_d;
+  const float *d_rgb_f;
+  double pscale, escale;
+  int prior_on;
+  const ggrad *gr;
+} backward_ctx;
+
+static double backward_ray_fn(const gin *in, size_t r, double *scratch, const void *ctx) {
+  const backward_ctx *c = ctx;
+  double ps = 0.0;
+  backward_ray(in, c->d_rgb_d, c->d_rgb_f, c->pscale, c->prior_on, c->escale, c->gr, scratch, r, &ps);
+  return ps;
+}
+
+static int backward_gen(const gin *in, const double *d_rgb_d, const float *d_rgb_f, const st_render_prior *prior,
+                        const ggrad *gr, double *prior_loss, const char *fn) {
+  if (prior_loss) *prior_loss = 0.0;
+  double prior_weight = prior ? prior->sample_weight : 0.0, end_weight = prior ? prior->end_weight : 0.0;
+  if (isnan(prior_weight) || isnan(end_weight)) return st_error_set(ST_ERR_ARG, "%s: a prior weight is NaN", fn);
+  int rc = validate_all(in, fn);
+  if (rc) return rc;
+  size_t nr = in->nrays;
+  if (nr == 0) return ST_OK;
+  int64_t ntot = in->ray_start[nr] - in->ray_start[0];
+  backward_ctx c = {d_rgb_d, d_rgb_f, 0.0, end_weight / (double)nr, prior_weight != 0.0 && ntot > 0, gr};
+  c.pscale = c.prior_on ? prior_weight / (double)ntot : 0.0;
+  /* per-ray prior sums */
+  double *psum = NULL;
+  if (c.prior_on || c.escale != 0.0) {
+    psum = malloc(nr * sizeof *psum);
+    if (!psum) return st_error_set(ST_ERR_NOMEM, "%s: %zu rays", fn, nr);
   }
-  if (psum) {
+  rc = for_rays_scratch(in, backward_ray_fn, &c, psum, fn);
+  if (!rc && psum) {
     double total = 0.0;
     for (size_t r = 0; r < nr; r++) total += psum[r];
-    free(psum);
     if (prior_loss) *prior_loss = total;
   }
-  return ST_OK;
+  free(psum);
+  return rc;
 }
 
 int st_render_backward_ex(const st_render_input *in, const float *d_rgb, const st_render_prior *prior,
@@ -601,4 +622,96 @@ int st_render_water_loss_d(const st_render_input_d *in, const double *target, do
   if (!in || !target) return st_error_set(ST_ERR_ARG, "st_render_water_loss_d: NULL argument");
   gin g = GIN(1, in, 0.0);
   return water_gen(&g, target, weight, kappa, d_med, loss, "st_render_water_loss_d");
+}
+
+/* ------------------------------------------------------------------ */
+/* the distortion loss (st_render.h)                                   */
+
+/* Ray distance t (normalised units) -> the loss's coordinate: linear inside
+ * the unit box's radius, 2 - 1/t beyond (mip-NeRF 360's spacing for an
+ * unbounded scene), so the far samples of the contracted shell, whose
+ * intervals grow without bound in t, stay within [0, 2). */
+static inline double dist_u(double t) { return t <= 1.0 ? t : 2.0 - 1.0 / t; }
+
+/* One ray: L = sum_ij w_i w_j |m_i - m_j| + 1/3 sum_i w_i^2 du_i with prefix
+ * sums (samples are ordered, so the double sum is
+ * 2 sum_i w_i (m_i W_<i - S_<i)); dL/dw_k the same way, then through
+ * w_i = T_i (1 - e^{-tau_i}):  dL/dsigma_k = delta_k (g_k T_k e^{-tau_k} -
+ * sum_{i>k} g_i w_i).  scratch holds 3 n doubles. */
+static double distortion_ray(const gin *in, size_t r, void *d_sigma, double scale, double *scratch) {
+  int dbl = in->dbl;
+  int64_t a = in->ray_start[r], b = in->ray_start[r + 1], n = b - a;
+  if (n <= 0) return 0.0;
+  double *w = scratch, *te = scratch + n, *g = scratch + 2 * n;
+  double logT = 0.0, W = 0.0, S = 0.0, L = 0.0;
+  for (int64_t k = 0; k < n; k++) {
+    double t0 = ld(in->t0, a + k, dbl), t1 = ld(in->t1, a + k, dbl);
+    double tau = tau_of(ld(in->sigma, a + k, dbl), t1 - t0);
+    double T = exp(logT), e = exp(-tau);
+    te[k] = T * e;
+    w[k] = T * -expm1(-tau);
+    logT -= tau;
+    double u0 = dist_u(t0), u1 = dist_u(t1), m = 0.5 * (u0 + u1), du = u1 - u0;
+    L += 2.0 * w[k] * (m * W - S) + w[k] * w[k] * du / 3.0;
+    g[k] = m * W - S; /* the part from the samples before k */
+    W += w[k], S += w[k] * m;
+  }
+  if (!d_sigma) return L;
+  /* after k: sum_{j>k} w_j (m_j - m_k) = (S - S_<=k) - m_k (W - W_<=k) */
+  double Wle = 0.0, Sle = 0.0;
+  for (int64_t k = 0; k < n; k++) {
+    double t0 = ld(in->t0, a + k, dbl), t1 = ld(in->t1, a + k, dbl);
+    double u0 = dist_u(t0), u1 = dist_u(t1), m = 0.5 * (u0 + u1), du = u1 - u0;
+    Wle += w[k], Sle += w[k] * m;
+    g[k] = 2.0 * (g[k] + (S - Sle) - m * (W - Wle)) + 2.0 / 3.0 * w[k] * du;
+  }
+  double suffix = 0.0; /* sum_{i>k} g_i w_i */
+  for (int64_t k = n - 1; k >= 0; k--) {
+    double delta = ld(in->t1, a + k, dbl) - ld(in->t0, a + k, dbl);
+    /* also right at sigma = 0 (one-sided: sigma >= 0) and sigma = inf (te = 0, no weight after k) */
+    double dk = delta > 0.0 ? delta * (g[k] * te[k] - suffix) : 0.0;
+    st(d_sigma, a + k, ld(d_sigma, a + k, dbl) + scale * dk, dbl);
+    suffix += g[k] * w[k];
+  }
+  return L;
+}
+
+typedef struct {
+  void *d_sigma;
+  double scale;
+} distortion_ctx;
+
+static double distortion_ray_fn(const gin *in, size_t r, double *scratch, const void *ctx) {
+  const distortion_ctx *c = ctx;
+  return distortion_ray(in, r, c->d_sigma, c->scale, scratch);
+}
+
+static int distortion_gen(const gin *in, double weight, void *d_sigma, double *loss, const char *fn) {
+  if (loss) *loss = 0.0;
+  int rc = validate_all(in, fn);
+  if (rc) return rc;
+  if (!(weight >= 0) || !isfinite(weight)) return st_error_set(ST_ERR_ARG, "%s: weight %g", fn, weight);
+  size_t nr = in->nrays;
+  if (!(weight > 0) || !nr) return ST_OK;
+  distortion_ctx c = {d_sigma, weight / (double)nr};
+  double *lray = malloc(nr * sizeof *lray);
+  if (!lray) return st_error_set(ST_ERR_NOMEM, "%s: %zu rays", fn, nr);
+  rc = for_rays_scratch(in, distortion_ray_fn, &c, lray, fn);
+  double sum = 0.0;
+  for (size_t r = 0; r < nr && !rc; r++) sum += lray[r];
+  free(lray);
+  if (!rc && loss) *loss = c.scale * sum;
+  return rc;
+}
+
+int st_render_distortion_loss(const st_render_input *in, double weight, float *d_sigma, double *loss) {
+  if (!in) return st_error_set(ST_ERR_ARG, "st_render_distortion_loss: NULL argument");
+  gin g = GIN(0, in, 0.0);
+  return distortion_gen(&g, weight, d_sigma, loss, "st_render_distortion_loss");
+}
+
+int st_render_distortion_loss_d(const st_render_input_d *in, double weight, double *d_sigma, double *loss) {
+  if (!in) return st_error_set(ST_ERR_ARG, "st_render_distortion_loss_d: NULL argument");
+  gin g = GIN(1, in, 0.0);
+  return distortion_gen(&g, weight, d_sigma, loss, "st_render_distortion_loss_d");
 }

@@ -117,6 +117,19 @@ int st_render_backward_ex(const st_render_input *in, const float *d_rgb, const s
 int st_render_water_loss(const st_render_input *in, const float *target, double weight, double kappa, float *d_med,
                          double *loss);
 
+/* The distortion loss of mip-NeRF 360 (Barron et al. 2022, eq. 15) on the
+ * object weights w_i = T_i (1 - e^{-sigma_i delta_i}) (the clean image's;
+ * the medium is closed-form and has no samples to spread):
+ *   L = weight / nrays * sum_rays [ sum_ij w_i w_j |m_i - m_j| + 1/3 sum_i w_i^2 du_i ],
+ * with the sample intervals mapped by u(t) = t (t <= 1), 2 - 1/t (t > 1) of
+ * the normalised ray distance (m_i the interval's midpoint in u, du_i its
+ * length), so the contracted shell's long far intervals count as their share
+ * of [0, 2), not their length.  It pulls each ray's weight into one compact
+ * interval: floaters and semi-transparent fog in front of a surface cost.
+ * d_sigma [nsamples] is ADDED to (may be NULL: loss only); O(n) per ray by
+ * prefix sums; weight 0 returns loss 0 and touches nothing. */
+int st_render_distortion_loss(const st_render_input *in, double weight, float *d_sigma, double *loss);
+
 /* Transmittance prior value and derivative for one T (exposed for tests). */
 double st_prior_value(double T, double *dP_dT);
 
@@ -152,6 +165,7 @@ int st_render_forward_d(const st_render_input_d *in, st_render_output_d *out);
 int st_render_forward_ex_d(const st_render_input_d *in, st_render_output_d *out, double water_min_contrast);
 int st_render_water_loss_d(const st_render_input_d *in, const double *target, double weight, double kappa,
                            double *d_med, double *loss);
+int st_render_distortion_loss_d(const st_render_input_d *in, double weight, double *d_sigma, double *loss);
 int st_render_backward_d(const st_render_input_d *in, const double *d_rgb, double prior_weight, st_render_grads_d *grads,
                          double *prior_loss);
 int st_render_backward_ex_d(const st_render_input_d *in, const double *d_rgb, const st_render_prior *prior,

@@ -621,6 +621,98 @@ ST_TEST(water_loss_gradcheck) {
   for (int i = 0; i < 9; i++) CHECK(dm[i] == 0);
 }
 
+/* The distortion loss literally: product-form T, the O(n^2) double sum. */
+static double ref_distortion(const batch *b, double weight) {
+  double sum = 0.0;
+  for (size_t r = 0; r < b->nrays; r++) {
+    double w[MAXS], m[MAXS], du[MAXS], T = 1.0;
+    int64_t a = b->rs[r], n = b->rs[r + 1] - a;
+    for (int64_t i = 0; i < n; i++) {
+      double alpha = 1.0 - exp(-b->sigma[a + i] * (b->t1[a + i] - b->t0[a + i]));
+      double u0 = b->t0[a + i] <= 1 ? b->t0[a + i] : 2 - 1 / b->t0[a + i];
+      double u1 = b->t1[a + i] <= 1 ? b->t1[a + i] : 2 - 1 / b->t1[a + i];
+      w[i] = T * alpha, m[i] = 0.5 * (u0 + u1), du[i] = u1 - u0;
+      T *= 1.0 - alpha;
+    }
+    for (int64_t i = 0; i < n; i++) {
+      for (int64_t j = 0; j < n; j++) sum += w[i] * w[j] * fabs(m[i] - m[j]);
+      sum += w[i] * w[i] * du[i] / 3.0;
+    }
+  }
+  return weight * sum / (double)b->nrays;
+}
+
+/* mip-NeRF 360's distortion loss: the O(n) prefix sums against the literal
+ * double sum, its sigma gradient against central differences in double over
+ * thin, thick and near-opaque samples (on both sides of t = 1, where the
+ * spacing bends), added to d_sigma; closed forms for one and two samples;
+ * the float path; weight 0 does nothing. */
+ST_TEST(distortion_loss_value_and_gradcheck) {
+  st_rng rng;
+  st_rng_seed(&rng, 37, 1);
+  const double lsig[3][2] = {{-1.5, 0.5}, {-0.5, 1.5}, {0.5, 2.5}};
+  for (int trial = 0; trial < 6; trial++) {
+    batch *b = batch_new(8);
+    gen_cfg g = {1, 12, trial % 2 ? 1.6 : 0.3, 0.01, 0.3, lsig[trial % 3][0], lsig[trial % 3][1], 0, 0, 0, 0};
+    gen_batch(b, &rng, &g);
+    st_render_input_d in = as_input(b);
+    int64_t ns = b->rs[b->nrays];
+    double d[MAXS], base[MAXS], L = -1;
+    for (int64_t i = 0; i < ns; i++) base[i] = d[i] = 0.125 * (double)i; /* added to */
+    const double w = 0.3;
+    CHECK_OK(st_render_distortion_loss_d(&in, w, d, &L));
+    double ref = ref_distortion(b, w);
+    CHECK_MSG(fabs(L - ref) <= 1e-12 * fmax(1e-3, ref), "trial %d: loss %.15g, literal double sum %.15g", trial, L,
+              ref);
+    double worst = 0;
+    for (int64_t i = 0; i < ns; i++) {
+      double x0 = b->sigma[i], h = 1e-6 * x0, Lp, Lm;
+      b->sigma[i] = x0 + h;
+      in = as_input(b);
+      CHECK_OK(st_render_distortion_loss_d(&in, w, NULL, &Lp));
+      b->sigma[i] = x0 - h;
+      in = as_input(b);
+      CHECK_OK(st_render_distortion_loss_d(&in, w, NULL, &Lm));
+      b->sigma[i] = x0;
+      double fd = (Lp - Lm) / (2 * h), an = d[i] - base[i];
+      double err = fabs(fd - an) / fmax(1e-6 * fmax(1.0, L / fmax(x0, 1e-3)), fabs(fd) + fabs(an));
+      worst = fmax(worst, err);
+      CHECK_MSG(err < 1e-5, "trial %d sample %lld (sigma %g): analytic %.10g, central difference %.10g", trial,
+                (long long)i, x0, an, fd);
+    }
+    if (trial == 0) printf("  distortion loss vs central differences: max rel err %.3g\n", worst);
+    /* the float path: same arithmetic, inputs and outputs rounded */
+    float t0f[MAXS], t1f[MAXS], sf[MAXS], cf[MAXS] = {0}, df[MAXS] = {0};
+    for (int64_t i = 0; i < ns; i++) t0f[i] = (float)b->t0[i], t1f[i] = (float)b->t1[i], sf[i] = (float)b->sigma[i];
+    st_render_input inf = {b->nrays, b->rs, t0f, t1f, sf, cf, cf, cf, NULL, NULL};
+    double Lf = -1;
+    CHECK_OK(st_render_distortion_loss(&inf, w, df, &Lf));
+    CHECK_MSG(fabs(Lf - L) <= 1e-4 * fmax(1e-3, L), "trial %d: float loss %g, double %g", trial, Lf, L);
+    for (int64_t i = 0; i < ns; i++)
+      CHECK_MSG(fabs(df[i] - (d[i] - base[i])) <= 1e-3 * fabs(d[i] - base[i]) + 1e-6, "sample %lld: %g vs %g",
+                (long long)i, df[i], d[i] - base[i]);
+    free(b);
+  }
+  /* one opaque sample: w = 1, L = du / 3; two samples by hand */
+  int64_t rs1[2] = {0, 1}, rs2[2] = {0, 2};
+  double t0[2] = {0.2, 1.5}, t1[2] = {0.6, 3.0}, sg[2] = {1e6, 0}, c[2] = {0.5, 0.5}, L = -1;
+  st_render_input_d in1 = {1, rs1, t0, t1, sg, c, c, c, NULL, NULL};
+  CHECK_OK(st_render_distortion_loss_d(&in1, 1.0, NULL, &L));
+  CHECK_NEAR(L, 0.4 / 3.0, 1e-14);
+  sg[0] = 2.0, sg[1] = 0.7;
+  double w1 = 1 - exp(-0.8), w2 = exp(-0.8) * (1 - exp(-0.7 * 1.5));
+  double u0 = 2 - 1 / 1.5, u1 = 2 - 1 / 3.0, m1 = 0.4, m2 = 0.5 * (u0 + u1);
+  double want = 2 * w1 * w2 * (m2 - m1) + (w1 * w1 * 0.4 + w2 * w2 * (u1 - u0)) / 3.0;
+  st_render_input_d in2 = {1, rs2, t0, t1, sg, c, c, c, NULL, NULL};
+  CHECK_OK(st_render_distortion_loss_d(&in2, 2.0, NULL, &L));
+  CHECK_NEAR(L, 2.0 * want, 1e-14);
+  /* weight 0: loss 0, gradient untouched */
+  double dz[2] = {7, 8};
+  CHECK_OK(st_render_distortion_loss_d(&in2, 0.0, dz, &L));
+  CHECK(L == 0 && dz[0] == 7 && dz[1] == 8);
+  CHECK(st_render_distortion_loss_d(&in2, -1.0, dz, &L) == ST_ERR_ARG);
+}
+
 ST_TEST(gradcheck_regimes) {
   st_rng rng;
   st_rng_seed(&rng, 14, 1);
