@@ -75,6 +75,7 @@ void st_train_config_default(st_train_config *c) {
   c->prior_weight = 1e-3;
   c->end_prior_weight = 1e-1;
   c->water_weight = 0.0;
+  c->distortion_weight = 0.0;
   c->water_kappa = 0.1;
   c->seed_iterations = 0;
   c->grad_clip = 0;
@@ -684,6 +685,11 @@ int st_trainer_step(st_trainer *t, st_train_stats *st) {
     if ((rc = st_render_water_loss(&in, t->target, t->cfg.water_weight, t->cfg.water_kappa, t->d_med, &wl)))
       return rc;
     prior += wl;
+  }
+  if (t->cfg.distortion_weight > 0) {
+    double dl = 0;
+    if ((rc = st_render_distortion_loss(&in, t->cfg.distortion_weight, t->d_sigma, &dl))) return rc;
+    prior += dl;
   }
   if (ns && (rc = st_field_backward(t->field, t->ws, ns, t->d_sigma, t->d_r, t->d_g, t->d_b))) return rc;
   /* a held medium (--medium_path) takes no gradient: its head is re-set below anyway */

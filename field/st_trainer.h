@@ -52,6 +52,7 @@ typedef struct {
   double end_prior_weight;  /* 1e-1: the same prior on each ray's final object transmittance (st_render_prior) */
   double water_weight;      /* 0 (off): the water term (st_render_water_loss) on the medium, against the open-water wall */
   double water_kappa;       /* 0.1: its Geman-McClure scale (relative colour error) */
+  double distortion_weight; /* 0 (off): mip-NeRF 360's distortion loss on the object weights (st_render_distortion_loss) */
   int64_t seed_iterations;  /* 0: Adam steps fitting the initial density to the SfM points (water only, seed_density) */
   double grad_clip;         /* global-norm clip, 0: off */
   int occ_resolution;       /* 0: auto (st_train_occ_resolution: 64 with medium none, else 128) */
