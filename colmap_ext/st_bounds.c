@@ -43,17 +43,21 @@ static int check_opts(const st_bounds_opts *o) {
   return ST_OK;
 }
 
-typedef struct {
-  uint64_t id;
-  size_t idx;
-} id_idx;
-
 static int cmp_id(const void *a, const void *b) {
-  const uint64_t x = ((const id_idx *)a)->id, y = ((const id_idx *)b)->id;
+  const uint64_t x = ((const st_point_id_index *)a)->id, y = ((const st_point_id_index *)b)->id;
   return (x > y) - (x < y);
 }
 
-static const st_point3d *find_point(const st_model *m, const id_idx *tab, uint64_t id) {
+int st_point_index_build(const st_model *m, st_point_id_index **out) {
+  st_point_id_index *tab = malloc(sizeof *tab * (m->num_points ? m->num_points : 1));
+  if (!tab) return st_error_set(ST_ERR_NOMEM, "point index: %zu points", m->num_points);
+  for (size_t k = 0; k < m->num_points; k++) tab[k].id = m->points[k].point3D_id, tab[k].idx = k;
+  qsort(tab, m->num_points, sizeof *tab, cmp_id);
+  *out = tab;
+  return ST_OK;
+}
+
+const st_point3d *st_point_index_find(const st_model *m, const st_point_id_index *tab, uint64_t id) {
   size_t lo = 0, hi = m->num_points;
   while (lo < hi) {
     const size_t mid = lo + (hi - lo) / 2;
@@ -63,7 +67,7 @@ static const st_point3d *find_point(const st_model *m, const id_idx *tab, uint64
   return lo < m->num_points && tab[lo].id == id ? &m->points[tab[lo].idx] : NULL;
 }
 
-static double cam_depth(const double R[9], const double t[3], const double x[3]) {
+double st_cam_depth(const double R[9], const double t[3], const double x[3]) {
   return R[6] * x[0] + R[7] * x[1] + R[8] * x[2] + t[2];
 }
 
@@ -75,14 +79,13 @@ int st_bounds_images(const st_model *m, const st_bounds_opts *opts, st_image_bou
   size_t maxobs = m->num_points;
   for (size_t i = 0; i < m->num_images; i++)
     if (m->images[i].num_points2D > maxobs) maxobs = (size_t)m->images[i].num_points2D;
-  id_idx *tab = malloc(sizeof *tab * (m->num_points ? m->num_points : 1));
+  st_point_id_index *tab = NULL;
+  if ((rc = st_point_index_build(m, &tab))) return rc;
   double *z = malloc(sizeof *z * (maxobs ? maxobs : 1));
-  if (!tab || !z) {
-    free(tab), free(z);
-    return st_error_set(ST_ERR_NOMEM, "bounds: %zu points", m->num_points);
+  if (!z) {
+    free(tab);
+    return st_error_set(ST_ERR_NOMEM, "bounds: %zu observations", maxobs);
   }
-  for (size_t k = 0; k < m->num_points; k++) tab[k].id = m->points[k].point3D_id, tab[k].idx = k;
-  qsort(tab, m->num_points, sizeof *tab, cmp_id);
 
   double gnear = INFINITY, gfar = -INFINITY;
   for (size_t i = 0; i < m->num_images; i++) {
@@ -95,16 +98,16 @@ int st_bounds_images(const st_model *m, const st_bounds_opts *opts, st_image_bou
     size_t n = 0;
     for (uint64_t k = 0; k < im->num_points2D; k++) {
       if (im->point3D_ids[k] == ST_INVALID_POINT3D_ID) continue;
-      const st_point3d *p = find_point(m, tab, im->point3D_ids[k]);
+      const st_point3d *p = st_point_index_find(m, tab, im->point3D_ids[k]);
       if (!p) continue;
-      const double d = cam_depth(R, im->tvec, p->xyz);
+      const double d = st_cam_depth(R, im->tvec, p->xyz);
       if (d > 0 && isfinite(d)) z[n++] = d;
     }
     b->source = ST_BOUNDS_OWN;
     if (n < opts->min_points) {
       n = 0;
       for (size_t k = 0; k < m->num_points; k++) {
-        const double d = cam_depth(R, im->tvec, m->points[k].xyz);
+        const double d = st_cam_depth(R, im->tvec, m->points[k].xyz);
         if (d > 0 && isfinite(d)) z[n++] = d;
       }
       b->source = ST_BOUNDS_ALL_POINTS;

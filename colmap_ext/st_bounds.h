@@ -69,6 +69,17 @@ double st_percentile(double *v, size_t n, double pct);
  * defaults.  ST_ERR_RANGE if no image sees any point. */
 int st_bounds_images(const st_model *m, const st_bounds_opts *opts, st_image_bounds *out);
 
+/* SfM points by id: a table sorted by point3D_id (free() it) and its lookup
+ * (NULL when the id is not in the model). */
+typedef struct {
+  uint64_t id;
+  size_t idx; /* into m->points */
+} st_point_id_index;
+int st_point_index_build(const st_model *m, st_point_id_index **out);
+const st_point3d *st_point_index_find(const st_model *m, const st_point_id_index *tab, uint64_t id);
+/* z-depth of world point x in the camera frame of (R world-to-camera, row-major; t). */
+double st_cam_depth(const double R[9], const double t[3], const double x[3]);
+
 /* The normalisation of a model; box_lo/box_hi (may be NULL) receive the
  * region of interest in COLMAP coordinates. */
 int st_norm_from_model(const st_model *m, const st_bounds_opts *opts, st_scene_norm *norm, double box_lo[3],
