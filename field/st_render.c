@@ -633,26 +633,51 @@ int st_render_water_loss_d(const st_render_input_d *in, const double *target, do
  * intervals grow without bound in t, stay within [0, 2). */
 static inline double dist_u(double t) { return t <= 1.0 ? t : 2.0 - 1.0 / t; }
 
+/* The object weights of samples [a, a + n): w_i = T_i (1 - e^{-tau_i}) and
+ * te_i = T_i e^{-tau_i} (= dw_i/dtau_i). */
+static void ray_weights(const gin *in, int64_t a, int64_t n, double *w, double *te) {
+  int dbl = in->dbl;
+  double logT = 0.0;
+  for (int64_t k = 0; k < n; k++) {
+    double tau = tau_of(ld(in->sigma, a + k, dbl), ld(in->t1, a + k, dbl) - ld(in->t0, a + k, dbl));
+    double T = exp(logT);
+    te[k] = T * exp(-tau);
+    w[k] = T * -expm1(-tau);
+    logT -= tau;
+  }
+}
+
+/* g_i = dL/dw_i of a loss on the weights -> d_sigma += scale dL/dsigma, by
+ * dw_i/dsigma_k = -delta_k w_i (i > k), delta_k te_k (i = k), 0 (i < k):
+ *   dL/dsigma_k = delta_k (g_k te_k - sum_{i>k} g_i w_i),
+ * one suffix sum; also right at sigma = 0 (one-sided: sigma >= 0) and at
+ * sigma = inf (te = 0 and no weight after k). */
+static void weight_grad_to_sigma(const gin *in, int64_t a, int64_t n, const double *w, const double *te,
+                                 const double *g, void *d_sigma, double scale) {
+  int dbl = in->dbl;
+  double suffix = 0.0;
+  for (int64_t k = n - 1; k >= 0; k--) {
+    double delta = ld(in->t1, a + k, dbl) - ld(in->t0, a + k, dbl);
+    double dk = delta > 0.0 ? delta * (g[k] * te[k] - suffix) : 0.0;
+    st(d_sigma, a + k, ld(d_sigma, a + k, dbl) + scale * dk, dbl);
+    suffix += g[k] * w[k];
+  }
+}
+
 /* One ray: L = sum_ij w_i w_j |m_i - m_j| + 1/3 sum_i w_i^2 du_i with prefix
  * sums (samples are ordered, so the double sum is
- * 2 sum_i w_i (m_i W_<i - S_<i)); dL/dw_k the same way, then through
- * w_i = T_i (1 - e^{-tau_i}):  dL/dsigma_k = delta_k (g_k T_k e^{-tau_k} -
- * sum_{i>k} g_i w_i).  scratch holds 3 n doubles. */
+ * 2 sum_i w_i (m_i W_<i - S_<i)), and dL/dw_k the same way.  scratch holds
+ * 3 n doubles. */
 static double distortion_ray(const gin *in, size_t r, void *d_sigma, double scale, double *scratch) {
   int dbl = in->dbl;
   int64_t a = in->ray_start[r], b = in->ray_start[r + 1], n = b - a;
   if (n <= 0) return 0.0;
   double *w = scratch, *te = scratch + n, *g = scratch + 2 * n;
-  double logT = 0.0, W = 0.0, S = 0.0, L = 0.0;
+  ray_weights(in, a, n, w, te);
+  double W = 0.0, S = 0.0, L = 0.0;
   for (int64_t k = 0; k < n; k++) {
-    double t0 = ld(in->t0, a + k, dbl), t1 = ld(in->t1, a + k, dbl);
-    double tau = tau_of(ld(in->sigma, a + k, dbl), t1 - t0);
-    double T = exp(logT), e = exp(-tau);
-    te[k] = T * e;
-    w[k] = T * -expm1(-tau);
-    logT -= tau;
-    double u0 = dist_u(t0), u1 = dist_u(t1), m = 0.5 * (u0 + u1), du = u1 - u0;
-    L += 2.0 * w[k] * (m * W - S) + w[k] * w[k] * du / 3.0;
+    double u0 = dist_u(ld(in->t0, a + k, dbl)), u1 = dist_u(ld(in->t1, a + k, dbl)), m = 0.5 * (u0 + u1);
+    L += 2.0 * w[k] * (m * W - S) + w[k] * w[k] * (u1 - u0) / 3.0;
     g[k] = m * W - S; /* the part from the samples before k */
     W += w[k], S += w[k] * m;
   }
@@ -660,19 +685,11 @@ static double distortion_ray(const gin *in, size_t r, void *d_sigma, double scal
   /* after k: sum_{j>k} w_j (m_j - m_k) = (S - S_<=k) - m_k (W - W_<=k) */
   double Wle = 0.0, Sle = 0.0;
   for (int64_t k = 0; k < n; k++) {
-    double t0 = ld(in->t0, a + k, dbl), t1 = ld(in->t1, a + k, dbl);
-    double u0 = dist_u(t0), u1 = dist_u(t1), m = 0.5 * (u0 + u1), du = u1 - u0;
+    double u0 = dist_u(ld(in->t0, a + k, dbl)), u1 = dist_u(ld(in->t1, a + k, dbl)), m = 0.5 * (u0 + u1);
     Wle += w[k], Sle += w[k] * m;
-    g[k] = 2.0 * (g[k] + (S - Sle) - m * (W - Wle)) + 2.0 / 3.0 * w[k] * du;
+    g[k] = 2.0 * (g[k] + (S - Sle) - m * (W - Wle)) + 2.0 / 3.0 * w[k] * (u1 - u0);
   }
-  double suffix = 0.0; /* sum_{i>k} g_i w_i */
-  for (int64_t k = n - 1; k >= 0; k--) {
-    double delta = ld(in->t1, a + k, dbl) - ld(in->t0, a + k, dbl);
-    /* also right at sigma = 0 (one-sided: sigma >= 0) and sigma = inf (te = 0, no weight after k) */
-    double dk = delta > 0.0 ? delta * (g[k] * te[k] - suffix) : 0.0;
-    st(d_sigma, a + k, ld(d_sigma, a + k, dbl) + scale * dk, dbl);
-    suffix += g[k] * w[k];
-  }
+  weight_grad_to_sigma(in, a, n, w, te, g, d_sigma, scale);
   return L;
 }
 
@@ -714,4 +731,79 @@ int st_render_distortion_loss_d(const st_render_input_d *in, double weight, doub
   if (!in) return st_error_set(ST_ERR_ARG, "st_render_distortion_loss_d: NULL argument");
   gin g = GIN(1, in, 0.0);
   return distortion_gen(&g, weight, d_sigma, loss, "st_render_distortion_loss_d");
+}
+
+/* ------------------------------------------------------------------ */
+/* the SfM depth loss (st_render.h)                                    */
+
+/* One ray with target distance ts: L = 1 - sum_i w_i k(e_i),
+ * k(e) = 1 / (1 + e^2), e_i = (m_i - ts) / (kappa ts), m_i the interval
+ * midpoint; dL/dw_i = -k(e_i). */
+static double depth_ray(const gin *in, size_t r, double ts, double kappa, void *d_sigma, double scale,
+                        double *scratch) {
+  int dbl = in->dbl;
+  int64_t a = in->ray_start[r], n = in->ray_start[r + 1] - a;
+  double L = 1.0;
+  if (n <= 0) return L;
+  double *w = scratch, *te = scratch + n, *g = scratch + 2 * n, h = kappa * ts;
+  ray_weights(in, a, n, w, te);
+  for (int64_t k = 0; k < n; k++) {
+    double e = (0.5 * (ld(in->t0, a + k, dbl) + ld(in->t1, a + k, dbl)) - ts) / h;
+    g[k] = -1.0 / (1.0 + e * e);
+    L += w[k] * g[k];
+  }
+  if (d_sigma) weight_grad_to_sigma(in, a, n, w, te, g, d_sigma, scale);
+  return L;
+}
+
+typedef struct {
+  const void *target;
+  double kappa, scale;
+  void *d_sigma;
+} depth_ctx;
+
+static double depth_ray_fn(const gin *in, size_t r, double *scratch, const void *ctx) {
+  const depth_ctx *c = ctx;
+  double ts = ld(c->target, (int64_t)r, in->dbl);
+  if (!(ts > 0) || !isfinite(ts)) return 0.0;
+  return depth_ray(in, r, ts, c->kappa, c->d_sigma, c->scale, scratch);
+}
+
+static int depth_gen(const gin *in, const void *target, double weight, double kappa, void *d_sigma, double *loss,
+                     const char *fn) {
+  if (loss) *loss = 0.0;
+  int rc = validate_all(in, fn);
+  if (rc) return rc;
+  if (!(weight >= 0) || !isfinite(weight) || !(kappa > 0) || !isfinite(kappa))
+    return st_error_set(ST_ERR_ARG, "%s: weight %g, kappa %g", fn, weight, kappa);
+  size_t nr = in->nrays, nt = 0;
+  if (!(weight > 0) || !nr) return ST_OK;
+  for (size_t r = 0; r < nr; r++) {
+    double ts = ld(target, (int64_t)r, in->dbl);
+    nt += ts > 0 && isfinite(ts);
+  }
+  if (!nt) return ST_OK;
+  depth_ctx c = {target, kappa, weight / (double)nt, d_sigma};
+  double *lray = malloc(nr * sizeof *lray);
+  if (!lray) return st_error_set(ST_ERR_NOMEM, "%s: %zu rays", fn, nr);
+  rc = for_rays_scratch(in, depth_ray_fn, &c, lray, fn);
+  double sum = 0.0;
+  for (size_t r = 0; r < nr && !rc; r++) sum += lray[r];
+  free(lray);
+  if (!rc && loss) *loss = c.scale * sum;
+  return rc;
+}
+
+int st_render_depth_loss(const st_render_input *in, const float *target_t, double weight, double kappa,
+                         float *d_sigma, double *loss) {
+  if (!in || !target_t) return st_error_set(ST_ERR_ARG, "st_render_depth_loss: NULL argument");
+  gin g = GIN(0, in, 0.0);
+  return depth_gen(&g, target_t, weight, kappa, d_sigma, loss, "st_render_depth_loss");
+}
+
+int st_render_depth_loss_d(const st_render_input_d *in, const double *target_t, double weight, double kappa,
+                           double *d_sigma, double *loss) {
+  if (!in || !target_t) return st_error_set(ST_ERR_ARG, "st_render_depth_loss_d: NULL argument");
+  gin g = GIN(1, in, 0.0);
+  return depth_gen(&g, target_t, weight, kappa, d_sigma, loss, "st_render_depth_loss_d");
 }

@@ -130,6 +130,19 @@ int st_render_water_loss(const st_render_input *in, const float *target, double 
  * prefix sums; weight 0 returns loss 0 and touches nothing. */
 int st_render_distortion_loss(const st_render_input *in, double weight, float *d_sigma, double *loss);
 
+/* The SfM depth loss (training, --depth_weight): rays with a target
+ * distance target_t[r] > 0 (normalised units, finite; anything else: no
+ * target) should end there:
+ *   L = weight / n_targets * sum_{rays with a target} (1 - sum_i w_i k(e_i)),
+ *   k(e) = 1 / (1 + e^2),  e_i = (m_i - t*) / (kappa t*),
+ * m_i the sample interval's midpoint, w_i the object weights.  L_ray is the
+ * share of the ray's light that does NOT come from within ~kappa t* of the
+ * point (transmitted light counts as missed), in [0, 1]: bounded, so a wrong
+ * SfM point pulls no harder than a right one.  d_sigma [nsamples] is ADDED
+ * to (may be NULL); weight 0 returns 0 and touches nothing. */
+int st_render_depth_loss(const st_render_input *in, const float *target_t, double weight, double kappa,
+                         float *d_sigma, double *loss);
+
 /* Transmittance prior value and derivative for one T (exposed for tests). */
 double st_prior_value(double T, double *dP_dT);
 
@@ -166,6 +179,8 @@ int st_render_forward_ex_d(const st_render_input_d *in, st_render_output_d *out,
 int st_render_water_loss_d(const st_render_input_d *in, const double *target, double weight, double kappa,
                            double *d_med, double *loss);
 int st_render_distortion_loss_d(const st_render_input_d *in, double weight, double *d_sigma, double *loss);
+int st_render_depth_loss_d(const st_render_input_d *in, const double *target_t, double weight, double kappa,
+                           double *d_sigma, double *loss);
 int st_render_backward_d(const st_render_input_d *in, const double *d_rgb, double prior_weight, st_render_grads_d *grads,
                          double *prior_loss);
 int st_render_backward_ex_d(const st_render_input_d *in, const double *d_rgb, const st_render_prior *prior,

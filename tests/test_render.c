@@ -713,6 +713,86 @@ ST_TEST(distortion_loss_value_and_gradcheck) {
   CHECK(st_render_distortion_loss_d(&in2, -1.0, dz, &L) == ST_ERR_ARG);
 }
 
+/* The SfM depth loss: the value against its definition by hand (product-
+ * form T), the sigma gradient against central differences in double, added
+ * to d_sigma; rays without a target (0, NaN) give nothing; the mean is over
+ * the rays with a target; closed forms. */
+ST_TEST(depth_loss_value_and_gradcheck) {
+  st_rng rng;
+  st_rng_seed(&rng, 41, 1);
+  const double lsig[3][2] = {{-1.0, 0.5}, {-0.3, 1.5}, {0.5, 2.5}};
+  for (int trial = 0; trial < 6; trial++) {
+    batch *b = batch_new(9);
+    gen_cfg g = {1, 12, trial % 2 ? 1.6 : 0.3, 0.01, 0.3, lsig[trial % 3][0], lsig[trial % 3][1], 0, 0, 0, 0};
+    gen_batch(b, &rng, &g);
+    double ts[MAXR];
+    size_t nt = 0;
+    for (size_t r = 0; r < b->nrays; r++) {
+      int64_t a = b->rs[r], e = b->rs[r + 1];
+      /* a target inside the ray's samples, or none */
+      ts[r] = r % 4 == 3 ? (r % 8 == 3 ? NAN : 0.0) : b->t0[a] + (b->t1[e - 1] - b->t0[a]) * st_rng_f64(&rng);
+      nt += ts[r] > 0;
+    }
+    const double w = 0.4, kappa = 0.05;
+    double ref = 0;
+    for (size_t r = 0; r < b->nrays; r++) {
+      if (!(ts[r] > 0)) continue;
+      double T = 1, lr = 1;
+      for (int64_t i = b->rs[r]; i < b->rs[r + 1]; i++) {
+        double alpha = 1 - exp(-b->sigma[i] * (b->t1[i] - b->t0[i]));
+        double e = (0.5 * (b->t0[i] + b->t1[i]) - ts[r]) / (kappa * ts[r]);
+        lr -= T * alpha / (1 + e * e);
+        T *= 1 - alpha;
+      }
+      ref += lr;
+    }
+    ref *= w / (double)nt;
+    st_render_input_d in = as_input(b);
+    int64_t ns = b->rs[b->nrays];
+    double d[MAXS], base[MAXS], L = -1;
+    for (int64_t i = 0; i < ns; i++) base[i] = d[i] = -0.25 * (double)i;
+    CHECK_OK(st_render_depth_loss_d(&in, ts, w, kappa, d, &L));
+    CHECK_MSG(fabs(L - ref) <= 1e-12, "trial %d: loss %.15g, by hand %.15g", trial, L, ref);
+    double worst = 0;
+    for (int64_t i = 0; i < ns; i++) {
+      double x0 = b->sigma[i], h = 1e-5 * x0, Lp, Lm;
+      b->sigma[i] = x0 + h;
+      in = as_input(b);
+      CHECK_OK(st_render_depth_loss_d(&in, ts, w, kappa, NULL, &Lp));
+      b->sigma[i] = x0 - h;
+      in = as_input(b);
+      CHECK_OK(st_render_depth_loss_d(&in, ts, w, kappa, NULL, &Lm));
+      b->sigma[i] = x0;
+      double fd = (Lp - Lm) / (2 * h), an = d[i] - base[i];
+      /* FD roundoff ~1e-16 L / h: relative below gradients of L / sigma's 1e-5 */
+      double err = fabs(fd - an) / fmax(1e-5 * L / x0, fabs(fd) + fabs(an));
+      worst = fmax(worst, err);
+      CHECK_MSG(err < 1e-5, "trial %d sample %lld (sigma %g): analytic %.10g, central difference %.10g", trial,
+                (long long)i, x0, an, fd);
+    }
+    if (trial == 0) printf("  depth loss vs central differences: max rel err %.3g\n", worst);
+    free(b);
+  }
+  /* an opaque sample centred on the target: 0; a transparent ray: 1; one
+   * sample off by kappa t*: 1 - w / 2 */
+  int64_t rs[2] = {0, 1};
+  double t0 = 0.9, t1 = 1.1, sg = 1e9, c = 0.5, L = -1, tgt = 1.0;
+  st_render_input_d in = {1, rs, &t0, &t1, &sg, &c, &c, &c, NULL, NULL};
+  CHECK_OK(st_render_depth_loss_d(&in, &tgt, 1.0, 0.05, NULL, &L));
+  CHECK_NEAR(L, 0.0, 1e-15);
+  sg = 0;
+  CHECK_OK(st_render_depth_loss_d(&in, &tgt, 1.0, 0.05, NULL, &L));
+  CHECK_NEAR(L, 1.0, 1e-15);
+  sg = 2.0, tgt = 1.0 / 1.05; /* midpoint 1 = t* (1 + kappa) */
+  CHECK_OK(st_render_depth_loss_d(&in, &tgt, 3.0, 0.05, NULL, &L));
+  CHECK_NEAR(L, 3.0 * (1 - (1 - exp(-0.4)) / 2), 1e-14);
+  double dz = 5;
+  tgt = NAN;
+  CHECK_OK(st_render_depth_loss_d(&in, &tgt, 1.0, 0.05, &dz, &L));
+  CHECK(L == 0 && dz == 5);
+  CHECK(st_render_depth_loss_d(&in, &tgt, 1.0, 0.0, &dz, &L) == ST_ERR_ARG);
+}
+
 ST_TEST(gradcheck_regimes) {
   st_rng rng;
   st_rng_seed(&rng, 14, 1);
