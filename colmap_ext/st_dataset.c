@@ -31,6 +31,10 @@ struct st_dataset {
   float *near, *far;            /* per model image */
   double scene_depth;           /* median over images of sqrt(near * far) of the SfM depths (normalised) */
   uint64_t signature;
+  /* SfM observations in the training views (st_dataset_sample_sfm): view v,
+   * model point index, pixel y * width + x holding the keypoint */
+  size_t n_obs;
+  uint32_t *obs_view, *obs_point, *obs_pixel;
 };
 
 void st_dataset_config_default(st_dataset_config *c) {
@@ -298,6 +302,38 @@ int st_dataset_sample_batch(const st_dataset *d, st_rng *rng, size_t n, st_ray_b
   return ST_OK;
 }
 
+size_t st_dataset_num_sfm(const st_dataset *d) { return d->n_obs; }
+
+int st_dataset_sample_sfm(const st_dataset *d, st_rng *rng, size_t n, st_ray_batch *out, float *target_t) {
+  if (!d->n_obs) return st_error_set(ST_ERR_STATE, "dataset: no SfM observations in the training views");
+  if (n > out->cap) return st_error_set(ST_ERR_ARG, "SfM rays: %zu rays, the batch holds %zu", n, out->cap);
+  const st_model *m = &d->model;
+  for (size_t i = 0; i < n; i++) {
+    size_t k = st_rng_below(rng, (uint32_t)(d->n_obs < UINT32_MAX ? d->n_obs : UINT32_MAX));
+    uint32_t v = d->obs_view[k], pix = d->obs_pixel[k];
+    size_t mi = d->train_idx[v];
+    const st_image_rec *im = &m->images[mi];
+    const st_camera *cam = st_model_find_camera(m, im->camera_id);
+    view_rays(cam, im, &d->norm, 1, &pix, 0, d->near[mi], d->far[mi], out, i);
+    out->image[i] = (uint32_t)mi;
+    uint32_t x = pix % (uint32_t)cam->width, y = pix / (uint32_t)cam->width;
+    float rgb[3];
+    int rc = d->cache ? st_pixel_cache_gather(d->cache, 1, &v, &x, &y, rgb, rgb + 1, rgb + 2)
+                      : st_pixels_get(d->pixels, d->store_idx[mi], x, y, rgb);
+    if (rc) return rc;
+    for (int c = 0; c < 3; c++) out->rgb[(size_t)c * out->cap + i] = rgb[c];
+    /* the point's z-depth from the current pose (refinement moves both), as
+     * a distance along this pixel-centre ray, normalised */
+    double R[9];
+    st_quat_to_rotmat(im->qvec, R);
+    double z = st_cam_depth(R, im->tvec, m->points[d->obs_point[k]].xyz);
+    float cz = out->cam_z[i];
+    target_t[i] = z > 0 && cz > 0 && isfinite(z) ? (float)(z * d->norm.scale / cz) : NAN;
+  }
+  if (out->n < n) out->n = n;
+  return ST_OK;
+}
+
 /* ---- loading ---- */
 
 static uint64_t fnv(uint64_t h, const void *p, size_t n) {
@@ -312,6 +348,7 @@ void st_dataset_free(st_dataset *d) {
   st_pixel_cache_free(d->cache);
   free(d->store_idx);
   free(d->train_idx), free(d->test_idx), free(d->is_test), free(d->pix_offset), free(d->near), free(d->far);
+  free(d->obs_view), free(d->obs_point), free(d->obs_pixel);
   st_model_free(&d->model);
   free(d);
 }
@@ -542,6 +579,41 @@ static int compute_bounds(st_dataset *d, const char *input_path) {
   return ST_OK;
 }
 
+/* The training views' SfM observations whose point is in the model and
+ * whose keypoint lies inside the image (test views' are never used). */
+static int collect_observations(st_dataset *d) {
+  const st_model *m = &d->model;
+  size_t cap = 0;
+  for (size_t v = 0; v < d->n_train; v++) cap += (size_t)m->images[d->train_idx[v]].num_points2D;
+  if (!cap || !m->num_points) return ST_OK;
+  st_point_id_index *tab = NULL;
+  int rc = st_point_index_build(m, &tab);
+  if (rc) return rc;
+  d->obs_view = malloc(cap * sizeof *d->obs_view);
+  d->obs_point = malloc(cap * sizeof *d->obs_point);
+  d->obs_pixel = malloc(cap * sizeof *d->obs_pixel);
+  if (!d->obs_view || !d->obs_point || !d->obs_pixel) {
+    free(tab);
+    return st_error_set(ST_ERR_NOMEM, "dataset: %zu SfM observations", cap);
+  }
+  for (size_t v = 0; v < d->n_train; v++) {
+    const st_image_rec *im = &m->images[d->train_idx[v]];
+    const st_camera *cam = st_model_find_camera(m, im->camera_id);
+    for (uint64_t k = 0; k < im->num_points2D; k++) {
+      if (im->point3D_ids[k] == ST_INVALID_POINT3D_ID) continue;
+      const st_point3d *p = st_point_index_find(m, tab, im->point3D_ids[k]);
+      double x = im->xy[2 * k], y = im->xy[2 * k + 1];
+      if (!p || !(x >= 0 && x < (double)cam->width && y >= 0 && y < (double)cam->height)) continue;
+      d->obs_view[d->n_obs] = (uint32_t)v;
+      d->obs_point[d->n_obs] = (uint32_t)(p - m->points);
+      d->obs_pixel[d->n_obs] = (uint32_t)((uint64_t)y * cam->width + (uint64_t)x);
+      d->n_obs++;
+    }
+  }
+  free(tab);
+  return ST_OK;
+}
+
 int st_dataset_load(st_dataset **out, const st_dataset_config *cfg) {
   *out = NULL;
   char image_path[4096], input_path[4096];
@@ -653,6 +725,7 @@ int st_dataset_load(st_dataset **out, const st_dataset_config *cfg) {
   d->rays_per_tile = cfg->rays_per_tile > 0 ? (size_t)cfg->rays_per_tile : 16;
   if ((rc = load_pixels(d, cfg, image_path))) goto fail;
   if ((rc = compute_bounds(d, input_path))) goto fail;
+  if ((rc = collect_observations(d))) goto fail;
 
   *out = d;
   return ST_OK;

@@ -128,6 +128,14 @@ int st_ray_batch_reserve(st_ray_batch *b, size_t n);
  * a few hundred tiles (rays of one tile are correlated, not biased). */
 int st_dataset_sample_batch(const st_dataset *d, st_rng *rng, size_t n, st_ray_batch *out);
 
+/* SfM depth rays: rays [0, n) of `out` (its cap must hold n; out->n grows
+ * to n if smaller) become the pixels holding n keypoints drawn uniformly
+ * over the training views' observations of SfM points, with their colours,
+ * and target_t[i] the point's distance along ray i (normalised units, from
+ * its z-depth under the current pose; NaN if behind the camera). */
+size_t st_dataset_num_sfm(const st_dataset *d);
+int st_dataset_sample_sfm(const st_dataset *d, st_rng *rng, size_t n, st_ray_batch *out, float *target_t);
+
 /* Rays of pixels [pix0, pix0 + n) (row-major) of a camera/pose under a
  * normalisation; no targets.  Rays whose distortion cannot be inverted get
  * a zero direction (render them as empty). */

@@ -183,6 +183,105 @@ ST_TEST(dataset_batches_uniform_deterministic_no_test_views) {
   st_dataset_free(ds);
 }
 
+/* SfM depth rays: a PINHOLE workspace whose points2D are the exact
+ * projections of its points.  Every ray goes through the pixel holding a
+ * training view's keypoint, o + t d lands on the point up to the pixel-centre
+ * offset, the colour is that pixel's, and the test view's observations are
+ * never drawn; the draw is deterministic. */
+ST_TEST(dataset_sfm_rays_end_at_their_points) {
+  const char *dir = st_test_tmpdir("sfm");
+  char p[4096];
+  snprintf(p, sizeof p, "%s/sparse/0", dir);
+  CHECK_OK(st_mkdirs(p));
+  snprintf(p, sizeof p, "%s/images", dir);
+  CHECK_OK(st_mkdirs(p));
+  const double f = 35, cx = 20, cy = 15, tz[3] = {0.0, 0.4, -0.3}, tx[3] = {0.0, 0.3, -0.2};
+  double X[12][3];
+  for (int i = 0; i < 12; i++) X[i][0] = 0.15 * (i % 4) - 0.2, X[i][1] = 0.12 * (i / 4) - 0.1, X[i][2] = 3 + 0.4 * (i % 3);
+  FILE *fi, *fp;
+  snprintf(p, sizeof p, "%s/sparse/0/cameras.txt", dir);
+  fi = fopen(p, "w");
+  fprintf(fi, "1 PINHOLE 40 30 %g %g %g %g\n", f, f, cx, cy);
+  fclose(fi);
+  snprintf(p, sizeof p, "%s/sparse/0/images.txt", dir);
+  fi = fopen(p, "w");
+  const char *nm[3] = {"a.png", "b.png", "c.png"};
+  size_t obs_train = 0;
+  for (int k = 0; k < 3; k++) {
+    /* identity rotation, camera centre (-tx, 0, -tz) */
+    fprintf(fi, "%d 1 0 0 0 %g 0 %g 1 %s\n", k + 1, tx[k], tz[k], nm[k]);
+    for (int i = 0; i < 12; i++) {
+      double zc = X[i][2] + tz[k];
+      fprintf(fi, "%.12g %.12g %d ", f * (X[i][0] + tx[k]) / zc + cx, f * X[i][1] / zc + cy, i + 1);
+    }
+    fprintf(fi, "\n");
+    if (k < 2) obs_train += 12;
+    snprintf(p, sizeof p, "%s/images/%s", dir, nm[k]);
+    write_png(p, k, 40, 30);
+  }
+  fclose(fi);
+  snprintf(p, sizeof p, "%s/sparse/0/points3D.txt", dir);
+  fp = fopen(p, "w");
+  for (int i = 0; i < 12; i++)
+    fprintf(fp, "%d %g %g %g 128 128 128 0.1 1 %d 2 %d 3 %d\n", i + 1, X[i][0], X[i][1], X[i][2], i, i, i);
+  fclose(fp);
+  snprintf(p, sizeof p, "%s/test.txt", dir);
+  fi = fopen(p, "w");
+  fprintf(fi, "c.png\n");
+  fclose(fi);
+  st_dataset *ds;
+  CHECK_OK(load(dir, &ds));
+  if (!ds) return;
+  CHECK(st_dataset_num_sfm(ds) == obs_train);
+  const st_model *m = st_dataset_model(ds);
+  const st_scene_norm *nm_ = st_dataset_get_norm(ds);
+  st_rng rng, rng2;
+  st_rng_seed(&rng, 4, 1);
+  st_rng_seed(&rng2, 4, 1);
+  st_ray_batch b, b2;
+  st_ray_batch_init(&b);
+  st_ray_batch_init(&b2);
+  CHECK_OK(st_ray_batch_reserve(&b, 300));
+  CHECK_OK(st_ray_batch_reserve(&b2, 300));
+  float tt[300], tt2[300];
+  CHECK_OK(st_dataset_sample_sfm(ds, &rng, 300, &b, tt));
+  CHECK_OK(st_dataset_sample_sfm(ds, &rng2, 300, &b2, tt2));
+  CHECK(b.n == 300 && !memcmp(tt, tt2, sizeof tt) && !memcmp(b.pixel, b2.pixel, 300 * sizeof *b.pixel));
+  int seen[2] = {0, 0};
+  double worst = 0;
+  for (size_t i = 0; i < b.n; i++) {
+    const st_image_rec *im = &m->images[b.image[i]];
+    CHECK(!st_dataset_is_test(ds, b.image[i]));
+    int k = (int)(strcmp(im->name, "a.png") == 0 ? 0 : strcmp(im->name, "b.png") == 0 ? 1 : 2);
+    CHECK(k < 2);
+    if (k < 2) seen[k]++;
+    /* the nearest point to the ray's end, in COLMAP units */
+    double e[3] = {b.ox[i] + tt[i] * b.dx[i], b.oy[i] + tt[i] * b.dy[i], b.oz[i] + tt[i] * b.dz[i]}, ec[3], best = 1e9;
+    st_norm_invert_point(nm_, e, ec);
+    int bi = 0;
+    for (int j = 0; j < 12; j++) {
+      double d = sqrt(pow(ec[0] - X[j][0], 2) + pow(ec[1] - X[j][1], 2) + pow(ec[2] - X[j][2], 2));
+      if (d < best) best = d, bi = j;
+    }
+    /* the pixel centre is at most 0.71 px from the keypoint: the same
+     * z-depth, a lateral offset of 0.71 z / f */
+    double zc = X[bi][2] + tz[k], bound = 0.71 * zc / f;
+    worst = fmax(worst, best / bound);
+    CHECK_MSG(best <= bound, "ray %zu: ends %.4g from point %d (bound %.4g)", i, best, bi + 1, bound);
+    CHECK_NEAR(zc / (tt[i] * b.cam_z[i] / nm_->scale), 1.0, 1e-5); /* z-depth of the end = the point's */
+    int x = (int)(b.pixel[i] % 40), y = (int)(b.pixel[i] / 40);
+    double u = f * (X[bi][0] + tx[k]) / zc + cx, v = f * X[bi][1] / zc + cy;
+    CHECK(x == (int)floor(u) && y == (int)floor(v));
+    for (int c = 0; c < 3; c++) CHECK_NEAR(b.rgb[(size_t)c * b.cap + i], st_srgb8_table()[code(k, x, y, c)], 1e-3);
+  }
+  printf("  SfM rays: %d / %d from the two training views, worst end offset %.2f of the half-pixel bound\n", seen[0],
+         seen[1], worst);
+  CHECK(seen[0] > 100 && seen[1] > 100);
+  st_ray_batch_free(&b);
+  st_ray_batch_free(&b2);
+  st_dataset_free(ds);
+}
+
 ST_TEST(dataset_errors_name_the_file) {
   st_dataset *ds = NULL;
   const char *dir = make_ws("bad_size", 2);
