@@ -76,6 +76,9 @@ void st_train_config_default(st_train_config *c) {
   c->end_prior_weight = 1e-1;
   c->water_weight = 0.0;
   c->distortion_weight = 0.0;
+  c->depth_weight = 0.0;
+  c->depth_kappa = 0.05;
+  c->depth_rays = 1.0 / 16.0;
   c->water_kappa = 0.1;
   c->seed_iterations = 0;
   c->grad_clip = 0;
@@ -157,6 +160,7 @@ struct st_trainer {
   float *d_sigma, *d_r, *d_g, *d_b;     /* per sample */
   float *med, *d_med;                   /* [NCH][batch] */
   float *pred, *target, *d_pred;        /* [3][batch] */
+  float *target_t;                      /* [batch] SfM depth rays' target distance, NaN: none */
   double t_start, elapsed_before;
   int64_t pause_iteration; /* st_trainer_set_pause, 0: none */
   double pause_time_s;
@@ -187,7 +191,7 @@ void st_trainer_free(st_trainer *t) {
   st_samples_free(&t->chunk);
   st_prepass_free(t->pre);
   float *bufs[] = {t->sdx, t->sdy, t->sdz, t->sigma, t->r, t->g, t->b, t->d_sigma, t->d_r, t->d_g, t->d_b,
-                   t->med, t->d_med, t->pred, t->target, t->d_pred};
+                   t->med, t->d_med, t->pred, t->target, t->d_pred, t->target_t};
   for (size_t i = 0; i < sizeof bufs / sizeof bufs[0]; i++) free(bufs[i]);
   free(t->visible);
   free(t->enc_keep);
@@ -501,7 +505,8 @@ int st_trainer_create(st_trainer **out, const st_dataset *ds, const st_train_con
   st_samples_init(&t->chunk);
   if ((rc = st_ray_batch_reserve(&t->batch, B))) goto fail;
   if ((rc = alloc_f(&t->med, ST_MED_NCH * B)) || (rc = alloc_f(&t->d_med, ST_MED_NCH * B)) ||
-      (rc = alloc_f(&t->pred, 3 * B)) || (rc = alloc_f(&t->target, 3 * B)) || (rc = alloc_f(&t->d_pred, 3 * B)))
+      (rc = alloc_f(&t->pred, 3 * B)) || (rc = alloc_f(&t->target, 3 * B)) || (rc = alloc_f(&t->d_pred, 3 * B)) ||
+      (rc = alloc_f(&t->target_t, B)))
     goto fail;
   if ((rc = ensure_sample_cap(t, (size_t)t->cfg.sample_budget))) goto fail;
   if ((rc = alloc_encodings(t))) goto fail;
@@ -576,6 +581,13 @@ int st_trainer_step(st_trainer *t, st_train_stats *st) {
     st_field_set_coarse_to_fine(t->field, t->cfg.coarse_levels, run_progress(t) / t->cfg.coarse_to_fine);
   st_ray_batch *rb = &t->batch;
   if ((rc = st_dataset_sample_batch(t->ds, &t->rng[RNG_BATCH], B, rb))) return rc;
+  /* SfM depth rays first: the sample budget keeps a prefix of the batch */
+  const int depth_on = t->cfg.depth_weight > 0 && st_dataset_num_sfm(t->ds) > 0;
+  if (depth_on) {
+    for (size_t i = 0; i < B; i++) t->target_t[i] = NAN;
+    size_t K = (size_t)fmax(1.0, fmin((double)B, ceil(t->cfg.depth_rays * (double)B)));
+    if ((rc = st_dataset_sample_sfm(t->ds, &t->rng[RNG_BATCH], K, rb, t->target_t))) return rc;
+  }
   st_samples *s = &t->samples;
   size_t nr, marched = 0; /* samples through the pre-pass (st_train_stats.prepass_samples) */
   if (t->cfg.t_min > 0) {
@@ -685,6 +697,12 @@ int st_trainer_step(st_trainer *t, st_train_stats *st) {
     if ((rc = st_render_water_loss(&in, t->target, t->cfg.water_weight, t->cfg.water_kappa, t->d_med, &wl)))
       return rc;
     prior += wl;
+  }
+  if (depth_on) {
+    double dl = 0;
+    if ((rc = st_render_depth_loss(&in, t->target_t, t->cfg.depth_weight, t->cfg.depth_kappa, t->d_sigma, &dl)))
+      return rc;
+    prior += dl;
   }
   if (t->cfg.distortion_weight > 0) {
     double dl = 0;

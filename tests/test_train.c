@@ -2,6 +2,7 @@
  * PINHOLE cameras in metres): the loss falls, the held-out view reaches a
  * PSNR floor, the medium moves towards the truth, resume is bit exact, and
  * the CLI rejects bad input without leaving a model directory. */
+#include "colmap_ext/st_bounds.h"
 #include "colmap_ext/st_dataset.h"
 #include "colmap_ext/st_image.h"
 #include "core/st_error.h"
@@ -127,6 +128,80 @@ ST_TEST(train_loss_falls_and_test_view_psnr) {
   CHECK(ms.B_inf[1] > 0.06 && ms.B_inf[1] < 0.54);        /* gt 0.18 */
   for (int k = 0; k < 3; k++) CHECK(isfinite(ms.B_inf[k]) && ms.B_inf[k] >= 0 && ms.B_inf[k] <= 1);
   st_trainer_free(t);
+  st_dataset_free(ds);
+}
+
+/* Median |z - z_point| / z_point over the SfM observations of every
+ * training view: the rendered z-depth at the keypoint's pixel against the
+ * point's (0 depth, i.e. no surface, counts as error 1). */
+static double sfm_depth_error(st_trainer *t, const st_dataset *ds) {
+  const st_model *m = st_dataset_model(ds);
+  size_t cap = 0, n = 0;
+  for (size_t i = 0; i < m->num_images; i++) cap += (size_t)m->images[i].num_points2D;
+  double *err = malloc((cap ? cap : 1) * sizeof *err);
+  st_point_id_index *tab = NULL;
+  if (!err || st_point_index_build(m, &tab)) {
+    free(err);
+    return NAN;
+  }
+  for (size_t v = 0; v < st_dataset_num_train(ds); v++) {
+    size_t mi = st_dataset_train_image(ds, v);
+    const st_image_rec *im = &m->images[mi];
+    const st_camera *cam = st_model_find_camera(m, im->camera_id);
+    st_view_config vc;
+    st_view_config_default(&vc);
+    vc.medium_kind = st_trainer_medium_kind(t);
+    float nr, fr;
+    st_dataset_near_far(ds, mi, &nr, &fr);
+    st_view_image vi;
+    if (st_render_view(st_trainer_field(t), st_trainer_occupancy(t), st_dataset_get_norm(ds), cam, im, nr, fr, &vc,
+                       &vi))
+      continue;
+    double R[9];
+    st_quat_to_rotmat(im->qvec, R);
+    for (uint64_t k = 0; k < im->num_points2D; k++) {
+      const st_point3d *p = st_point_index_find(m, tab, im->point3D_ids[k]);
+      int64_t x = (int64_t)im->xy[2 * k], y = (int64_t)im->xy[2 * k + 1];
+      if (!p || x < 0 || y < 0 || x >= (int64_t)cam->width || y >= (int64_t)cam->height) continue;
+      double z = st_cam_depth(R, im->tvec, p->xyz), zr = vi.depth[y * (int64_t)cam->width + x];
+      err[n++] = zr > 0 ? fabs(zr - z) / z : 1.0;
+    }
+    st_view_image_free(&vi);
+  }
+  free(tab);
+  double med = NAN;
+  if (n) {
+    med = st_percentile(err, n, 50.0);
+  }
+  free(err);
+  return med;
+}
+
+/* --depth_weight: the rays through SfM keypoints are pulled to end at their
+ * points, so after the same iterations the rendered depth at the keypoints
+ * of the training views is closer to the points' than without it. */
+ST_TEST(train_sfm_depth_loss_pulls_depth_to_points) {
+  omp_set_num_threads(2);
+  st_dataset *ds = NULL;
+  CHECK_OK(load_scene(&ds, 0));
+  if (!ds) return;
+  CHECK(st_dataset_num_sfm(ds) > 1000);
+  double e[2];
+  for (int on = 0; on < 2; on++) {
+    st_train_config tc;
+    small_config(&tc, 100);
+    tc.depth_weight = on ? 0.03 : 0.0;
+    st_trainer *t;
+    CHECK_OK(st_trainer_create(&t, ds, &tc));
+    if (!t) break;
+    st_train_stats st;
+    for (int i = 0; i < 100 && !st_test_failed_now(); i++) CHECK_OK(st_trainer_step(t, &st));
+    e[on] = sfm_depth_error(t, ds);
+    st_trainer_free(t);
+  }
+  printf("  median |z - z_point| / z_point at the SfM keypoints: %.4f without, %.4f with --depth_weight 0.03\n", e[0],
+         e[1]);
+  CHECK(e[1] < 0.7 * e[0]);
   st_dataset_free(ds);
 }
 

@@ -159,7 +159,7 @@ int st_cmd_train(int argc, char **argv) {
   const char *medium_path = NULL;
   const char *test_list = NULL, *medium = "auto", *encoding = "auto", *loss = "auto";
   double dt_min = -1, max_time = 0, lr_init = -1, lr_final = -1, prior_weight = -1, end_prior_weight = -1;
-  double water_weight = 0, distortion_weight = -1;
+  double water_weight = 0, distortion_weight = -1, depth_weight = -1, depth_kappa = -1, depth_rays = -1;
   int seed_iterations = -1;
   double density_bias = NAN, medium_sigma = -1, medium_cmed = -1, object_radius = 0, t_min = -1, max_pixel_mb = 0;
   const char *pixel_cache = NULL;
@@ -203,6 +203,10 @@ int st_cmd_train(int argc, char **argv) {
        "weight of the water term: the medium alone explains the rays it nearly explains (0 = off; experimental)", 0},
       {"distortion_weight", ST_OPT_DOUBLE, &distortion_weight, 0,
        "weight of mip-NeRF 360's distortion loss on the object weights: one compact surface a ray (0 = off)", 0},
+      {"depth_weight", ST_OPT_DOUBLE, &depth_weight, 0,
+       "weight of the SfM depth loss: rays through the training views' SfM keypoints end at their points (0 = off)", 0},
+      {"depth_kappa", ST_OPT_DOUBLE, &depth_kappa, 0, "the SfM depth loss's width, relative to the point's distance (0.05)", 0},
+      {"depth_rays", ST_OPT_DOUBLE, &depth_rays, 0, "share of each batch's rays through SfM keypoints, with --depth_weight (1/16)", 0},
       {"end_prior_weight", ST_OPT_DOUBLE, &end_prior_weight, 0,
        "weight of the same prior on each ray's final object transmittance (1e-1)", 0},
       {"seed_iterations", ST_OPT_INT, &seed_iterations, 0,
@@ -295,11 +299,13 @@ int st_cmd_train(int argc, char **argv) {
     return st_cli_fail(cmd) + 1;
   }
   if (max_iter == 0 || max_iter < -1 || batch == 0 || batch < -1 || max_time < 0 || num_threads < 0 || auto_decide < 0 || prepass_stage < -1 ||
-      !(max_pixel_mb >= 0 && max_pixel_mb < 1e12) || !(water_weight >= 0) || !(distortion_weight >= 0 || distortion_weight == -1) || refine_rounds < 1 || refine_rounds > 100 ||
+      !(max_pixel_mb >= 0 && max_pixel_mb < 1e12) || !(water_weight >= 0) || !(distortion_weight >= 0 || distortion_weight == -1) ||
+      !(depth_weight >= 0 || depth_weight == -1) || !(depth_kappa > 0 || depth_kappa == -1) ||
+      !((depth_rays > 0 && depth_rays <= 1) || depth_rays == -1) || refine_rounds < 1 || refine_rounds > 100 ||
       refine_pixels < 1 || refine_pixels > (1 << 24) || refine_iters < 1 || !(refine_min_gain >= 0)) {
     st_error_set(ST_ERR_ARG, "--max_iterations, --batch_rays must be positive; --max_time_s, --num_threads, "
                              "--auto_decide_iteration, --prepass_stage, --max_pixel_memory_mb, --water_weight, "
-                             "--distortion_weight, "
+                             "--distortion_weight, --depth_weight >= 0; --depth_kappa > 0; --depth_rays in (0, 1]; "
                              "--refine_min_gain >= 0; --refine_poses_rounds 1-100, --refine_pixels_per_image, "
                              "--refine_max_iterations positive");
     return st_cli_fail(cmd) + 1;
@@ -322,6 +328,9 @@ int st_cmd_train(int argc, char **argv) {
   if (end_prior_weight >= 0) tc.end_prior_weight = end_prior_weight;
   if (water_weight > 0) tc.water_weight = water_weight;
   if (distortion_weight >= 0) tc.distortion_weight = distortion_weight;
+  if (depth_weight >= 0) tc.depth_weight = depth_weight;
+  if (depth_kappa > 0) tc.depth_kappa = depth_kappa;
+  if (depth_rays > 0) tc.depth_rays = depth_rays;
   if (seed_iterations >= 0) tc.seed_iterations = seed_iterations;
   if (auto_decide > 0) tc.auto_decide_iteration = auto_decide;
   if (prepass_stage >= 0) tc.prepass_stage = (int)prepass_stage;
