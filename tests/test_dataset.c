@@ -189,7 +189,9 @@ ST_TEST(dataset_batches_uniform_deterministic_no_test_views) {
  * offset, the colour is that pixel's, and the test view's observations are
  * never drawn; the draw is deterministic. */
 ST_TEST(dataset_sfm_rays_end_at_their_points) {
-  const char *dir = st_test_tmpdir("sfm");
+  char dir[2048], cache_dir[2048];
+  snprintf(dir, sizeof dir, "%s", st_test_tmpdir("sfm"));
+  snprintf(cache_dir, sizeof cache_dir, "%s", st_test_tmpdir("sfm_cache"));
   char p[4096];
   snprintf(p, sizeof p, "%s/sparse/0", dir);
   CHECK_OK(st_mkdirs(p));
@@ -277,6 +279,25 @@ ST_TEST(dataset_sfm_rays_end_at_their_points) {
   printf("  SfM rays: %d / %d from the two training views, worst end offset %.2f of the half-pixel bound\n", seen[0],
          seen[1], worst);
   CHECK(seen[0] > 100 && seen[1] > 100);
+  /* the same draw with the pixels in the disk-backed tile cache */
+  st_dataset *dc;
+  char tl[4096];
+  snprintf(tl, sizeof tl, "%s/test.txt", dir);
+  st_dataset_config c;
+  st_dataset_config_default(&c);
+  c.workspace_path = dir;
+  c.test_image_list_path = tl;
+  c.max_pixel_bytes = 1;
+  c.pixel_cache_dir = cache_dir;
+  CHECK_OK(st_dataset_load(&dc, &c));
+  if (dc) {
+    CHECK(st_dataset_pixel_cache(dc, NULL) != NULL);
+    st_rng_seed(&rng2, 4, 1);
+    CHECK_OK(st_dataset_sample_sfm(dc, &rng2, 300, &b2, tt2));
+    CHECK(!memcmp(tt, tt2, sizeof tt) && !memcmp(b.pixel, b2.pixel, 300 * sizeof *b.pixel));
+    for (size_t i = 0; i < 3 * 300; i++) CHECK_NEAR(b2.rgb[(i / 300) * b2.cap + i % 300], b.rgb[(i / 300) * b.cap + i % 300], 1e-3);
+    st_dataset_free(dc);
+  }
   st_ray_batch_free(&b);
   st_ray_batch_free(&b2);
   st_dataset_free(ds);
