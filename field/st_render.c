@@ -492,6 +492,19 @@ static int for_rays_scratch(const gin *in, ray_fn f, const void *ctx, double *ou
   return ST_OK;
 }
 
+/* for_rays_scratch's per-ray values summed in ray order into *sum. */
+static int sum_rays_scratch(const gin *in, ray_fn f, const void *ctx, double *sum, const char *fn) {
+  size_t nr = in->nrays;
+  double *v = malloc((nr ? nr : 1) * sizeof *v);
+  if (!v) return st_error_set(ST_ERR_NOMEM, "%s: %zu rays", fn, nr);
+  int rc = for_rays_scratch(in, f, ctx, v, fn);
+  double s = 0.0;
+  for (size_t r = 0; r < nr && !rc; r++) s += v[r];
+  free(v);
+  *sum = s;
+  return rc;
+}
+
 typedef struct {
   const double *d_rgb_d;
   const float *d_rgb_f;
@@ -711,12 +724,8 @@ static int distortion_gen(const gin *in, double weight, void *d_sigma, double *l
   size_t nr = in->nrays;
   if (!(weight > 0) || !nr) return ST_OK;
   distortion_ctx c = {d_sigma, weight / (double)nr};
-  double *lray = malloc(nr * sizeof *lray);
-  if (!lray) return st_error_set(ST_ERR_NOMEM, "%s: %zu rays", fn, nr);
-  rc = for_rays_scratch(in, distortion_ray_fn, &c, lray, fn);
   double sum = 0.0;
-  for (size_t r = 0; r < nr && !rc; r++) sum += lray[r];
-  free(lray);
+  rc = sum_rays_scratch(in, distortion_ray_fn, &c, &sum, fn);
   if (!rc && loss) *loss = c.scale * sum;
   return rc;
 }
@@ -784,12 +793,8 @@ static int depth_gen(const gin *in, const void *target, double weight, double ka
   }
   if (!nt) return ST_OK;
   depth_ctx c = {target, kappa, weight / (double)nt, d_sigma};
-  double *lray = malloc(nr * sizeof *lray);
-  if (!lray) return st_error_set(ST_ERR_NOMEM, "%s: %zu rays", fn, nr);
-  rc = for_rays_scratch(in, depth_ray_fn, &c, lray, fn);
   double sum = 0.0;
-  for (size_t r = 0; r < nr && !rc; r++) sum += lray[r];
-  free(lray);
+  rc = sum_rays_scratch(in, depth_ray_fn, &c, &sum, fn);
   if (!rc && loss) *loss = c.scale * sum;
   return rc;
 }

@@ -50,17 +50,22 @@ static void small_config(st_train_config *tc, int64_t iters) {
   tc->field.max_resolution = 256;
 }
 
-static double view_psnr(st_trainer *t, const st_dataset *ds, size_t mi) {
+/* Model image mi rendered by the trainer's field with the default view config. */
+static int render_image(st_trainer *t, const st_dataset *ds, size_t mi, st_view_image *v) {
   const st_model *m = st_dataset_model(ds);
   const st_image_rec *im = &m->images[mi];
-  const st_camera *cam = st_model_find_camera(m, im->camera_id);
   st_view_config vc;
   st_view_config_default(&vc);
   vc.medium_kind = st_trainer_medium_kind(t);
   float nr, fr;
   st_dataset_near_far(ds, mi, &nr, &fr);
+  return st_render_view(st_trainer_field(t), st_trainer_occupancy(t), st_dataset_get_norm(ds),
+                        st_model_find_camera(m, im->camera_id), im, nr, fr, &vc, v);
+}
+
+static double view_psnr(st_trainer *t, const st_dataset *ds, size_t mi) {
   st_view_image v;
-  CHECK_OK(st_render_view(st_trainer_field(t), st_trainer_occupancy(t), st_dataset_get_norm(ds), cam, im, nr, fr, &vc, &v));
+  CHECK_OK(render_image(t, ds, mi, &v));
   float *tgt;
   int w, h;
   CHECK_OK(st_dataset_image_pixels(ds, mi, &tgt, &w, &h));
@@ -148,15 +153,8 @@ static double sfm_depth_error(st_trainer *t, const st_dataset *ds) {
     size_t mi = st_dataset_train_image(ds, v);
     const st_image_rec *im = &m->images[mi];
     const st_camera *cam = st_model_find_camera(m, im->camera_id);
-    st_view_config vc;
-    st_view_config_default(&vc);
-    vc.medium_kind = st_trainer_medium_kind(t);
-    float nr, fr;
-    st_dataset_near_far(ds, mi, &nr, &fr);
     st_view_image vi;
-    if (st_render_view(st_trainer_field(t), st_trainer_occupancy(t), st_dataset_get_norm(ds), cam, im, nr, fr, &vc,
-                       &vi))
-      continue;
+    if (render_image(t, ds, mi, &vi)) continue;
     double R[9];
     st_quat_to_rotmat(im->qvec, R);
     for (uint64_t k = 0; k < im->num_points2D; k++) {
@@ -169,10 +167,7 @@ static double sfm_depth_error(st_trainer *t, const st_dataset *ds) {
     st_view_image_free(&vi);
   }
   free(tab);
-  double med = NAN;
-  if (n) {
-    med = st_percentile(err, n, 50.0);
-  }
+  double med = n ? st_percentile(err, n, 50.0) : NAN;
   free(err);
   return med;
 }
