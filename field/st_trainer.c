@@ -76,7 +76,7 @@ void st_train_config_default(st_train_config *c) {
   c->end_prior_weight = 1e-1;
   c->water_weight = 0.0;
   c->distortion_weight = 0.0;
-  c->depth_weight = 0.0;
+  c->depth_weight = 0.03;
   c->depth_kappa = 0.05;
   c->depth_rays = 1.0 / 16.0;
   c->water_kappa = 0.1;

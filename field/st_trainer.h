@@ -53,7 +53,8 @@ typedef struct {
   double water_weight;      /* 0 (off): the water term (st_render_water_loss) on the medium, against the open-water wall */
   double water_kappa;       /* 0.1: its Geman-McClure scale (relative colour error) */
   double distortion_weight; /* 0 (off): mip-NeRF 360's distortion loss on the object weights (st_render_distortion_loss) */
-  double depth_weight;      /* 0 (off): the SfM depth loss (st_render_depth_loss) on rays through SfM keypoints */
+  double depth_weight;      /* 0.03: the SfM depth loss (st_render_depth_loss) on rays through SfM keypoints; nothing
+                               without SfM observations in the training views; 0: off */
   double depth_kappa;       /* 0.05: its kernel's width, relative to the point's distance */
   double depth_rays;        /* 1/16: the batch's share of SfM keypoint rays (with depth_weight > 0) */
   int64_t seed_iterations;  /* 0: Adam steps fitting the initial density to the SfM points (water only, seed_density) */

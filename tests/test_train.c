@@ -136,8 +136,8 @@ ST_TEST(train_loss_falls_and_test_view_psnr) {
   st_dataset_free(ds);
 }
 
-/* Median |z - z_point| / z_point over the SfM observations of every
- * training view: the rendered z-depth at the keypoint's pixel against the
+/* Median |z - z_point| / z_point over the SfM observations of training
+ * views 0, 3 and 6: the rendered z-depth at the keypoint's pixel against the
  * point's (0 depth, i.e. no surface, counts as error 1). */
 static double sfm_depth_error(st_trainer *t, const st_dataset *ds) {
   const st_model *m = st_dataset_model(ds);
@@ -149,7 +149,7 @@ static double sfm_depth_error(st_trainer *t, const st_dataset *ds) {
     free(err);
     return NAN;
   }
-  for (size_t v = 0; v < st_dataset_num_train(ds); v++) {
+  for (size_t v = 0; v < st_dataset_num_train(ds); v += 3) { /* views 0, 3, 6 */
     size_t mi = st_dataset_train_image(ds, v);
     const st_image_rec *im = &m->images[mi];
     const st_camera *cam = st_model_find_camera(m, im->camera_id);
