@@ -493,6 +493,14 @@ int st_trainer_create(st_trainer **out, const st_dataset *ds, const st_train_con
             cfg->medium_fixed ? "held at" : "starts at", m[ST_MED_ATTN_R], m[ST_MED_ATTN_G], m[ST_MED_ATTN_B],
             m[ST_MED_BS_R], m[ST_MED_BS_G], m[ST_MED_BS_B], m[ST_MED_CMED_R], m[ST_MED_CMED_G], m[ST_MED_CMED_B]);
   }
+  if (cfg->progress && cfg->depth_weight > 0) {
+    size_t no = st_dataset_num_sfm(ds);
+    if (no)
+      fprintf(stderr, "seathru train: SfM depth loss on %zu keypoints of the training views (--depth_weight %g)\n", no,
+              cfg->depth_weight);
+    else
+      fprintf(stderr, "seathru train: no SfM points observed in the training views: no SfM depth loss\n");
+  }
   if ((rc = st_field_ws_create(&t->ws, t->field, (size_t)t->cfg.sample_budget, B))) goto fail;
   if ((rc = st_occ_create(&t->occ, st_train_occ_resolution(cfg)))) goto fail;
   st_occ_set_min_step(t->occ, cfg->march.dt_min);

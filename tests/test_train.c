@@ -700,6 +700,8 @@ ST_TEST(train_cli_fixed_medium) {
   /* the start line names the held water, in the model's units */
   CHECK(st_test_system("grep -q 'medium held at beta_D 0.4 0.2 0.12, beta_B 0.3 0.16 0.1, B_inf 0.05 0.18 0.3' "
                        "%s/e0", dir) == 0);
+  /* and the SfM depth loss its keypoints (sparse_gt has tracks) */
+  CHECK(st_test_system("grep -q 'SfM depth loss on [1-9][0-9]* keypoints of the training views' %s/e0", dir) == 0);
   double want[ST_MED_NCH], got[ST_MED_NCH];
   int kind = -1;
   CHECK_OK(st_medium_json_read(gt, want, NULL));
