@@ -306,7 +306,16 @@ size_t st_dataset_num_sfm(const st_dataset *d) { return d->n_obs; }
 
 int st_dataset_sample_sfm(const st_dataset *d, st_rng *rng, size_t n, st_ray_batch *out, float *target_t) {
   if (!d->n_obs) return st_error_set(ST_ERR_STATE, "dataset: no SfM observations in the training views");
-  if (n > out->cap) return st_error_set(ST_ERR_ARG, "SfM rays: %zu rays, the batch holds %zu", n, out->cap);
+  const size_t old = out->n;
+  if (n > out->cap || old > out->cap - n)
+    return st_error_set(ST_ERR_ARG, "SfM rays: %zu rays before %zu, the batch holds %zu", n, old, out->cap);
+  /* the rays already there move up by n (a uniform batch is grouped by view:
+   * overwriting its front would starve the first views) */
+  float *fs[] = {out->ox, out->oy, out->oz, out->dx, out->dy, out->dz, out->near, out->far, out->cam_z,
+                 out->rgb, out->rgb + out->cap, out->rgb + 2 * out->cap};
+  for (size_t a = 0; a < sizeof fs / sizeof fs[0]; a++) memmove(fs[a] + n, fs[a], old * sizeof(float));
+  memmove(out->image + n, out->image, old * sizeof *out->image);
+  memmove(out->pixel + n, out->pixel, old * sizeof *out->pixel);
   const st_model *m = &d->model;
   for (size_t i = 0; i < n; i++) {
     size_t k = st_rng_below(rng, (uint32_t)(d->n_obs < UINT32_MAX ? d->n_obs : UINT32_MAX));
@@ -330,7 +339,7 @@ int st_dataset_sample_sfm(const st_dataset *d, st_rng *rng, size_t n, st_ray_bat
     float cz = out->cam_z[i];
     target_t[i] = z > 0 && cz > 0 && isfinite(z) ? (float)(z * d->norm.scale / cz) : NAN;
   }
-  if (out->n < n) out->n = n;
+  out->n = old + n;
   return ST_OK;
 }
 

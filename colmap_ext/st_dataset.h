@@ -128,8 +128,9 @@ int st_ray_batch_reserve(st_ray_batch *b, size_t n);
  * a few hundred tiles (rays of one tile are correlated, not biased). */
 int st_dataset_sample_batch(const st_dataset *d, st_rng *rng, size_t n, st_ray_batch *out);
 
-/* SfM depth rays: rays [0, n) of `out` (its cap must hold n; out->n grows
- * to n if smaller) become the pixels holding n keypoints drawn uniformly
+/* SfM depth rays, put before the batch's rays: those move to [n, n + out->n)
+ * (the cap must hold both; out->n grows by n) and rays [0, n) become the
+ * pixels holding n keypoints drawn uniformly
  * over the training views' observations of SfM points, with their colours,
  * and target_t[i] the point's distance along ray i (normalised units, from
  * its z-depth under the current pose; NaN if behind the camera). */

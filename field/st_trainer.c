@@ -588,12 +588,13 @@ int st_trainer_step(st_trainer *t, st_train_stats *st) {
   if (t->cfg.coarse_to_fine > 0)
     st_field_set_coarse_to_fine(t->field, t->cfg.coarse_levels, run_progress(t) / t->cfg.coarse_to_fine);
   st_ray_batch *rb = &t->batch;
-  if ((rc = st_dataset_sample_batch(t->ds, &t->rng[RNG_BATCH], B, rb))) return rc;
-  /* SfM depth rays first: the sample budget keeps a prefix of the batch */
-  const int depth_on = t->cfg.depth_weight > 0 && st_dataset_num_sfm(t->ds) > 0;
+  /* SfM depth rays first (the sample budget keeps a prefix of the batch),
+   * then B - K uniform rays */
+  const int depth_on = t->cfg.depth_weight > 0 && st_dataset_num_sfm(t->ds) > 0 && B > 1;
+  const size_t K = depth_on ? (size_t)fmax(1.0, fmin((double)B - 1, ceil(t->cfg.depth_rays * (double)B))) : 0;
+  if ((rc = st_dataset_sample_batch(t->ds, &t->rng[RNG_BATCH], B - K, rb))) return rc;
   if (depth_on) {
     for (size_t i = 0; i < B; i++) t->target_t[i] = NAN;
-    size_t K = (size_t)fmax(1.0, fmin((double)B, ceil(t->cfg.depth_rays * (double)B)));
     if ((rc = st_dataset_sample_sfm(t->ds, &t->rng[RNG_BATCH], K, rb, t->target_t))) return rc;
   }
   st_samples *s = &t->samples;

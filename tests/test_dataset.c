@@ -244,9 +244,23 @@ ST_TEST(dataset_sfm_rays_end_at_their_points) {
   st_ray_batch_init(&b);
   st_ray_batch_init(&b2);
   CHECK_OK(st_ray_batch_reserve(&b, 300));
-  CHECK_OK(st_ray_batch_reserve(&b2, 300));
+  CHECK_OK(st_ray_batch_reserve(&b2, 400));
   float tt[300], tt2[300];
   CHECK_OK(st_dataset_sample_sfm(ds, &rng, 300, &b, tt));
+  /* put before a batch: its rays move up intact */
+  st_rng ru;
+  st_rng_seed(&ru, 5, 1);
+  CHECK_OK(st_dataset_sample_batch(ds, &ru, 100, &b2));
+  uint32_t upix[100];
+  float udx[100], ug[100];
+  for (int i = 0; i < 100; i++) upix[i] = b2.pixel[i], udx[i] = b2.dx[i], ug[i] = b2.rgb[b2.cap + i];
+  CHECK_OK(st_dataset_sample_sfm(ds, &rng2, 300, &b2, tt2));
+  CHECK(b2.n == 400);
+  for (int i = 0; i < 100; i++)
+    CHECK(b2.pixel[300 + i] == upix[i] && b2.dx[300 + i] == udx[i] && b2.rgb[b2.cap + 300 + i] == ug[i]);
+  CHECK(st_dataset_sample_sfm(ds, &rng2, 1, &b2, tt2) == ST_ERR_ARG); /* full */
+  st_rng_seed(&rng2, 4, 1);
+  b2.n = 0;
   CHECK_OK(st_dataset_sample_sfm(ds, &rng2, 300, &b2, tt2));
   CHECK(b.n == 300 && !memcmp(tt, tt2, sizeof tt) && !memcmp(b.pixel, b2.pixel, 300 * sizeof *b.pixel));
   int seen[2] = {0, 0};
@@ -293,6 +307,7 @@ ST_TEST(dataset_sfm_rays_end_at_their_points) {
   if (dc) {
     CHECK(st_dataset_pixel_cache(dc, NULL) != NULL);
     st_rng_seed(&rng2, 4, 1);
+    b2.n = 0;
     CHECK_OK(st_dataset_sample_sfm(dc, &rng2, 300, &b2, tt2));
     CHECK(!memcmp(tt, tt2, sizeof tt) && !memcmp(b.pixel, b2.pixel, 300 * sizeof *b.pixel));
     for (size_t i = 0; i < 3 * 300; i++) CHECK_NEAR(b2.rgb[(i / 300) * b2.cap + i % 300], b.rgb[(i / 300) * b.cap + i % 300], 1e-3);
