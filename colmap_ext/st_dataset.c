@@ -122,6 +122,43 @@ int st_ray_batch_reserve(st_ray_batch *b, size_t n) {
   return ST_OK;
 }
 
+/* Rays [from, n) in a random order (Fisher-Yates, deterministic in rng):
+ * the batch is generated grouped by view or tile, and a consumer that keeps
+ * a prefix (the trainer under its sample budget) must drop a random subset,
+ * not the last views. */
+int st_ray_batch_shuffle(st_ray_batch *b, st_rng *rng, size_t from) {
+  if (from >= b->n) return ST_OK;
+  const size_t m = b->n - from;
+  if (m > UINT32_MAX) return st_error_set(ST_ERR_ARG, "ray batch shuffle: %zu rays", m);
+  uint32_t *perm = malloc(m * sizeof *perm), *tmp = malloc(m * sizeof *tmp);
+  if (!perm || !tmp) {
+    free(perm), free(tmp);
+    return st_error_set(ST_ERR_NOMEM, "ray batch shuffle of %zu rays: out of memory", m);
+  }
+  for (size_t i = 0; i < m; i++) perm[i] = (uint32_t)i;
+  for (size_t i = m - 1; i > 0; i--) {
+    size_t j = st_rng_below(rng, (uint32_t)(i + 1));
+    uint32_t x = perm[i];
+    perm[i] = perm[j], perm[j] = x;
+  }
+  /* floats and uint32 are both 4 bytes: one gather buffer for every array */
+  float *fs[] = {b->ox, b->oy, b->oz, b->dx, b->dy, b->dz, b->near, b->far, b->cam_z,
+                 b->rgb, b->rgb + b->cap, b->rgb + 2 * b->cap};
+  for (size_t a = 0; a < sizeof fs / sizeof fs[0]; a++) {
+    float *f = fs[a] + from, *t = (float *)(void *)tmp;
+    for (size_t i = 0; i < m; i++) t[i] = f[perm[i]];
+    memcpy(f, t, m * sizeof *f);
+  }
+  uint32_t *us[] = {b->image, b->pixel};
+  for (size_t a = 0; a < 2; a++) {
+    uint32_t *u = us[a] + from;
+    for (size_t i = 0; i < m; i++) tmp[i] = u[perm[i]];
+    memcpy(u, tmp, m * sizeof *u);
+  }
+  free(perm), free(tmp);
+  return ST_OK;
+}
+
 /* ---- rays ---- */
 
 /* Fills rays [k0, k0+n) of `out` for pixels (pix[i] row-major) of one view. */
@@ -260,7 +297,7 @@ int st_dataset_sample_batch(const st_dataset *d, st_rng *rng, size_t n, st_ray_b
     return st_error_set(ST_ERR_STATE, "dataset: no training pixels");
   int rc = st_ray_batch_reserve(out, n);
   if (rc) return rc;
-  if (d->cache) return sample_tiles(d, rng, n, out);
+  if (d->cache) return (rc = sample_tiles(d, rng, n, out)) ? rc : st_ray_batch_shuffle(out, rng, 0);
   uint64_t total = d->pix_offset[d->n_train];
   /* Draw pixel ids in the global training-pixel index space (uniform over
    * pixels, so a larger image gets proportionally more rays), then sort them
@@ -299,7 +336,7 @@ int st_dataset_sample_batch(const st_dataset *d, st_rng *rng, size_t n, st_ray_b
   free(ids);
   free(pix);
   out->n = n;
-  return ST_OK;
+  return st_ray_batch_shuffle(out, rng, 0);
 }
 
 size_t st_dataset_num_sfm(const st_dataset *d) { return d->n_obs; }

@@ -119,13 +119,17 @@ typedef struct {
 void st_ray_batch_init(st_ray_batch *b);
 void st_ray_batch_free(st_ray_batch *b);
 int st_ray_batch_reserve(st_ray_batch *b, size_t n);
+/* Rays [from, b->n) permuted uniformly at random (deterministic in rng). */
+int st_ray_batch_shuffle(st_ray_batch *b, st_rng *rng, size_t from);
 
 /* n rays uniform over all training pixels (each pixel equally likely),
  * deterministic in rng. Fills targets.  Pixels in memory: n independent
  * draws.  Pixels on disk: ceil(n / rays_per_tile) tiles, each chosen with
  * probability proportional to its valid pixels, and rays uniform inside
  * them, so each ray is still uniform over all pixels while a batch reads
- * a few hundred tiles (rays of one tile are correlated, not biased). */
+ * a few hundred tiles (rays of one tile are correlated, not biased).
+ * Either way the rays come back in random order, so any prefix of the
+ * batch is a uniform subset of it. */
 int st_dataset_sample_batch(const st_dataset *d, st_rng *rng, size_t n, st_ray_batch *out);
 
 /* SfM depth rays, put before the batch's rays: those move to [n, n + out->n)

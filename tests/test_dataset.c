@@ -151,7 +151,7 @@ ST_TEST(dataset_batches_uniform_deterministic_no_test_views) {
   st_ray_batch b, b2;
   st_ray_batch_init(&b);
   st_ray_batch_init(&b2);
-  size_t per_image[3] = {0, 0, 0};
+  size_t per_image[3] = {0, 0, 0}, prefix1 = 0;
   for (size_t it = 0; it < N / 4000; it++) {
     CHECK_OK(st_dataset_sample_batch(ds, &rng, 4000, &b));
     CHECK_OK(st_dataset_sample_batch(ds, &rng2, 4000, &b2));
@@ -160,8 +160,12 @@ ST_TEST(dataset_batches_uniform_deterministic_no_test_views) {
       CHECK(b.image[i] < 3);
       per_image[b.image[i]]++;
       cnt[b.image[i] * P + b.pixel[i]]++;
+      prefix1 += i < 400 && b.image[i] == 1;
     }
   }
+  /* random order: the first tenth of each batch (what a consumer keeping a
+   * prefix gets) is half image 1 too, not all image 0 (5 sigma) */
+  CHECK_NEAR((double)prefix1 / (N / 10), 0.5, 5 * sqrt(0.25 / (N / 10)));
   CHECK(per_image[2] == 0); /* c.png is the test view */
   CHECK(st_dataset_is_test(ds, 2) && !st_dataset_is_test(ds, 0));
   /* both training images have 1200 pixels: half the rays each (5 sigma) */

@@ -213,8 +213,11 @@ ST_TEST(cache_draws_uniform_over_pixels_and_deterministic) {
   st_ray_batch_init(&b);
   st_ray_batch_init(&b2);
   int same = 1;
+  size_t prefix[NI] = {0};
   for (size_t it = 0; it < N / B; it++) {
     CHECK_OK(st_dataset_sample_batch(ds, &rng, B, &b));
+    for (size_t i = 0; i < B / 10; i++)
+      if (b.image[i] < NI) prefix[b.image[i]]++;
     /* a second dataset (its own cache file) and generator with the seed */
     CHECK_OK(st_dataset_sample_batch(ds2, &rng2, B, &b2));
     same &= !memcmp(b.pixel, b2.pixel, B * sizeof *b.pixel) && !memcmp(b.image, b2.image, B * sizeof *b.image) &&
@@ -232,6 +235,9 @@ ST_TEST(cache_draws_uniform_over_pixels_and_deterministic) {
   for (int k = 0; k < 3; k++) {
     double p = (double)(k_w[k] * k_h[k]) / TRAIN_PX;
     CHECK_NEAR((double)per_image[k] / N, p, 5 * sqrt(R * p * (1 - p) / N));
+    /* random order: the first tenth of a batch holds every image in its share
+     * (tiles are drawn in pixel-id order, so without the shuffle it is im0's) */
+    CHECK_NEAR((double)prefix[k] / (N / 10), p, 5 * sqrt(R * p * (1 - p) / (N / 10)));
   }
   /* chi-square over all training pixels.  Independent draws (the in-memory
    * path) give E = P - 1.  Tiles of R rays give, per pixel of a tile with v
