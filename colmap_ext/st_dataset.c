@@ -122,6 +122,17 @@ int st_ray_batch_reserve(st_ray_batch *b, size_t n) {
   return ST_OK;
 }
 
+/* A batch's per-ray arrays (everything that moves with a ray): 12 float
+ * arrays (rgb as its three planes) and 2 uint32 arrays; one list, so a new
+ * field cannot be forgotten by one of the functions that move rays. */
+enum { BATCH_NF = 12, BATCH_NU = 2 };
+static void batch_arrays(st_ray_batch *b, float *fs[BATCH_NF], uint32_t *us[BATCH_NU]) {
+  float *f[BATCH_NF] = {b->ox,  b->oy,  b->oz,     b->dx,  b->dy,           b->dz,
+                        b->near, b->far, b->cam_z, b->rgb, b->rgb + b->cap, b->rgb + 2 * b->cap};
+  memcpy(fs, f, sizeof f);
+  us[0] = b->image, us[1] = b->pixel;
+}
+
 /* Rays [from, n) in a random order (Fisher-Yates, deterministic in rng):
  * the batch is generated grouped by view or tile, and a consumer that keeps
  * a prefix (the trainer under its sample budget) must drop a random subset,
@@ -142,15 +153,15 @@ int st_ray_batch_shuffle(st_ray_batch *b, st_rng *rng, size_t from) {
     perm[i] = perm[j], perm[j] = x;
   }
   /* floats and uint32 are both 4 bytes: one gather buffer for every array */
-  float *fs[] = {b->ox, b->oy, b->oz, b->dx, b->dy, b->dz, b->near, b->far, b->cam_z,
-                 b->rgb, b->rgb + b->cap, b->rgb + 2 * b->cap};
-  for (size_t a = 0; a < sizeof fs / sizeof fs[0]; a++) {
+  float *fs[BATCH_NF];
+  uint32_t *us[BATCH_NU];
+  batch_arrays(b, fs, us);
+  for (size_t a = 0; a < BATCH_NF; a++) {
     float *f = fs[a] + from, *t = (float *)(void *)tmp;
     for (size_t i = 0; i < m; i++) t[i] = f[perm[i]];
     memcpy(f, t, m * sizeof *f);
   }
-  uint32_t *us[] = {b->image, b->pixel};
-  for (size_t a = 0; a < 2; a++) {
+  for (size_t a = 0; a < BATCH_NU; a++) {
     uint32_t *u = us[a] + from;
     for (size_t i = 0; i < m; i++) tmp[i] = u[perm[i]];
     memcpy(u, tmp, m * sizeof *u);
@@ -346,13 +357,14 @@ int st_dataset_sample_sfm(const st_dataset *d, st_rng *rng, size_t n, st_ray_bat
   const size_t old = out->n;
   if (n > out->cap || old > out->cap - n)
     return st_error_set(ST_ERR_ARG, "SfM rays: %zu rays before %zu, the batch holds %zu", n, old, out->cap);
-  /* the rays already there move up by n (a uniform batch is grouped by view:
-   * overwriting its front would starve the first views) */
-  float *fs[] = {out->ox, out->oy, out->oz, out->dx, out->dy, out->dz, out->near, out->far, out->cam_z,
-                 out->rgb, out->rgb + out->cap, out->rgb + 2 * out->cap};
-  for (size_t a = 0; a < sizeof fs / sizeof fs[0]; a++) memmove(fs[a] + n, fs[a], old * sizeof(float));
-  memmove(out->image + n, out->image, old * sizeof *out->image);
-  memmove(out->pixel + n, out->pixel, old * sizeof *out->pixel);
+  /* the rays already there move up by n, intact: the SfM rays take the
+   * front, which a consumer keeping a prefix (the trainer's sample budget)
+   * always keeps, and none of the caller's rays is lost */
+  float *fs[BATCH_NF];
+  uint32_t *us[BATCH_NU];
+  batch_arrays(out, fs, us);
+  for (size_t a = 0; a < BATCH_NF; a++) memmove(fs[a] + n, fs[a], old * sizeof(float));
+  for (size_t a = 0; a < BATCH_NU; a++) memmove(us[a] + n, us[a], old * sizeof(uint32_t));
   const st_model *m = &d->model;
   for (size_t i = 0; i < n; i++) {
     size_t k = st_rng_below(rng, (uint32_t)(d->n_obs < UINT32_MAX ? d->n_obs : UINT32_MAX));
