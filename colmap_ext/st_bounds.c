@@ -183,6 +183,11 @@ void st_bounds_normalize(const st_scene_norm *n, st_image_bounds *b, size_t coun
   for (size_t i = 0; i < count; i++) b[i].near_norm = n->scale * b[i].near, b[i].far_norm = n->scale * b[i].far;
 }
 
+float st_bounds_march_near(const st_image_bounds *b) {
+  double nr = b && isfinite(b->near_norm) && b->near_norm > 0 ? b->near_norm : 0.01;
+  return (float)fmin(nr, 0.5);
+}
+
 void st_norm_identity(st_scene_norm *n) {
   memset(n, 0, sizeof *n);
   n->scale = 1;

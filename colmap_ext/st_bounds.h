@@ -87,6 +87,14 @@ int st_norm_from_model(const st_model *m, const st_bounds_opts *opts, st_scene_n
 /* near_norm = scale * near, far_norm = scale * far. */
 void st_bounds_normalize(const st_scene_norm *n, st_image_bounds *b, size_t count);
 
+/* Where a view's rays start (normalised distance along the ray): its
+ * near_norm, at most 0.5 (a quarter of the normalised box), 0.01 when b is
+ * NULL or has no usable near.  A z-depth is <= the distance along any ray
+ * of the view, so the start is safe for every pixel.  Training
+ * (st_dataset) and `seathru depth` both start there, so a product never
+ * sees a stretch of ray the field was not trained on. */
+float st_bounds_march_near(const st_image_bounds *b);
+
 void st_norm_identity(st_scene_norm *n);
 /* y = s R (x - c) */
 void st_norm_apply_point(const st_scene_norm *n, const double x[3], double y[3]);

@@ -626,11 +626,9 @@ static int compute_bounds(st_dataset *d, const char *input_path) {
     free(gm);
   }
   for (size_t i = 0; i < ni; i++) {
-    /* near is a z-depth (<= the distance along any ray of the view), so it is
-     * a safe start for the march; the medium integral runs to infinity so an
-     * open-water pixel renders B_inf exactly (st_render.h) */
-    double nr = have && isfinite(b[i].near_norm) && b[i].near_norm > 0 ? b[i].near_norm : 0.01;
-    d->near[i] = (float)fmin(nr, 0.5);
+    /* the medium integral runs to infinity so an open-water pixel renders
+     * B_inf exactly (st_render.h) */
+    d->near[i] = st_bounds_march_near(have ? &b[i] : NULL);
     d->far[i] = INFINITY;
   }
   free(b);

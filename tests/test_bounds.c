@@ -218,3 +218,20 @@ ST_TEST(degenerate_scene_rejected) {
   CHECK(st_norm_from_model(m, NULL, &n, NULL, NULL) == ST_ERR_RANGE);
   free_model(m);
 }
+
+/* The march start: the view's normalised near, capped at 0.5, 0.01 without one. */
+ST_TEST(march_near_caps_and_falls_back) {
+  st_image_bounds b;
+  memset(&b, 0, sizeof b);
+  b.near_norm = 0.3;
+  CHECK(st_bounds_march_near(&b) == 0.3f);
+  b.near_norm = 0.7;
+  CHECK(st_bounds_march_near(&b) == 0.5f);
+  b.near_norm = 0.0;
+  CHECK(st_bounds_march_near(&b) == 0.01f);
+  b.near_norm = NAN;
+  CHECK(st_bounds_march_near(&b) == 0.01f);
+  b.near_norm = INFINITY;
+  CHECK(st_bounds_march_near(&b) == 0.01f);
+  CHECK(st_bounds_march_near(NULL) == 0.01f);
+}

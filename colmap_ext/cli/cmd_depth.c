@@ -187,8 +187,8 @@ int st_cmd_depth(int argc, char **argv) {
     for (size_t i = 0; i < m.num_images; i++) sel[nsel++] = i;
   }
 
-  /* near as in training (st_dataset): the P0.1 SfM z-depth of each view,
-   * capped at 0.5 normalised units; far open (the medium runs to infinity) */
+  /* near as in training (st_bounds_march_near); far open (the medium runs
+   * to infinity) */
   bounds = malloc(m.num_images * sizeof *bounds);
   if (!bounds) {
     rc = st_error_set(ST_ERR_NOMEM, "depth: out of memory");
@@ -236,8 +236,7 @@ int st_cmd_depth(int argc, char **argv) {
     size_t i = sel[k];
     const st_image_rec *im = &um.images[i];
     const st_camera *pin = st_model_find_camera(&um, im->camera_id);
-    double nr = have_bounds && isfinite(bounds[i].near_norm) && bounds[i].near_norm > 0 ? bounds[i].near_norm : 0.01;
-    float near = (float)fmin(nr, 0.5);
+    float near = st_bounds_march_near(have_bounds ? &bounds[i] : NULL);
     double t0 = now_s();
     st_depth_view v, vm;
     st_camera mvs;
