@@ -70,7 +70,7 @@ void st_train_config_default(st_train_config *c) {
   c->medium = ST_MEDIUM_AUTO;
   c->loss = ST_LOSS_AUTO;
   c->lr_init = 1e-2;
-  c->lr_final = 1e-4;
+  c->lr_final = 1e-3;
   c->lr_warmup = 100;
   c->prior_weight = 1e-3;
   c->end_prior_weight = 1e-1;

@@ -46,7 +46,7 @@ typedef struct {
   int medium_fixed;         /* 1: the medium is held at medium_const (COLMAP units, ST_MED_* order), kind 6 */
   double medium_const[ST_MED_NCH];
   int loss;                 /* st_loss_kind (auto: rawnerf, mse_srgb for sRGB inputs with medium none) */
-  double lr_init, lr_final; /* 1e-2 -> 1e-4 */
+  double lr_init, lr_final; /* 1e-2 -> 1e-3 */
   int64_t lr_warmup;        /* 100 (capped at max_iterations / 8) */
   double prior_weight;      /* 1e-3 (eq. 24 lambda; the official 1e-4 averages over samples spread through empty space too) */
   double end_prior_weight;  /* 1e-1: the same prior on each ray's final object transmittance (st_render_prior) */

@@ -514,6 +514,10 @@ ST_TEST(train_medium_colour_starts_at_pixel_median) {
 ST_TEST(train_lr_schedule_and_medium_rule) {
   st_train_config c;
   st_train_config_default(&c);
+  /* the default decays to 1e-3 (docs/training.md, session 15); the
+   * schedule's shape is checked on 1e-2 -> 1e-4 */
+  CHECK(c.lr_init == 1e-2 && c.lr_final == 1e-3);
+  c.lr_final = 1e-4;
   c.max_iterations = 10000;
   c.lr_warmup = 512;
   CHECK_CLOSE(st_train_lr(&c, 0), 1e-4, 1e-9, 0);

@@ -197,7 +197,7 @@ int st_cmd_train(int argc, char **argv) {
       {"image_encoding", ST_OPT_STRING, &encoding, 0, "auto | srgb | linear: how to decode the images (auto)", 0},
       {"batch_rays", ST_OPT_INT, &batch, 0, "rays per iteration (4096)", 0},
       {"lr_init", ST_OPT_DOUBLE, &lr_init, 0, "initial learning rate (1e-2)", 0},
-      {"lr_final", ST_OPT_DOUBLE, &lr_final, 0, "final learning rate (1e-4)", 0},
+      {"lr_final", ST_OPT_DOUBLE, &lr_final, 0, "final learning rate (1e-3)", 0},
       {"prior_weight", ST_OPT_DOUBLE, &prior_weight, 0, "transmittance prior weight, mean over samples (1e-3; the official code 1e-4)", 0},
       {"water_weight", ST_OPT_DOUBLE, &water_weight, 0,
        "weight of the water term: the medium alone explains the rays it nearly explains (0 = off; experimental)", 0},
