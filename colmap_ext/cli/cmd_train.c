@@ -160,7 +160,7 @@ int st_cmd_train(int argc, char **argv) {
   const char *test_list = NULL, *medium = "auto", *encoding = "auto", *loss = "auto";
   double dt_min = -1, max_time = 0, lr_init = -1, lr_final = -1, prior_weight = -1, end_prior_weight = -1;
   double water_weight = 0, distortion_weight = -1, depth_weight = -1, depth_kappa = -1, depth_rays = -1;
-  int seed_iterations = -1;
+  int64_t seed_iterations = -1; /* ST_OPT_INT writes an int64_t */
   double density_bias = NAN, medium_sigma = -1, medium_cmed = -1, object_radius = 0, t_min = -1, max_pixel_mb = 0;
   const char *pixel_cache = NULL;
   int64_t max_iter = -1, num_threads = 0, seed = 0, batch = -1, ckpt_every = -1, log_every = -1, stop_at = 0;
