@@ -47,6 +47,10 @@ struct st_occupancy {
   int no_mean_clamp; /* 1: the threshold is absolute (st_occ_set_mean_clamp) */
   size_t batch;
   int nupdates;
+  /* st_occ_force_cells: cells, 4^3 and 16^3 blocks switched on that were off
+   * (restored to off by st_occ_unforce) */
+  size_t *forced;
+  size_t nforced, cap_forced;
 };
 
 static inline int bit_get(const uint64_t *b, size_t i) { return (int)((b[i >> 6] >> (i & 63)) & 1u); }
@@ -96,6 +100,7 @@ void st_occ_free(st_occupancy *o) {
   free(o->hidden);
   free(o->coarse);
   free(o->coarse2);
+  free(o->forced);
   free(o);
 }
 
@@ -174,12 +179,67 @@ void st_occ_rebuild_bits(st_occupancy *o, float threshold) {
   double mean = nvis ? sum / (double)nvis : nall ? sum_all / (double)nall : 0.0;
   double th = o->no_mean_clamp ? (double)threshold : fmin((double)threshold, mean);
   o->last_threshold = (float)th;
+  o->nforced = 0; /* everything is recomputed: nothing forced remains to undo */
   memset(o->bits, 0, nwords * sizeof *o->bits);
   for (size_t i = 0; i < n; i++) {
     if (bit_get(o->hidden, i)) continue;
     if ((double)o->density[i] * (double)st_occ_cell_step(o, i) > th) bit_set(o->bits, i);
   }
   rebuild_coarse(o);
+}
+
+/* Entries of o->forced: the level in the top two bits (0 cell, 1 4^3 block,
+ * 2 16^3 block), the index below. */
+#define FORCE_SHIFT 62
+static int force_push(st_occupancy *o, size_t level, size_t idx) {
+  if (o->nforced == o->cap_forced) {
+    size_t cap = o->cap_forced ? 2 * o->cap_forced : 4096;
+    size_t *p = realloc(o->forced, cap * sizeof *p);
+    if (!p) return st_error_set(ST_ERR_NOMEM, "occupancy grid: out of memory forcing %zu cells", cap);
+    o->forced = p, o->cap_forced = cap;
+  }
+  o->forced[o->nforced++] = (level << FORCE_SHIFT) | idx;
+  return ST_OK;
+}
+
+int st_occ_force_cells(st_occupancy *o, size_t n, const float *gx, const float *gy, const float *gz) {
+  const int res = o->res;
+  for (size_t k = 0; k < n; k++) {
+    if (!(gx[k] >= 0.f && gx[k] <= 1.f && gy[k] >= 0.f && gy[k] <= 1.f && gz[k] >= 0.f && gz[k] <= 1.f)) continue;
+    int c[3] = {(int)(gx[k] * (float)res), (int)(gy[k] * (float)res), (int)(gz[k] * (float)res)};
+    for (int a = 0; a < 3; a++)
+      if (c[a] >= res) c[a] = res - 1;
+    size_t i = cell_index(res, c[0], c[1], c[2]);
+    if (bit_get(o->bits, i) || bit_get(o->hidden, i)) continue;
+    int rc;
+    if ((rc = force_push(o, 0, i))) return rc;
+    bit_set(o->bits, i);
+    size_t b1 = cell_index(o->cres, c[0] / BLOCK, c[1] / BLOCK, c[2] / BLOCK);
+    if (!o->coarse[b1]) {
+      if ((rc = force_push(o, 1, b1))) return rc;
+      o->coarse[b1] = 1;
+    }
+    size_t b2 = cell_index(o->cres2, c[0] / BLOCK2, c[1] / BLOCK2, c[2] / BLOCK2);
+    if (!o->coarse2[b2]) {
+      if ((rc = force_push(o, 2, b2))) return rc;
+      o->coarse2[b2] = 1;
+    }
+  }
+  return ST_OK;
+}
+
+void st_occ_unforce(st_occupancy *o) {
+  const size_t mask = ((size_t)1 << FORCE_SHIFT) - 1;
+  for (size_t k = 0; k < o->nforced; k++) {
+    size_t e = o->forced[k], level = e >> FORCE_SHIFT, idx = e & mask;
+    if (level == 0)
+      o->bits[idx >> 6] &= ~((uint64_t)1 << (idx & 63));
+    else if (level == 1)
+      o->coarse[idx] = 0;
+    else
+      o->coarse2[idx] = 0;
+  }
+  o->nforced = 0;
 }
 
 void st_occ_set_mean_clamp(st_occupancy *o, int on) { o->no_mean_clamp = !on; }

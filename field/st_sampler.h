@@ -44,6 +44,15 @@ void st_occ_rebuild_bits(st_occupancy *o, float threshold);
  * cells thinner than the absolute threshold are pruned and the medium must
  * explain the water. */
 void st_occ_set_mean_clamp(st_occupancy *o, int on);
+/* Switches on, until st_occ_unforce, the empty cells (not hidden ones)
+ * holding the given grid-frame points, with their coarse blocks; points
+ * outside [0,1]^3 are ignored.  st_occ_unforce restores exactly the state
+ * before (an update or rebuild in between makes it a no-op).  Why: the SfM
+ * depth loss acts through samples, and a ray whose SfM point lies in a cell
+ * the young field had emptied has none there (docs/training.md, "Forced
+ * SfM windows"). */
+int st_occ_force_cells(st_occupancy *o, size_t n, const float *gx, const float *gy, const float *gz);
+void st_occ_unforce(st_occupancy *o);
 
 /* ---- Added by the sampler implementation (G1) ---------------------------
  * Lower-level update with a density callback over grid-frame points, so the

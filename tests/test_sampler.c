@@ -702,6 +702,80 @@ ST_TEST(occ_update_ball_visibility_and_subset) {
   st_occ_free(o);
 }
 
+/* Forced cells: on for one march, off again after st_occ_unforce, exactly
+ * as before (an occupied cell stays occupied, a hidden one is never forced);
+ * the march sees them with their coarse blocks. */
+ST_TEST(occ_force_cells_then_unforce) {
+  const int res = 32;
+  st_occupancy *o = NULL;
+  CHECK_OK(st_occ_create(&o, res));
+  if (!o) return;
+  st_rng g;
+  st_rng_seed(&g, 4, 4);
+  size_t n = st_occ_num_cells(o);
+  uint8_t *vis = malloc(n);
+  for (size_t i = 0; i < n; i++) vis[i] = (i % res) != 20; /* the plane of cells x = 20 hidden */
+  st_occ_mark_visible(o, vis);
+  /* sigma = 100 inside a ball of radius 0.2: occupied cells near the centre */
+  dens_ctx d = {.value = 100.0, .radius = 0.2};
+  CHECK_OK(st_occ_update_fn(o, dens_fn, &d, &g, 0.95f, 0.01f, 1.0));
+  uint64_t *before = calloc((n + 63) / 64, sizeof *before);
+  size_t nbefore = 0;
+  for (int z = 0; z < res; z++)
+    for (int y = 0; y < res; y++)
+      for (int x = 0; x < res; x++)
+        if (st_occ_cell_occupied(o, x, y, z)) {
+          size_t i = ((size_t)z * res + y) * res + x;
+          before[i >> 6] |= (uint64_t)1 << (i & 63), nbefore++;
+        }
+  CHECK(nbefore > 0 && st_occ_cell_occupied(o, 16, 16, 16));
+  /* grid points in cells (24,16,16) (empty), (16,16,16) (occupied), (20,16,16) (hidden), one outside */
+  float gx[4] = {24.5f / res, 16.5f / res, 20.5f / res, -0.5f}, gy[4] = {16.5f / res, 16.5f / res, 16.5f / res, 0.5f},
+        gz[4] = {16.5f / res, 16.5f / res, 16.5f / res, 0.5f};
+  CHECK_OK(st_occ_force_cells(o, 4, gx, gy, gz));
+  CHECK(st_occ_cell_occupied(o, 24, 16, 16));
+  CHECK(!st_occ_cell_occupied(o, 20, 16, 16));
+  CHECK_CLOSE(st_occ_fraction(o), (double)(nbefore + 1) / (double)n, 1e-12, 0);
+  /* a ray along +x at y = z = the cells' centre, from the ball's far side
+   * (normalised x 0.5) on: samples exactly in cell 24, x in [4*24/32 - 2,
+   * 4*25/32 - 2] = [1, 1.125] (the first shell cell) */
+  st_march_config mc;
+  st_march_config_default(&mc);
+  mc.jitter = 0;
+  float ox = 0.5f, oy = 4.f * 16.5f / res - 2.f, oz = oy, dx = 1.f, dy = 0.f, dz = 0.f, nr = 0.f, fr = 3.f;
+  st_samples s;
+  st_samples_init(&s);
+  CHECK_OK(st_march_rays(o, &mc, 1, &ox, &oy, &oz, &dx, &dy, &dz, &nr, &fr, &g, &s));
+  CHECK(s.nsamples > 0);
+  double lo = 1e9, hi = -1e9;
+  for (size_t i = 0; i < s.nsamples; i++) lo = fmin(lo, s.t0[i] + 0.5), hi = fmax(hi, s.t1[i] + 0.5);
+  CHECK_NEAR(lo, 1.0, 1e-4);
+  /* the shell's contraction: cell 24's far face c = 1.125 is x = 1 / (2 - 1.125) */
+  CHECK_NEAR(hi, 1.0 / (2.0 - 1.125), 1e-4);
+  st_occ_unforce(o);
+  size_t diff = 0;
+  for (int z = 0; z < res; z++)
+    for (int y = 0; y < res; y++)
+      for (int x = 0; x < res; x++) {
+        size_t i = ((size_t)z * res + y) * res + x;
+        diff += st_occ_cell_occupied(o, x, y, z) != (int)((before[i >> 6] >> (i & 63)) & 1);
+      }
+  CHECK(diff == 0);
+  CHECK_OK(st_march_rays(o, &mc, 1, &ox, &oy, &oz, &dx, &dy, &dz, &nr, &fr, &g, &s));
+  CHECK(s.nsamples == 0);
+  /* forced, then an update in between: the update's cells stand, unforce
+   * changes nothing */
+  CHECK_OK(st_occ_force_cells(o, 1, gx, gy, gz));
+  CHECK_OK(st_occ_update_fn(o, dens_fn, &d, &g, 0.95f, 0.01f, 1.0));
+  double f = st_occ_fraction(o);
+  st_occ_unforce(o);
+  CHECK(st_occ_fraction(o) == f && !st_occ_cell_occupied(o, 24, 16, 16));
+  st_samples_free(&s);
+  free(before);
+  free(vis);
+  st_occ_free(o);
+}
+
 /* Marching throughput on a scene-like grid: a thin occupied slab (sea floor)
  * and open water above it.  Printed, not asserted. */
 ST_TEST(march_throughput) {
