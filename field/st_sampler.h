@@ -49,8 +49,8 @@ void st_occ_set_mean_clamp(st_occupancy *o, int on);
  * outside [0,1]^3 are ignored.  st_occ_unforce restores exactly the state
  * before (an update or rebuild in between makes it a no-op).  Why: the SfM
  * depth loss acts through samples, and a ray whose SfM point lies in a cell
- * the young field had emptied has none there (docs/training.md, "Forced
- * SfM windows"). */
+ * the young field had emptied has none there (docs/training.md,
+ * session 16). */
 int st_occ_force_cells(st_occupancy *o, size_t n, const float *gx, const float *gy, const float *gz);
 void st_occ_unforce(st_occupancy *o);
 

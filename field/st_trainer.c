@@ -79,6 +79,7 @@ void st_train_config_default(st_train_config *c) {
   c->depth_weight = 0.03;
   c->depth_kappa = 0.05;
   c->depth_rays = 1.0 / 16.0;
+  c->depth_force = 0.1; /* docs/training.md, session 16 */
   c->water_kappa = 0.1;
   c->seed_iterations = 0;
   c->grad_clip = 0;
@@ -161,6 +162,8 @@ struct st_trainer {
   float *med, *d_med;                   /* [NCH][batch] */
   float *pred, *target, *d_pred;        /* [3][batch] */
   float *target_t;                      /* [batch] SfM depth rays' target distance, NaN: none */
+  float *force_g;                       /* [3][force_cap] grid points of the SfM depth rays' forced windows */
+  size_t force_cap;
   double t_start, elapsed_before;
   int64_t pause_iteration; /* st_trainer_set_pause, 0: none */
   double pause_time_s;
@@ -195,7 +198,48 @@ void st_trainer_free(st_trainer *t) {
   for (size_t i = 0; i < sizeof bufs / sizeof bufs[0]; i++) free(bufs[i]);
   free(t->visible);
   free(t->enc_keep);
+  free(t->force_g);
   free(t);
+}
+
+/* The SfM depth loss pulls a keypoint ray's weight to its point, but only
+ * through samples: where the young field put a textureless patch too deep
+ * (reef-b-cycles' sand, docs/depth.md) and the update then emptied the cells
+ * at the true depth, the ray has no sample there and the loss can only thin
+ * the wrong layer.  For this iteration's march the cells of each depth ray's
+ * window [t (1 - h), t (1 + h)] are switched on (points half a cell apart),
+ * and switched off again after the march (st_occ_unforce). */
+#define FORCE_POINTS_PER_RAY 64
+static int force_windows(st_trainer *t, size_t K) {
+  const double h = t->cfg.depth_force;
+  /* water only: in air (fern, 600 s) the windows cost 30% more samples an
+   * iteration and 0.15 dB (docs/training.md, session 16) */
+  if (!(h > 0) || K == 0 || t->medium_kind == ST_MEDIUM_NONE) return ST_OK;
+  const st_ray_batch *rb = &t->batch;
+  if (t->force_cap < K * FORCE_POINTS_PER_RAY) {
+    size_t cap = K * FORCE_POINTS_PER_RAY;
+    float *p = realloc(t->force_g, 3 * cap * sizeof *p);
+    if (!p) return st_error_set(ST_ERR_NOMEM, "trainer: %zu forced window points", cap);
+    t->force_g = p, t->force_cap = cap;
+  }
+  const size_t cap = t->force_cap;
+  float *gx = t->force_g, *gy = gx + cap, *gz = gx + 2 * cap;
+  const double step = 2.0 / (double)st_occ_resolution(t->occ); /* half a unit-box cell (4 / res) */
+  size_t n = 0;
+  for (size_t i = 0; i < K; i++) {
+    double ts = t->target_t[i];
+    if (!(ts > 0) || !isfinite(ts)) continue;
+    double a = fmax(ts * (1.0 - h), (double)rb->near[i]), b = fmin(ts * (1.0 + h), (double)rb->far[i]);
+    if (!(b > a)) continue;
+    int m = (int)fmin((double)FORCE_POINTS_PER_RAY, ceil((b - a) / step) + 1.0);
+    for (int j = 0; j < m; j++) {
+      double tt = m > 1 ? a + (b - a) * j / (m - 1) : 0.5 * (a + b), g[3];
+      st_occ_contract(rb->ox[i] + tt * rb->dx[i], rb->oy[i] + tt * rb->dy[i], rb->oz[i] + tt * rb->dz[i], g);
+      gx[n] = (float)g[0], gy[n] = (float)g[1], gz[n] = (float)g[2];
+      n++;
+    }
+  }
+  return st_occ_force_cells(t->occ, n, gx, gy, gz);
 }
 
 /* Inverse of st_field_contract for a grid point: grid [0,1] -> y in [-2,2],
@@ -596,6 +640,7 @@ int st_trainer_step(st_trainer *t, st_train_stats *st) {
   if (depth_on) {
     for (size_t i = 0; i < B; i++) t->target_t[i] = NAN;
     if ((rc = st_dataset_sample_sfm(t->ds, &t->rng[RNG_BATCH], K, rb, t->target_t))) return rc;
+    if ((rc = force_windows(t, K))) return rc;
   }
   st_samples *s = &t->samples;
   size_t nr, marched = 0; /* samples through the pre-pass (st_train_stats.prepass_samples) */
@@ -642,6 +687,7 @@ int st_trainer_step(st_trainer *t, st_train_stats *st) {
     nr = s->nrays;
     while (nr > 0 && (size_t)s->ray_start[nr] > (size_t)t->cfg.sample_budget) nr--;
   }
+  st_occ_unforce(t->occ); /* also on the error returns above: the next march or update re-sets what it needs */
   if (nr == 0) return st_error_set(ST_ERR_STATE, "iteration %lld: no ray fits the sample budget %lld",
                                    (long long)t->iteration + 1, (long long)t->cfg.sample_budget);
   size_t ns = (size_t)s->ray_start[nr];

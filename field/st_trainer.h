@@ -57,6 +57,8 @@ typedef struct {
                                without SfM observations in the training views; 0: off */
   double depth_kappa;       /* 0.05: its kernel's width, relative to the point's distance */
   double depth_rays;        /* 1/16: the batch's share of SfM keypoint rays (with depth_weight > 0) */
+  double depth_force;       /* 0.1: in water, each SfM depth ray's cells within [t (1 - h), t (1 + h)] of its point
+                               are occupied for its march (st_occ_force_cells); 0: off */
   int64_t seed_iterations;  /* 0: Adam steps fitting the initial density to the SfM points (water only, seed_density) */
   double grad_clip;         /* global-norm clip, 0: off */
   int occ_resolution;       /* 0: auto (st_train_occ_resolution: 64 with medium none, else 128) */

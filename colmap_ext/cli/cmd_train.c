@@ -159,7 +159,7 @@ int st_cmd_train(int argc, char **argv) {
   const char *medium_path = NULL;
   const char *test_list = NULL, *medium = "auto", *encoding = "auto", *loss = "auto";
   double dt_min = -1, max_time = 0, lr_init = -1, lr_final = -1, prior_weight = -1, end_prior_weight = -1;
-  double water_weight = 0, distortion_weight = -1, depth_weight = -1, depth_kappa = -1, depth_rays = -1;
+  double water_weight = 0, distortion_weight = -1, depth_weight = -1, depth_kappa = -1, depth_rays = -1, depth_force = -1;
   int64_t seed_iterations = -1; /* ST_OPT_INT writes an int64_t */
   double density_bias = NAN, medium_sigma = -1, medium_cmed = -1, object_radius = 0, t_min = -1, max_pixel_mb = 0;
   const char *pixel_cache = NULL;
@@ -209,6 +209,10 @@ int st_cmd_train(int argc, char **argv) {
       {"depth_rays", ST_OPT_DOUBLE, &depth_rays, 0, "share of each batch's rays through SfM keypoints, with --depth_weight (1/16)", 0},
       {"end_prior_weight", ST_OPT_DOUBLE, &end_prior_weight, 0,
        "weight of the same prior on each ray's final object transmittance (1e-1)", 0},
+      {"depth_force", ST_OPT_DOUBLE, &depth_force, 0,
+       "in water, the SfM depth rays march through the cells within this fraction of their point's distance, occupied "
+       "or not, so the depth loss always has samples there (0.1; 0: off)",
+       0},
       {"seed_iterations", ST_OPT_INT, &seed_iterations, 0,
        "steps fitting the initial density to the SfM points, water only (0: off)", 0},
       {"occupancy_resolution", ST_OPT_INT, &occ_res, 0,
@@ -310,6 +314,11 @@ int st_cmd_train(int argc, char **argv) {
                              "--refine_max_iterations positive");
     return st_cli_fail(cmd) + 1;
   }
+  if (!(depth_force == -1 || (depth_force >= 0 && depth_force < 1))) {
+    st_error_set(ST_ERR_ARG, "--depth_force must be in [0, 1) (a fraction of the SfM point's distance), got %g",
+                 depth_force);
+    return st_cli_fail(cmd) + 1;
+  }
   if (!(coarse_to_fine == -1 || (coarse_to_fine >= 0 && coarse_to_fine <= 1)) ||
       !(coarse_levels == -1 || (coarse_levels >= 1 && coarse_levels <= 32))) {
     st_error_set(ST_ERR_ARG, "--coarse_to_fine must be in [0, 1] (a fraction of the run), --coarse_to_fine_levels in "
@@ -332,6 +341,7 @@ int st_cmd_train(int argc, char **argv) {
   if (depth_kappa > 0) tc.depth_kappa = depth_kappa;
   if (depth_rays > 0) tc.depth_rays = depth_rays;
   if (seed_iterations >= 0) tc.seed_iterations = seed_iterations;
+  if (depth_force >= 0) tc.depth_force = depth_force;
   if (auto_decide > 0) tc.auto_decide_iteration = auto_decide;
   if (prepass_stage >= 0) tc.prepass_stage = (int)prepass_stage;
   if (coarse_to_fine >= 0) tc.coarse_to_fine = coarse_to_fine;
