@@ -687,7 +687,9 @@ int st_trainer_step(st_trainer *t, st_train_stats *st) {
     nr = s->nrays;
     while (nr > 0 && (size_t)s->ray_start[nr] > (size_t)t->cfg.sample_budget) nr--;
   }
-  st_occ_unforce(t->occ); /* also on the error returns above: the next march or update re-sets what it needs */
+  /* (an error return above leaves them on until the next unforce or grid
+   * update clears them; checkpoints hold only the densities) */
+  st_occ_unforce(t->occ);
   if (nr == 0) return st_error_set(ST_ERR_STATE, "iteration %lld: no ray fits the sample budget %lld",
                                    (long long)t->iteration + 1, (long long)t->cfg.sample_budget);
   size_t ns = (size_t)s->ray_start[nr];
