@@ -119,6 +119,16 @@ static inline size_t cell_index(int res, int ix, int iy, int iz) {
   return ((size_t)iz * (size_t)res + (size_t)iy) * (size_t)res + (size_t)ix;
 }
 
+/* The cell holding grid-frame point g (the face g = 1 belongs to the last
+ * cell); 0 when g lies outside [0,1]^3 (or is NaN). */
+static inline int point_cell(int res, float gx, float gy, float gz, int c[3]) {
+  if (!(gx >= 0.f && gx <= 1.f && gy >= 0.f && gy <= 1.f && gz >= 0.f && gz <= 1.f)) return 0;
+  c[0] = (int)(gx * (float)res), c[1] = (int)(gy * (float)res), c[2] = (int)(gz * (float)res);
+  for (int a = 0; a < 3; a++)
+    if (c[a] >= res) c[a] = res - 1;
+  return 1;
+}
+
 /* Both coarse levels from the cell bits. */
 static void rebuild_coarse(st_occupancy *o) {
   memset(o->coarse, 0, o->ncoarse);
@@ -205,10 +215,8 @@ static int force_push(st_occupancy *o, size_t level, size_t idx) {
 int st_occ_force_cells(st_occupancy *o, size_t n, const float *gx, const float *gy, const float *gz) {
   const int res = o->res;
   for (size_t k = 0; k < n; k++) {
-    if (!(gx[k] >= 0.f && gx[k] <= 1.f && gy[k] >= 0.f && gy[k] <= 1.f && gz[k] >= 0.f && gz[k] <= 1.f)) continue;
-    int c[3] = {(int)(gx[k] * (float)res), (int)(gy[k] * (float)res), (int)(gz[k] * (float)res)};
-    for (int a = 0; a < 3; a++)
-      if (c[a] >= res) c[a] = res - 1;
+    int c[3];
+    if (!point_cell(res, gx[k], gy[k], gz[k], c)) continue;
     size_t i = cell_index(res, c[0], c[1], c[2]);
     if (bit_get(o->bits, i) || bit_get(o->hidden, i)) continue;
     int rc;
@@ -264,13 +272,9 @@ int st_occ_cell_occupied(const st_occupancy *o, int ix, int iy, int iz) {
 }
 
 int st_occ_is_occupied(const st_occupancy *o, float gx, float gy, float gz) {
-  if (!(gx >= 0.f && gx <= 1.f && gy >= 0.f && gy <= 1.f && gz >= 0.f && gz <= 1.f)) return 0;
-  int r = o->res;
-  int ix = (int)(gx * (float)r), iy = (int)(gy * (float)r), iz = (int)(gz * (float)r);
-  if (ix >= r) ix = r - 1;
-  if (iy >= r) iy = r - 1;
-  if (iz >= r) iz = r - 1;
-  return bit_get(o->bits, cell_index(r, ix, iy, iz));
+  int c[3];
+  if (!point_cell(o->res, gx, gy, gz, c)) return 0;
+  return bit_get(o->bits, cell_index(o->res, c[0], c[1], c[2]));
 }
 
 double st_occ_fraction(const st_occupancy *o) {

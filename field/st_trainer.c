@@ -231,9 +231,10 @@ static int force_windows(st_trainer *t, size_t K) {
     if (!(ts > 0) || !isfinite(ts)) continue;
     double a = fmax(ts * (1.0 - h), (double)rb->near[i]), b = fmin(ts * (1.0 + h), (double)rb->far[i]);
     if (!(b > a)) continue;
+    /* b > a: at least 2 points, both ends included */
     int m = (int)fmin((double)FORCE_POINTS_PER_RAY, ceil((b - a) / step) + 1.0);
     for (int j = 0; j < m; j++) {
-      double tt = m > 1 ? a + (b - a) * j / (m - 1) : 0.5 * (a + b), g[3];
+      double tt = a + (b - a) * j / (m - 1), g[3];
       st_occ_contract(rb->ox[i] + tt * rb->dx[i], rb->oy[i] + tt * rb->dy[i], rb->oz[i] + tt * rb->dz[i], g);
       gx[n] = (float)g[0], gy[n] = (float)g[1], gz[n] = (float)g[2];
       n++;
