@@ -11,6 +11,7 @@ PKGS=(
   libopenmesh-dev                             # meshes and point clouds
   libopenimageio-dev openimageio-tools        # image I/O
   python3 python3-numpy python3-matplotlib    # benchmark plots
+  python3-scipy                               # bench_mesh nearest neighbours
   xvfb                                        # colmap's Qt needs a display on some builds
 )
 missing=()
