@@ -64,6 +64,14 @@ typedef struct {
  * simulated scene it removes the open-water wall (false surface 1.00 ->
  * 0.003) and keeps 99.3% of the true surface (docs/depth.md). */
 #define ST_MIN_WATER_CONTRAST_DEFAULT 0.05
+/* The exports' default (export_mesh, export_points): measured geometry, so
+ * the faint surfaces nearest the water's colour, where the open-water wall
+ * and the medium's errors live, are left out. On reef-b-eq7 the wall above
+ * the cameras has contrast 0.05-0.15 and held 36% of the default mesh's
+ * vertices 0.9 m (the benchmark's cap) from any true surface; at 0.15 the
+ * mesh's Chamfer distance went 0.88% -> 0.40% of the extent, completeness
+ * 0.876 -> 0.858 (docs/meshes.md, session 17). */
+#define ST_EXPORT_MIN_WATER_CONTRAST_DEFAULT 0.15
 
 /* The forward with rays resolved as water: a ray whose water contrast is
  * below water_min_contrast (> 0) renders as open water from the onset on:

@@ -12,11 +12,14 @@ int st_cli_parse(int argc, char **argv, st_option *opts, size_t nopts, const cha
 int st_cli_fail(const char *cmd);
 
 /* --min_water_contrast, the same option on render, depth, eval, export_mesh
- * and export_points (field/st_render.h: rays below it render as water). */
-#define ST_CLI_OPT_WATER_CONTRAST(ptr)                                                                          \
+ * and export_points (field/st_render.h: rays below it render as water); def
+ * is the command's default (a numeric macro: its text goes into the help). */
+#define ST_CLI_STR(x) #x
+#define ST_CLI_XSTR(x) ST_CLI_STR(x)
+#define ST_CLI_OPT_WATER_CONTRAST(ptr, def)                                                                     \
   {"min_water_contrast", ST_OPT_DOUBLE, (ptr), 0,                                                               \
    "surfaces that change the render less than this (relative) against open water are water: no depth, no clean " \
-   "colour (0.05; 0 = off)",                                                                                    \
+   "colour (" ST_CLI_XSTR(def) "; 0 = off)",                                                                    \
    0}
 /* -1 when v is a valid --min_water_contrast (>= 0), else prints the error
  * and returns the exit code for bad options (2). */

@@ -109,7 +109,7 @@ int st_cmd_depth(int argc, char **argv) {
       {"num_threads", ST_OPT_INT, &num_threads, 0, "OpenMP threads (0 = all cores)", 0},
       {"opacity_threshold", ST_OPT_DOUBLE, &opacity_threshold, 0, "object opacity below which a pixel has no depth (0.5)", 0},
       {"confidence_kappa", ST_OPT_DOUBLE, &kappa, 0, "relative depth spread that halves the confidence (0.05)", 0},
-      ST_CLI_OPT_WATER_CONTRAST(&min_contrast),
+      ST_CLI_OPT_WATER_CONTRAST(&min_contrast, ST_MIN_WATER_CONTRAST_DEFAULT),
       {"metric", ST_OPT_BOOL, &metric, 0, "D/depth/ maps in metres (needs W/sparse_gt/0) (0)", 0},
       {"quiet", ST_OPT_BOOL, &quiet, 0, "no progress output (0)", 0},
   };

@@ -142,7 +142,7 @@ int st_cmd_eval(int argc, char **argv) {
       {"workspace_path", ST_OPT_STRING, &workspace, 1, "workspace W with the test images (and gt/ if simulated)", 0},
       {"test_image_list_path", ST_OPT_STRING, &test_list, 1, "test image names, one a line", 0},
       {"output_path", ST_OPT_STRING, &output, 0, "JSON report (default M/eval.json)", 0},
-      ST_CLI_OPT_WATER_CONTRAST(&min_contrast),
+      ST_CLI_OPT_WATER_CONTRAST(&min_contrast, ST_MIN_WATER_CONTRAST_DEFAULT),
       {"input_path", ST_OPT_STRING, &input_path, 0, "cameras of the test views (default M/sparse)", 0},
       {"image_path", ST_OPT_STRING, &image_path, 0, "images (default W/images)", 0},
       {"linear_image_path", ST_OPT_STRING, &linear_path, 0,

@@ -38,10 +38,10 @@ int st_cmd_export_mesh(int argc, char **argv) {
   const char *restrict_mode = "faces", *surface = "depth";
   double tsdf_trunc = 3;
   int64_t min_views = 2;
-  double min_contrast = ST_MIN_WATER_CONTRAST_DEFAULT;
+  double min_contrast = ST_EXPORT_MIN_WATER_CONTRAST_DEFAULT;
   st_option opts[] = {
       {"model_path", ST_OPT_STRING, &model_path, 1, "trained model directory M (field.ckpt, sparse/)", 0},
-      ST_CLI_OPT_WATER_CONTRAST(&min_contrast),
+      ST_CLI_OPT_WATER_CONTRAST(&min_contrast, ST_EXPORT_MIN_WATER_CONTRAST_DEFAULT),
       {"output_path", ST_OPT_STRING, &output, 1, "mesh file: .obj (+ .mtl + .png texture), .ply, .off, .stl", 0},
       {"input_path", ST_OPT_STRING, &input_path, 0, "COLMAP model with the training cameras (default M/sparse)", 0},
       {"test_image_list_path", ST_OPT_STRING, &test_list, 0, "image names to leave out of the colour views", 0},

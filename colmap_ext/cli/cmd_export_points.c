@@ -28,10 +28,10 @@ int st_cmd_export_points(int argc, char **argv) {
   int64_t resolution = 256, num_threads = 0, max_views = 0, min_views = 2, stride = 1;
   double voxel = 0, min_opacity = 0.5, offset[3] = {0, 0, 0}, max_range = 0;
   int with_medium = 0, binary = 1, quiet = 0;
-  double min_contrast = ST_MIN_WATER_CONTRAST_DEFAULT;
+  double min_contrast = ST_EXPORT_MIN_WATER_CONTRAST_DEFAULT;
   st_option opts[] = {
       {"model_path", ST_OPT_STRING, &model_path, 1, "trained model directory M (field.ckpt, sparse/)", 0},
-      ST_CLI_OPT_WATER_CONTRAST(&min_contrast),
+      ST_CLI_OPT_WATER_CONTRAST(&min_contrast, ST_EXPORT_MIN_WATER_CONTRAST_DEFAULT),
       {"output_path", ST_OPT_STRING, &output, 1, "point cloud: .ply (OpenMesh) or .las (LAS 1.4, RGB)", 0},
       {"input_path", ST_OPT_STRING, &input_path, 0, "COLMAP model with the training cameras (default M/sparse)", 0},
       {"test_image_list_path", ST_OPT_STRING, &test_list, 0, "image names to leave out", 0},

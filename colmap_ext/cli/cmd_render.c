@@ -90,7 +90,7 @@ int st_cmd_render(int argc, char **argv) {
       {"output_path", ST_OPT_STRING, &output, 1, "directory for the renders", 0},
       {"input_path", ST_OPT_STRING, &input_path, 0, "COLMAP model with the cameras to render (default M/sparse)", 0},
       {"image_list_path", ST_OPT_STRING, &list_path, 0, "render only these image names (one a line)", 0},
-      ST_CLI_OPT_WATER_CONTRAST(&min_contrast),
+      ST_CLI_OPT_WATER_CONTRAST(&min_contrast, ST_MIN_WATER_CONTRAST_DEFAULT),
       {"medium_path", ST_OPT_STRING, &medium_path, 0, "medium.json: constant water that replaces the fitted one", 0},
       {"num_threads", ST_OPT_INT, &num_threads, 0, "OpenMP threads (0 = all cores)", 0},
       {"quiet", ST_OPT_BOOL, &quiet, 0, "no progress output (0)", 0},
