@@ -23,6 +23,9 @@
 #include "field/st_sh.h"
 #include "tests/st_test.h"
 
+/* > 0: small_config's dir_sh_degree (the medium's direction encoding) */
+static int test_sh_degree = 0;
+
 static void small_config(st_field_config *c, int view_dependent) {
   st_field_config_default(c);
   c->n_levels = 4;
@@ -37,6 +40,7 @@ static void small_config(st_field_config *c, int view_dependent) {
   c->view_dependent = view_dependent;
   c->medium_hidden = 10;
   c->seed = 42;
+  if (test_sh_degree) c->dir_sh_degree = test_sh_degree;
 }
 
 /* Well-conditioned parameters for gradient checks: table entries O(1) (the
@@ -360,6 +364,35 @@ ST_TEST(production_matches_double_reference) {
   check_production_vs_reference(1, 6);
   check_production_vs_reference(0, 3);
   check_production_vs_reference(1, 1);
+}
+
+/* train --direction_sh_degree 1: one SH coefficient (the constant Y00), so
+ * the medium network gives the same water in every direction, exactly; its
+ * gradients still check against the reference and central differences */
+ST_TEST(medium_sh_degree_1_is_isotropic) {
+  test_sh_degree = 1;
+  st_field_config c;
+  small_config(&c, 0);
+  c.medium_kind = 6;
+  st_field *f;
+  CHECK_OK(st_field_create(&f, &c));
+  condition_params(f, 5);
+  batch B;
+  make_batch(&B, 13);
+  st_field_ws *ws;
+  CHECK_OK(st_field_ws_create(&ws, f, NB, NR));
+  float med[9 * NR];
+  CHECK_OK(st_medium_forward(f, ws, NR, B.rdx, B.rdy, B.rdz, med));
+  double spread = 0;
+  for (int ch = 0; ch < 9; ch++)
+    for (int k = 1; k < NR; k++) spread = fmax(spread, fabs(med[ch * NR + k] - med[ch * NR]) / fabs(med[ch * NR]));
+  printf("  medium, SH degree 1: max relative spread over %d directions %.3g\n", NR, spread);
+  CHECK_MSG(spread <= 1e-6, "degree-1 medium varies by %.3g over directions", spread);
+  st_field_ws_free(ws);
+  st_field_free(f);
+  check_reference_fd(0, 6);
+  check_production_vs_reference(1, 6);
+  test_sh_degree = 0;
 }
 
 /* the same two checks with coarse-to-fine level weights (a fractional level

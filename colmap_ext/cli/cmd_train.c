@@ -6,6 +6,7 @@
 #include "core/st_json.h"
 #include "field/st_medium_json.h"
 #include "field/st_pose.h"
+#include "field/st_sh.h"
 #include "field/st_trainer.h"
 
 #include <math.h>
@@ -164,7 +165,7 @@ int st_cmd_train(int argc, char **argv) {
   double density_bias = NAN, medium_sigma = -1, medium_cmed = -1, object_radius = 0, t_min = -1, max_pixel_mb = 0;
   const char *pixel_cache = NULL;
   int64_t max_iter = -1, num_threads = 0, seed = 0, batch = -1, ckpt_every = -1, log_every = -1, stop_at = 0;
-  int64_t occ_res = -1, occ_every = -1, hash_log2 = -1, hash_maxres = -1, auto_decide = 0, prepass_stage = -1;
+  int64_t occ_res = -1, occ_every = -1, hash_log2 = -1, sh_degree = -1, hash_maxres = -1, auto_decide = 0, prepass_stage = -1;
   double coarse_to_fine = -1, coarse_levels = -1;
   int resume = 0, quiet = 0, view_dep = 0, refine_poses = 0;
   int64_t refine_rounds = 2, refine_pixels = 512, refine_iters = 10;
@@ -249,6 +250,10 @@ int st_cmd_train(int argc, char **argv) {
        "pixels, at most 0.2)",
        0},
       {"view_dependent", ST_OPT_BOOL, &view_dep, 0, "object colour depends on the view direction (0)", 0},
+      {"direction_sh_degree", ST_OPT_INT, &sh_degree, 0,
+       "spherical-harmonic degree of the view direction fed to the medium network (and to the colour with "
+       "--view_dependent 1): degree^2 coefficients; 1 = the same water in every direction (4)",
+       0},
       {"checkpoint_every", ST_OPT_INT, &ckpt_every, 0, "checkpoint period in iterations (1000)", 0},
       {"log_every", ST_OPT_INT, &log_every, 0, "log/CSV period in iterations (100)", 0},
       {"stop_at_iteration", ST_OPT_INT, &stop_at, 0, "stop (checkpointed) at this iteration as if killed (testing)", 0},
@@ -314,6 +319,11 @@ int st_cmd_train(int argc, char **argv) {
                              "--refine_max_iterations positive");
     return st_cli_fail(cmd) + 1;
   }
+  if (!(sh_degree == -1 || (sh_degree >= 1 && sh_degree <= ST_SH_MAX_DEGREE))) {
+    st_error_set(ST_ERR_ARG, "--direction_sh_degree must be in [1, %d], got %lld", ST_SH_MAX_DEGREE,
+                 (long long)sh_degree);
+    return st_cli_fail(cmd) + 1;
+  }
   if (!(depth_force == -1 || (depth_force >= 0 && depth_force < 1))) {
     st_error_set(ST_ERR_ARG, "--depth_force must be in [0, 1) (a fraction of the SfM point's distance), got %g",
                  depth_force);
@@ -355,6 +365,7 @@ int st_cmd_train(int argc, char **argv) {
   if (object_radius > 0) tc.object_radius = object_radius;
   if (t_min >= 0) tc.t_min = t_min;
   if (hash_log2 > 0) tc.field.log2_table_size = (int)hash_log2;
+  if (sh_degree > 0) tc.field.dir_sh_degree = (int)sh_degree;
   if (hash_maxres > 0) tc.field.max_resolution = (int)hash_maxres;
   if (!isnan(density_bias)) tc.field.density_bias_init = (float)density_bias;
   if (medium_sigma > 0) tc.field.medium_sigma_init = (float)medium_sigma;
