@@ -366,21 +366,26 @@ ST_TEST(production_matches_double_reference) {
   check_production_vs_reference(1, 1);
 }
 
+/* A small full-medium field with conditioned parameters, its workspace and
+ * batch 13 (the float checks' fixture). */
+static void open_conditioned(st_field **f, st_field_ws **ws, batch *B, int view_dependent) {
+  st_field_config c;
+  small_config(&c, view_dependent);
+  CHECK_OK(st_field_create(f, &c));
+  condition_params(*f, 5);
+  make_batch(B, 13);
+  CHECK_OK(st_field_ws_create(ws, *f, NB, NR));
+}
+
 /* train --direction_sh_degree 1: one SH coefficient (the constant Y00), so
  * the medium network gives the same water in every direction, exactly; its
  * gradients still check against the reference and central differences */
 ST_TEST(medium_sh_degree_1_is_isotropic) {
   test_sh_degree = 1;
-  st_field_config c;
-  small_config(&c, 0);
-  c.medium_kind = 6;
   st_field *f;
-  CHECK_OK(st_field_create(&f, &c));
-  condition_params(f, 5);
-  batch B;
-  make_batch(&B, 13);
   st_field_ws *ws;
-  CHECK_OK(st_field_ws_create(&ws, f, NB, NR));
+  batch B;
+  open_conditioned(&f, &ws, &B, 0);
   float med[9 * NR];
   CHECK_OK(st_medium_forward(f, ws, NR, B.rdx, B.rdy, B.rdz, med));
   double spread = 0;
@@ -416,15 +421,10 @@ ST_TEST(coarse_to_fine_gradients) {
 
 /* (3) production backward against float central differences of the production forward */
 ST_TEST(production_gradients_float_fd) {
-  st_field_config c;
-  small_config(&c, 1);
   st_field *f;
-  CHECK_OK(st_field_create(&f, &c));
-  condition_params(f, 5);
-  batch B;
-  make_batch(&B, 13);
   st_field_ws *ws;
-  CHECK_OK(st_field_ws_create(&ws, f, NB, NR));
+  batch B;
+  open_conditioned(&f, &ws, &B, 1);
   prod_loss(f, ws, &B, 1);
   int n = 0, bad = 0;
   double worst = 0;
