@@ -249,6 +249,56 @@ int st_field_set_medium_constant(st_field *f, const float med[ST_MED_NCH]) {
   return ST_OK;
 }
 
+/* The direction weights W0[h][k], k >= 1 (column 0 is the constant Y00). */
+static void medium_zero_direction(st_field *f) {
+  const int S = f->sh_dim, M = f->cfg.medium_hidden;
+  float *bufs[3] = {f->p[3], f->m[3], f->v[3]};
+  for (int b = 0; b < 3; b++)
+    for (int h = 0; h < M; h++) memset(bufs[b] + f->med_hidden.w + (size_t)h * S + 1, 0, (size_t)(S - 1) * sizeof(float));
+}
+
+int st_field_medium_weights_isotropic(const st_field *f) {
+  const int S = f->sh_dim, M = f->cfg.medium_hidden;
+  const float *W0 = f->p[3] + f->med_hidden.w;
+  for (int h = 0; h < M; h++)
+    for (int k = 1; k < S; k++)
+      if (W0[(size_t)h * S + k] != 0.0f) return 0;
+  return 1;
+}
+
+int st_field_set_medium_isotropic(st_field *f, size_t n, const float *dx, const float *dy, const float *dz) {
+  if (f->cfg.medium_kind == ST_MEDIUM_NONE) return ST_OK;
+  const int S = f->sh_dim, M = f->cfg.medium_hidden;
+  if (S > 1) {
+    if (n == 0) return st_error_set(ST_ERR_ARG, "field: an isotropic medium needs directions to average over");
+    double *mean = calloc((size_t)S, sizeof *mean);
+    float *sh = malloc((size_t)S * sizeof *sh);
+    if (!mean || !sh) {
+      free(mean), free(sh);
+      return st_error_set(ST_ERR_NOMEM, "field: out of memory");
+    }
+    for (size_t i = 0; i < n; i++) {
+      st_sh_eval(f->cfg.dir_sh_degree, 1, dx + i, dy + i, dz + i, sh, 1);
+      for (int k = 0; k < S; k++) mean[k] += sh[k];
+    }
+    /* the hidden layer at the mean features: b0 += W0[:, 1:] mean[1:], so
+     * the medium becomes what the network gave the average direction's
+     * features, without a jump the field would have to absorb */
+    float *W0 = f->p[3] + f->med_hidden.w, *b0 = f->p[3] + f->med_hidden.b;
+    for (int h = 0; h < M; h++) {
+      double acc = 0;
+      for (int k = 1; k < S; k++) acc += (double)W0[(size_t)h * S + k] * (mean[k] / (double)n);
+      b0[h] += (float)acc;
+    }
+    free(mean), free(sh);
+    medium_zero_direction(f);
+  }
+  f->med_iso = 1;
+  return ST_OK;
+}
+
+int st_field_medium_isotropic(const st_field *f) { return f->med_iso || f->sh_dim == 1; }
+
 int st_field_set_medium_color(st_field *f, const float rgb[3]) {
   for (int c = 0; c < 3; c++)
     if (!(rgb[c] > 0 && rgb[c] < 1))
@@ -1000,5 +1050,6 @@ int st_field_adam_step(st_field *f, const st_adam_config *c) {
     f->list_count[l] = 0;
   }
   for (int g = 1; g < ST_NGROUPS; g++) memset(f->g[g], 0, sizeof(float) * f->count[g]);
+  if (f->med_iso) medium_zero_direction(f);
   return ST_OK;
 }

@@ -83,6 +83,19 @@ int st_field_set_medium_kind(st_field *f, int kind);
  * field's kind must be 6.  For water known beforehand (`train
  * --medium_path`): the trainer re-applies it after every step. */
 int st_field_set_medium_constant(st_field *f, const float med[ST_MED_NCH]);
+/* Makes the medium the same water in every direction (the `auto` rule,
+ * docs/training.md): the direction's SH features beyond the constant are
+ * replaced by their mean over the n directions given (folded into the
+ * hidden layer's bias) and their weights set to 0, then held there by every
+ * Adam step. A checkpoint whose direction weights are all 0 loads isotropic.
+ * A no-op without a medium; with dir_sh_degree 1 the medium is isotropic
+ * already. */
+int st_field_set_medium_isotropic(st_field *f, size_t n, const float *dx, const float *dy, const float *dz);
+/* 1 when the medium cannot vary with the direction (the call above, or
+ * dir_sh_degree 1). */
+int st_field_medium_isotropic(const st_field *f);
+/* 1 when every direction weight of the medium network is exactly 0. */
+int st_field_medium_weights_isotropic(const st_field *f);
 /* Sets where c_med (B_inf) starts, per channel (each in (0, 1)): the head
  * biases of the three c_med outputs become logit(rgb); weights are kept.
  * For a fresh field (the trainer's data-driven start). */

@@ -188,6 +188,9 @@ int st_field_load(st_field **out, const char *path, void **extra, size_t *extra_
     if (extra_size) *extra_size = xs;
   }
   free(data);
+  /* exact zeros on every direction weight do not arise by training: they
+   * are st_field_set_medium_isotropic's, to be kept */
+  f->med_iso = f->cfg.medium_kind != ST_MEDIUM_NONE && st_field_medium_weights_isotropic(f);
   *out = f;
   return ST_OK;
 fail:

@@ -41,6 +41,10 @@ struct st_field {
   int n_layers; /* object layers: 0,1 density, 2.. colour */
   st_layer_desc layer[ST_MAX_LAYERS];
   st_layer_desc med_hidden, med_head;
+  /* 1: the medium's weights on the direction's SH features beyond the
+   * constant are held at 0 (st_field_set_medium_isotropic); derived from
+   * those weights when a checkpoint loads */
+  int med_iso;
 };
 
 #endif

@@ -80,6 +80,7 @@ void st_train_config_default(st_train_config *c) {
   c->depth_kappa = 0.05;
   c->depth_rays = 1.0 / 16.0;
   c->depth_force = 0.1; /* docs/training.md, session 16 */
+  c->auto_isotropic_spread = 0.15;
   c->water_kappa = 0.1;
   c->seed_iterations = 0;
   c->grad_clip = 0;
@@ -254,6 +255,14 @@ static void uncontract(const double g[3], double x[3]) {
   }
   double r = 1.0 / fmax(2.0 - m, 1e-6);
   for (int k = 0; k < 3; k++) x[k] = y[k] / m * r;
+}
+
+/* The summary's directions: a batch of training rays from its own stream
+ * (the summary must not shift the training draws), the same every call. */
+static int summary_batch(st_trainer *t, st_ray_batch *rb) {
+  st_rng rng;
+  st_rng_seed(&rng, t->cfg.seed ^ 0x5eed5eedULL, 77);
+  return st_dataset_sample_batch(t->ds, &rng, (size_t)t->cfg.batch_rays, rb);
 }
 
 /* --medium_path: known water, COLMAP units -> normalised (sigma / scale, as
@@ -815,12 +824,23 @@ int st_trainer_step(st_trainer *t, st_train_stats *st) {
         /* in air the far shell becomes the background's place */
         if (object_radius(t) != r0 && (rc = compute_visibility(t))) return rc;
       }
+      int iso = k != ST_MEDIUM_NONE && !st_field_medium_isotropic(t->field) &&
+                st_medium_choose_isotropic(&sm, t->cfg.auto_isotropic_spread);
+      if (iso) {
+        st_ray_batch rb;
+        st_ray_batch_init(&rb);
+        if (!(rc = summary_batch(t, &rb))) rc = st_field_set_medium_isotropic(t->field, rb.n, rb.dx, rb.dy, rb.dz);
+        st_ray_batch_free(&rb);
+        if (rc) return rc;
+      }
       t->auto_pending = 0;
       if (t->cfg.progress)
-        fprintf(stderr, "seathru train: iteration %lld: medium auto -> %s (beta_D %.3g %.3g %.3g, beta_B %.3g %.3g %.3g"
-                        " per normalised unit)\n",
-                (long long)t->iteration, st_medium_kind_name(k), sm.beta_D[0], sm.beta_D[1], sm.beta_D[2],
-                sm.beta_B[0], sm.beta_B[1], sm.beta_B[2]);
+        fprintf(stderr, "seathru train: iteration %lld: medium auto -> %s%s (beta_D %.3g %.3g %.3g, beta_B %.3g %.3g %.3g"
+                        " per normalised unit; B_inf %.3g %.3g %.3g, relative spread over the directions %.2f %.2f %.2f)\n",
+                (long long)t->iteration, st_medium_kind_name(k), iso ? ", isotropic" : "", sm.beta_D[0], sm.beta_D[1], sm.beta_D[2],
+                sm.beta_B[0], sm.beta_B[1], sm.beta_B[2], sm.B_inf[0], sm.B_inf[1], sm.B_inf[2],
+                sm.B_inf_std[0] / fmax(sm.B_inf[0], 1e-12), sm.B_inf_std[1] / fmax(sm.B_inf[1], 1e-12),
+                sm.B_inf_std[2] / fmax(sm.B_inf[2], 1e-12));
     }
   }
 
@@ -853,13 +873,10 @@ int st_trainer_medium_summary(st_trainer *t, st_medium_summary *s) {
   memset(s, 0, sizeof *s);
   s->kind = t->medium_kind;
   if (t->medium_kind == ST_MEDIUM_NONE) return ST_OK;
-  /* own stream: the summary must not shift the training draws */
-  st_rng rng;
-  st_rng_seed(&rng, t->cfg.seed ^ 0x5eed5eedULL, 77);
   size_t n = (size_t)t->cfg.batch_rays;
   st_ray_batch rb;
   st_ray_batch_init(&rb);
-  int rc = st_dataset_sample_batch(t->ds, &rng, n, &rb);
+  int rc = summary_batch(t, &rb);
   float *med = NULL;
   if (!rc) {
     med = malloc(ST_MED_NCH * n * sizeof *med);
@@ -907,6 +924,19 @@ int st_medium_choose(const st_medium_summary *s) {
   for (int k = 1; k < 3; k++) gray &= ST_CLOSE(s->beta_D[k], s->beta_D[0]) && ST_CLOSE(s->beta_B[k], s->beta_B[0]);
 #undef ST_CLOSE
   return gray ? ST_MEDIUM_1 : ST_MEDIUM_3;
+}
+
+/* Session 17 (docs/training.md): on reef-b-eq7, whose water is one for
+ * every direction, the fitted B_inf varies 1-3% rms over the training
+ * directions at the decision (3-8% by the end), and those few per cent in
+ * the upper views' directions are what keeps the open-water wall from being
+ * resolved as water; on reef-b-cycles' path-traced sunlit water it varies
+ * 28% at the decision, and an isotropic medium costs 0.9 dB there. */
+int st_medium_choose_isotropic(const st_medium_summary *s, double max_spread) {
+  if (s->kind == ST_MEDIUM_NONE || !(max_spread > 0)) return 0;
+  for (int k = 0; k < 3; k++)
+    if (!(s->B_inf_std[k] < max_spread * s->B_inf[k])) return 0;
+  return 1;
 }
 
 /* ---- checkpoints ---- */

@@ -72,6 +72,9 @@ typedef struct {
   double coarse_levels;     /* 4: levels on from the start of a coarse-to-fine schedule */
   int prepass_stage;        /* 16: samples a ray per round of the staged pre-pass (st_prepass.h); 0: march to far, then cut */
   int64_t auto_decide_iteration; /* medium auto: decision point, 0: max_iterations / 4 (or a quarter of max_time_s, after >= 100 iterations) */
+  double auto_isotropic_spread; /* medium auto: at the decision, water whose B_inf varies by less than this (rms / mean,
+                                   every channel) over the training directions becomes isotropic
+                                   (st_field_set_medium_isotropic); 0: never */
   int64_t checkpoint_every; /* 1000 (and at the end) */
   int64_t log_every;        /* 100 (plain log lines when stderr is not a terminal) */
   int progress;             /* 1: progress on stderr, 0: silent */
@@ -152,6 +155,10 @@ typedef struct {
 int st_trainer_medium_summary(st_trainer *t, st_medium_summary *s);
 /* The auto rule on a summary (see docs/training.md); returns a st_medium_kind. */
 int st_medium_choose(const st_medium_summary *s);
+/* The auto rule's second half: 1 when the summary's water is the same in
+ * every direction to within max_spread (B_inf's rms over its mean, every
+ * channel); 0 without a medium or with max_spread <= 0. */
+int st_medium_choose_isotropic(const st_medium_summary *s, double max_spread);
 
 /* ---- a trained model on disk (render / eval) ---- */
 typedef struct {

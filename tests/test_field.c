@@ -400,6 +400,85 @@ ST_TEST(medium_sh_degree_1_is_isotropic) {
   test_sh_degree = 0;
 }
 
+/* The auto rule's isotropic switch: the direction's SH features beyond the
+ * constant folded into the hidden bias at their mean, their weights 0 and
+ * held there by Adam, the medium then one water for every direction; a
+ * checkpoint keeps it (derived from the zero weights on load). */
+static double medium_spread(st_field *f, st_field_ws *ws, const batch *B) {
+  float med[9 * NR];
+  CHECK_OK(st_medium_forward(f, ws, NR, B->rdx, B->rdy, B->rdz, med));
+  double spread = 0;
+  for (int ch = 0; ch < 9; ch++)
+    for (int k = 1; k < NR; k++) spread = fmax(spread, fabs(med[ch * NR + k] - med[ch * NR]) / fabs(med[ch * NR]));
+  return spread;
+}
+
+ST_TEST(medium_set_isotropic_folds_and_holds) {
+  st_field *f;
+  st_field_ws *ws;
+  batch B;
+  open_conditioned(&f, &ws, &B, 0);
+  const int S = f->sh_dim, M = f->cfg.medium_hidden;
+  CHECK(S == 16 && !st_field_medium_isotropic(f) && !st_field_medium_weights_isotropic(f));
+  double before = medium_spread(f, ws, &B);
+  CHECK_MSG(before > 1e-3, "the conditioned medium should vary with the direction (%.3g)", before);
+  /* expected bias: b0 + W0[:, 1:] mean_k sh_k(d) over the batch's directions */
+  double mean[16] = {0}, d[16];
+  for (int k = 0; k < NR; k++) {
+    st_sh_eval_f64(f->cfg.dir_sh_degree, B.rdx[k], B.rdy[k], B.rdz[k], d);
+    for (int j = 0; j < S; j++) mean[j] += d[j] / NR;
+  }
+  const float *W0 = f->p[3] + f->med_hidden.w, *b0 = f->p[3] + f->med_hidden.b;
+  double want[64], col0[64];
+  CHECK(M <= 64);
+  for (int h = 0; h < M; h++) {
+    want[h] = b0[h], col0[h] = W0[(size_t)h * S];
+    for (int j = 1; j < S; j++) want[h] += (double)W0[(size_t)h * S + j] * mean[j];
+  }
+  CHECK_OK(st_field_set_medium_isotropic(f, NR, B.rdx, B.rdy, B.rdz));
+  CHECK(st_field_medium_isotropic(f) && st_field_medium_weights_isotropic(f));
+  for (int h = 0; h < M; h++) {
+    CHECK_CLOSE(b0[h], want[h], 1e-5, 1e-5);
+    CHECK(W0[(size_t)h * S] == (float)col0[h]);
+  }
+  double after = medium_spread(f, ws, &B);
+  printf("  isotropic switch: medium spread over %d directions %.3g -> %.3g\n", NR, before, after);
+  CHECK(after <= 1e-6);
+  /* training steps keep it so */
+  st_adam_config ac;
+  st_adam_config_default(&ac);
+  for (int it = 0; it < 3; it++) {
+    prod_loss(f, ws, &B, 1);
+    CHECK_OK(st_field_adam_step(f, &ac));
+  }
+  CHECK(st_field_medium_weights_isotropic(f) && medium_spread(f, ws, &B) <= 1e-6);
+  /* and so does a checkpoint */
+  const char *dir = st_test_tmpdir("field_iso");
+  char path[512];
+  snprintf(path, sizeof path, "%s/field.ckpt", dir);
+  CHECK_OK(st_field_save(f, path, NULL, 0));
+  st_field *g;
+  CHECK_OK(st_field_load(&g, path, NULL, NULL));
+  CHECK(st_field_medium_isotropic(g));
+  st_field_ws *wg;
+  CHECK_OK(st_field_ws_create(&wg, g, NB, NR));
+  prod_loss(g, wg, &B, 1);
+  CHECK_OK(st_field_adam_step(g, &ac));
+  CHECK(st_field_medium_weights_isotropic(g) && medium_spread(g, wg, &B) <= 1e-6);
+  st_field_ws_free(wg);
+  st_field_free(g);
+  st_field_ws_free(ws);
+  st_field_free(f);
+  /* a directional field's checkpoint loads directional */
+  open_conditioned(&f, &ws, &B, 0);
+  CHECK_OK(st_field_save(f, path, NULL, 0));
+  CHECK_OK(st_field_load(&g, path, NULL, NULL));
+  CHECK(!st_field_medium_isotropic(g));
+  st_field_free(g);
+  st_field_ws_free(ws);
+  st_field_free(f);
+}
+
 /* the same two checks with coarse-to-fine level weights (a fractional level
  * and one switched off: its rows get no gradient) */
 ST_TEST(coarse_to_fine_gradients) {

@@ -315,23 +315,15 @@ static void params_of(st_trainer *t, float **out, size_t *n) {
   *n = tot;
 }
 
-ST_TEST(train_resume_is_bit_exact) {
-  omp_set_num_threads(2);
-  st_dataset *ds = NULL;
-  CHECK_OK(load_scene(&ds, 0));
-  if (!ds) return;
-  const char *dir = st_test_tmpdir("resume");
-  char ck[4200];
-  snprintf(ck, sizeof ck, "%s/field.ckpt", dir);
-  st_train_config tc;
-  small_config(&tc, 40);
-  /* straight run */
+/* A run of tc killed at 24 (after one grid update) and resumed by a fresh
+ * trainer ends bit-exact where the straight run does; *iso: whether the
+ * resumed run's medium is isotropic. */
+static void check_resume_bit_exact(st_dataset *ds, st_train_config tc, const char *ck, int *iso) {
   st_trainer *a;
   CHECK_OK(st_trainer_create(&a, ds, &tc));
   if (!a) return;
   CHECK_OK(st_trainer_run(a, NULL, NULL, NULL));
   CHECK(st_trainer_iteration(a) == 40);
-  /* killed at 24 (after one grid update), resumed by a fresh trainer */
   tc.stop_at_iteration = 24;
   st_trainer *b;
   CHECK_OK(st_trainer_create(&b, ds, &tc));
@@ -356,10 +348,35 @@ ST_TEST(train_resume_is_bit_exact) {
   /* occupancy grids agree too */
   st_occupancy *oa = (st_occupancy *)st_trainer_occupancy(a), *oc = (st_occupancy *)st_trainer_occupancy(c);
   CHECK(!memcmp(st_occ_density(oa), st_occ_density(oc), st_occ_num_cells(oa) * sizeof(float)));
+  *iso = st_field_medium_isotropic(st_trainer_field(c));
   free(pa);
   free(pc);
   st_trainer_free(a);
   st_trainer_free(c);
+}
+
+ST_TEST(train_resume_is_bit_exact) {
+  omp_set_num_threads(2);
+  st_dataset *ds = NULL;
+  CHECK_OK(load_scene(&ds, 0));
+  if (!ds) return;
+  const char *dir = st_test_tmpdir("resume");
+  char ck[4200];
+  snprintf(ck, sizeof ck, "%s/field.ckpt", dir);
+  st_train_config tc;
+  small_config(&tc, 40);
+  int iso = -1;
+  check_resume_bit_exact(ds, tc, ck, &iso);
+  CHECK(iso == 0);
+  /* medium auto switching to an isotropic medium at iteration 16, before
+   * the kill: the resumed field must keep it (it is derived from the
+   * checkpoint's zero direction weights) */
+  st_train_config ti = tc;
+  ti.medium = ST_MEDIUM_AUTO;
+  ti.auto_decide_iteration = 16;
+  ti.auto_isotropic_spread = 1e3;
+  check_resume_bit_exact(ds, ti, ck, &iso);
+  CHECK(iso == 1);
   /* a checkpoint of other data is refused */
   st_dataset *ds2 = NULL;
   {
@@ -558,6 +575,16 @@ ST_TEST(train_lr_schedule_and_medium_rule) {
   CHECK(st_medium_choose(&m) == ST_MEDIUM_3);
   for (int k = 0; k < 3; k++) m.beta_D[k] = m.beta_B[k] = 1.2;
   CHECK(st_medium_choose(&m) == ST_MEDIUM_1);
+  /* the isotropic half: B_inf's rms over the directions below max_spread of its mean, every channel */
+  m.kind = ST_MEDIUM_6;
+  for (int k = 0; k < 3; k++) m.B_inf_std[k] = 0.1 * m.B_inf[k];
+  CHECK(st_medium_choose_isotropic(&m, 0.15) && !st_medium_choose_isotropic(&m, 0.1) &&
+        !st_medium_choose_isotropic(&m, 0));
+  m.B_inf_std[2] = 0.35 * m.B_inf[2];
+  CHECK(!st_medium_choose_isotropic(&m, 0.15));
+  m.kind = ST_MEDIUM_NONE;
+  for (int k = 0; k < 3; k++) m.B_inf_std[k] = 0;
+  CHECK(!st_medium_choose_isotropic(&m, 0.15));
   CHECK(st_medium_kind_from_name("auto") == ST_MEDIUM_AUTO && st_medium_kind_from_name("3") == 3 &&
         st_medium_kind_from_name("x") == -2);
 }

@@ -166,7 +166,7 @@ int st_cmd_train(int argc, char **argv) {
   const char *pixel_cache = NULL;
   int64_t max_iter = -1, num_threads = 0, seed = 0, batch = -1, ckpt_every = -1, log_every = -1, stop_at = 0;
   int64_t occ_res = -1, occ_every = -1, hash_log2 = -1, sh_degree = -1, hash_maxres = -1, auto_decide = 0, prepass_stage = -1;
-  double coarse_to_fine = -1, coarse_levels = -1;
+  double coarse_to_fine = -1, coarse_levels = -1, auto_iso = -1;
   int resume = 0, quiet = 0, view_dep = 0, refine_poses = 0;
   int64_t refine_rounds = 2, refine_pixels = 512, refine_iters = 10;
   int refine_tracks_first = 1;
@@ -184,6 +184,10 @@ int st_cmd_train(int argc, char **argv) {
       {"medium_path", ST_OPT_STRING, &medium_path, 0,
        "medium.json (beta_D, beta_B, B_inf in COLMAP units, e.g. a gt/medium.json or an earlier M/medium.json): hold "
        "the water at these values and train the object field only (medium 6)",
+       0},
+      {"auto_isotropic_spread", ST_OPT_DOUBLE, &auto_iso, 0,
+       "--medium auto: at the decision, water whose B_inf varies by less than this (relative rms) over the training "
+       "directions becomes the same in every direction (0.15; 0 = never; docs/training.md)",
        0},
       {"auto_decide_iteration", ST_OPT_INT, &auto_decide, 0,
        "medium auto: decide at this iteration (0: a quarter of the run, docs/training.md)", 0},
@@ -319,6 +323,10 @@ int st_cmd_train(int argc, char **argv) {
                              "--refine_max_iterations positive");
     return st_cli_fail(cmd) + 1;
   }
+  if (!(auto_iso == -1 || (auto_iso >= 0 && auto_iso < 1e6))) {
+    st_error_set(ST_ERR_ARG, "--auto_isotropic_spread must be >= 0 (0 = never), got %g", auto_iso);
+    return st_cli_fail(cmd) + 1;
+  }
   if (!(sh_degree == -1 || (sh_degree >= 1 && sh_degree <= ST_SH_MAX_DEGREE))) {
     st_error_set(ST_ERR_ARG, "--direction_sh_degree must be in [1, %d], got %lld", ST_SH_MAX_DEGREE,
                  (long long)sh_degree);
@@ -353,6 +361,7 @@ int st_cmd_train(int argc, char **argv) {
   if (seed_iterations >= 0) tc.seed_iterations = seed_iterations;
   if (depth_force >= 0) tc.depth_force = depth_force;
   if (auto_decide > 0) tc.auto_decide_iteration = auto_decide;
+  if (auto_iso >= 0) tc.auto_isotropic_spread = auto_iso;
   if (prepass_stage >= 0) tc.prepass_stage = (int)prepass_stage;
   if (coarse_to_fine >= 0) tc.coarse_to_fine = coarse_to_fine;
   if (coarse_levels > 0) tc.coarse_levels = coarse_levels;
