@@ -70,6 +70,8 @@ void st_field_config_default(st_field_config *c) {
   c->medium_sigma_init = 0.1f;
   c->medium_cmed_init = 0.2f;
   c->density_bias_init = 0.0f;
+  c->medium_origin = 0;
+  c->medium_origin_scale = 1.0f;
   c->seed = 0;
 }
 
@@ -92,6 +94,12 @@ static int check_config(const st_field_config *c) {
     return st_error_set(ST_ERR_ARG, "field config: medium_sigma_init %g must be > 0", (double)c->medium_sigma_init);
   if (!(c->medium_cmed_init > 0 && c->medium_cmed_init < 1))
     return st_error_set(ST_ERR_ARG, "field config: medium_cmed_init %g must be in (0,1)", (double)c->medium_cmed_init);
+  if (c->medium_origin != 0 && c->medium_origin != 1)
+    return st_error_set(ST_ERR_ARG, "field config: medium_origin %d (0 or 1)", c->medium_origin);
+  if (!(c->medium_origin_scale > 0 && c->medium_origin_scale < 1e9f) ||
+      !isfinite(c->medium_origin_center[0] + c->medium_origin_center[1] + c->medium_origin_center[2]))
+    return st_error_set(ST_ERR_ARG, "field config: medium origin frame (scale %g) not finite and positive",
+                        (double)c->medium_origin_scale);
   if (!c->view_dependent && c->geo_features == 0)
     return st_error_set(ST_ERR_ARG, "field config: the colour MLP has no input (geo_features 0, not view dependent)");
   return ST_OK;
@@ -151,7 +159,8 @@ int st_field_create(st_field **out, const st_field_config *cfg) {
   for (int k = 1; k < cfg->color_layers; k++) f->layer[2 + k] = add_layer(&c2, 2, cfg->color_hidden, cfg->color_hidden);
   f->layer[2 + cfg->color_layers] = add_layer(&c2, 2, 3, cfg->color_hidden);
   f->n_layers = 3 + cfg->color_layers;
-  f->med_hidden = add_layer(&c3, 3, cfg->medium_hidden, f->sh_dim);
+  f->med_in = f->sh_dim + (cfg->medium_origin ? 3 : 0);
+  f->med_hidden = add_layer(&c3, 3, cfg->medium_hidden, f->med_in);
   f->med_head = add_layer(&c3, 3, ST_MED_NCH, cfg->medium_hidden);
   f->count[0] = st_hashgrid_num_params(&f->hg);
   f->count[1] = c1;
@@ -249,26 +258,35 @@ int st_field_set_medium_constant(st_field *f, const float med[ST_MED_NCH]) {
   return ST_OK;
 }
 
-/* The direction weights W0[h][k], k >= 1 (column 0 is the constant Y00). */
+/* The direction weights W0[h][k], 1 <= k < sh_dim (column 0 is the
+ * constant Y00; the origin's columns, after the SH, are not direction). */
 static void medium_zero_direction(st_field *f) {
-  const int S = f->sh_dim, M = f->cfg.medium_hidden;
+  const int S = f->sh_dim, I = f->med_in, M = f->cfg.medium_hidden;
   float *bufs[3] = {f->p[3], f->m[3], f->v[3]};
   for (int b = 0; b < 3; b++)
-    for (int h = 0; h < M; h++) memset(bufs[b] + f->med_hidden.w + (size_t)h * S + 1, 0, (size_t)(S - 1) * sizeof(float));
+    for (int h = 0; h < M; h++) memset(bufs[b] + f->med_hidden.w + (size_t)h * I + 1, 0, (size_t)(S - 1) * sizeof(float));
 }
 
 int st_field_medium_weights_isotropic(const st_field *f) {
-  const int S = f->sh_dim, M = f->cfg.medium_hidden;
+  const int S = f->sh_dim, I = f->med_in, M = f->cfg.medium_hidden;
   const float *W0 = f->p[3] + f->med_hidden.w;
   for (int h = 0; h < M; h++)
     for (int k = 1; k < S; k++)
-      if (W0[(size_t)h * S + k] != 0.0f) return 0;
+      if (W0[(size_t)h * I + k] != 0.0f) return 0;
   return 1;
+}
+
+void st_medium_origin_features(const st_field_config *c, float ox, float oy, float oz, float u[3]) {
+  const float o[3] = {ox, oy, oz};
+  for (int k = 0; k < 3; k++) {
+    float v = (o[k] - c->medium_origin_center[k]) * c->medium_origin_scale;
+    u[k] = v > ST_MEDIUM_ORIGIN_CLAMP ? ST_MEDIUM_ORIGIN_CLAMP : v < -ST_MEDIUM_ORIGIN_CLAMP ? -ST_MEDIUM_ORIGIN_CLAMP : v;
+  }
 }
 
 int st_field_set_medium_isotropic(st_field *f, size_t n, const float *dx, const float *dy, const float *dz) {
   if (f->cfg.medium_kind == ST_MEDIUM_NONE) return ST_OK;
-  const int S = f->sh_dim, M = f->cfg.medium_hidden;
+  const int S = f->sh_dim, I = f->med_in, M = f->cfg.medium_hidden;
   if (S > 1) {
     if (n == 0) return st_error_set(ST_ERR_ARG, "field: an isotropic medium needs directions to average over");
     double *mean = calloc((size_t)S, sizeof *mean);
@@ -287,7 +305,7 @@ int st_field_set_medium_isotropic(st_field *f, size_t n, const float *dx, const 
     float *W0 = f->p[3] + f->med_hidden.w, *b0 = f->p[3] + f->med_hidden.b;
     for (int h = 0; h < M; h++) {
       double acc = 0;
-      for (int k = 1; k < S; k++) acc += (double)W0[(size_t)h * S + k] * (mean[k] / (double)n);
+      for (int k = 1; k < S; k++) acc += (double)W0[(size_t)h * I + k] * (mean[k] / (double)n);
       b0[h] += (float)acc;
     }
     free(mean), free(sh);
@@ -348,7 +366,7 @@ int st_field_ws_create(st_field_ws **out, const st_field *f, size_t max_samples,
   w->nthreads = omp_get_max_threads();
   if (w->nthreads < 1) w->nthreads = 1;
   int md = imax(f->enc_dim, imax(c->density_hidden, imax(1 + c->geo_features + f->sh_dim, c->color_hidden)));
-  md = imax(md, imax(c->medium_hidden, imax(ST_MED_NCH, f->sh_dim)));
+  md = imax(md, imax(c->medium_hidden, imax(ST_MED_NCH, f->med_in)));
   w->maxdim = md;
   size_t S = st_field_ws_ld(max_samples), R = max_rays;
   int ok = 1;
@@ -360,7 +378,7 @@ int st_field_ws_create(st_field_ws **out, const st_field *f, size_t max_samples,
   WS_ALLOC(w->hc, (size_t)c->color_layers * c->color_hidden * S);
   WS_ALLOC(w->rgb, 3 * S);
   WS_ALLOC(w->d_enc, (size_t)f->enc_dim * S);
-  WS_ALLOC(w->m_sh, (size_t)f->sh_dim * R);
+  WS_ALLOC(w->m_sh, (size_t)f->med_in * R);
   WS_ALLOC(w->m_z, (size_t)c->medium_hidden * R);
   WS_ALLOC(w->m_a, (size_t)c->medium_hidden * R);
   WS_ALLOC(w->m_raw, (size_t)ST_MED_NCH * R);
@@ -728,10 +746,12 @@ int st_field_backward(st_field *f, st_field_ws *ws, size_t n, const float *d_sig
 
 /* ------------------------------------------------------------------ medium */
 
-int st_medium_forward(const st_field *f, st_field_ws *ws, size_t nrays, const float *dx, const float *dy,
-                      const float *dz, float *med) {
+int st_medium_forward(const st_field *f, st_field_ws *ws, size_t nrays, const float *ox, const float *oy,
+                      const float *oz, const float *dx, const float *dy, const float *dz, float *med) {
   const st_field_config *c = &f->cfg;
   if (ws_check(f, ws, "medium forward")) return ST_ERR_ARG;
+  if (c->medium_origin && c->medium_kind != ST_MEDIUM_NONE && nrays && (!ox || !oy || !oz))
+    return st_error_set(ST_ERR_ARG, "medium forward: the medium depends on the ray origin, none given");
   if (nrays > ws->max_rays)
     return st_error_set(ST_ERR_ARG, "medium forward: %zu rays > workspace %zu", nrays, ws->max_rays);
   ws->last_rays = nrays;
@@ -741,7 +761,7 @@ int st_medium_forward(const st_field *f, st_field_ws *ws, size_t nrays, const fl
     return ST_OK;
   }
   if (nrays == 0) return ST_OK;
-  const int S = f->sh_dim, M = c->medium_hidden, kind = c->medium_kind;
+  const int S = f->sh_dim, I = f->med_in, M = c->medium_hidden, kind = c->medium_kind;
   const size_t ld = nrays;
   const float *W0 = f->p[3] + f->med_hidden.w, *b0 = f->p[3] + f->med_hidden.b;
   const float *W1 = f->p[3] + f->med_head.w, *b1 = f->p[3] + f->med_head.b;
@@ -753,7 +773,13 @@ int st_medium_forward(const st_field *f, st_field_ws *ws, size_t nrays, const fl
     for (size_t n0 = a; n0 < e; n0 += ST_TILE) {
       size_t ns = e - n0 < ST_TILE ? e - n0 : ST_TILE;
       st_sh_eval(c->dir_sh_degree, ns, dx + n0, dy + n0, dz + n0, ws->m_sh + n0, ld);
-      st_layer_fwd(f->simd, M, S, W0, b0, ws->m_sh + n0, ld, ws->m_z + n0, ld, ns);
+      if (I > S)
+        for (size_t s = n0; s < n0 + ns; s++) {
+          float u[3];
+          st_medium_origin_features(c, ox[s], oy[s], oz[s], u);
+          for (int k = 0; k < 3; k++) ws->m_sh[(size_t)(S + k) * ld + s] = u[k];
+        }
+      st_layer_fwd(f->simd, M, I, W0, b0, ws->m_sh + n0, ld, ws->m_z + n0, ld, ns);
       for (int h = 0; h < M; h++)
         for (size_t s = 0; s < ns; s++) ws->m_a[(size_t)h * ld + n0 + s] = st_softplusf(ws->m_z[(size_t)h * ld + n0 + s]);
       st_layer_fwd(f->simd, ST_MED_NCH, M, W1, b1, ws->m_a + n0, ld, ws->m_raw + n0, ld, ns);
@@ -786,7 +812,7 @@ int st_medium_backward(st_field *f, st_field_ws *ws, size_t nrays, const float *
     return st_error_set(ST_ERR_STATE, "medium backward: %zu rays but the last medium forward had %zu", nrays,
                         ws->last_rays);
   if (c->medium_kind == ST_MEDIUM_NONE || nrays == 0) return ST_OK;
-  const int S = f->sh_dim, M = c->medium_hidden, kind = c->medium_kind;
+  const int I = f->med_in, M = c->medium_hidden, kind = c->medium_kind;
   const size_t ld = nrays;
   st_transpose(ST_MED_NCH, M, f->p[3] + f->med_head.w, ws->wt[3] + f->med_head.w);
   int T = ws->nthreads, used = T;
@@ -833,7 +859,7 @@ int st_medium_backward(st_field *f, st_field_ws *ws, size_t nrays, const float *
       st_layer_fwd(f->simd, M, ST_MED_NCH, ws->wt[3] + f->med_head.w, NULL, dr + n0, ld, da, ld, ns);
       for (int h = 0; h < M; h++)
         for (size_t s = 0; s < ns; s++) da[(size_t)h * ld + s] *= st_sigmoidf(ws->m_z[(size_t)h * ld + n0 + s]);
-      st_layer_bwd_w(f->simd, M, S, da, ld, ws->m_sh + n0, ld, ns, partial_of(ws, f, t, 3, f->med_hidden.w),
+      st_layer_bwd_w(f->simd, M, I, da, ld, ws->m_sh + n0, ld, ns, partial_of(ws, f, t, 3, f->med_hidden.w),
                      partial_of(ws, f, t, 3, f->med_hidden.b));
     }
   }

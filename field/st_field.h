@@ -57,6 +57,15 @@ typedef struct {
   int medium_hidden;     /* 128, one softplus layer as in the official code */
   float medium_sigma_init; /* initial sigma_bs/sigma_attn (per normalised unit) */
   float medium_cmed_init;  /* initial c_med */
+  /* 1: the medium network also sees where the ray starts, so the water may
+   * differ between cameras (downwelling light fades with depth, so B_inf
+   * does; docs/field.md).  Still constant along each ray, so eq. 22's
+   * closed forms hold.  The origin enters as clamp((o - center) * scale,
+   * +-ST_MEDIUM_ORIGIN_CLAMP) per axis, center and scale from the training
+   * cameras (normalised frame), so the features are O(1) for any scene. */
+  int medium_origin;
+  float medium_origin_center[3];
+  float medium_origin_scale;
   /* Bias of the density pre-activation: the initial object density is about
    * e^b per normalised unit (default 0: instant-ngp's e^0 = 1).  A negative
    * value starts the field nearly transparent (an experiment against the
@@ -83,6 +92,12 @@ int st_field_set_medium_kind(st_field *f, int kind);
  * field's kind must be 6.  For water known beforehand (`train
  * --medium_path`): the trainer re-applies it after every step. */
 int st_field_set_medium_constant(st_field *f, const float med[ST_MED_NCH]);
+/* Where |features| of the origin are clamped (in training-camera spreads):
+ * a view rendered far from every training camera gets the water of the
+ * nearest edge of their range, not an extrapolation. */
+#define ST_MEDIUM_ORIGIN_CLAMP 3.0f
+/* The origin features of one point (cfg.medium_origin), u[3]. */
+void st_medium_origin_features(const st_field_config *c, float ox, float oy, float oz, float u[3]);
 /* Makes the medium the same water in every direction (the `auto` rule,
  * docs/training.md): the direction's SH features beyond the constant are
  * replaced by their mean over the n directions given (folded into the
@@ -158,11 +173,13 @@ int st_field_forward_encoded(const st_field *f, st_field_ws *ws, size_t n, const
 int st_field_backward(st_field *f, st_field_ws *ws, size_t n, const float *d_sigma, const float *d_r, const float *d_g,
                       const float *d_b);
 
-/* Medium network: nrays unit directions -> med[ST_MED_NCH * nrays] (SoA,
- * channel c of ray i at med[c * nrays + i]).  For ST_MEDIUM_NONE it writes
- * zeros.  Variants 1 and 3 tie the channels as their names say. */
-int st_medium_forward(const st_field *f, st_field_ws *ws, size_t nrays, const float *dx, const float *dy, const float *dz,
-                      float *med);
+/* Medium network: nrays ray origins (normalised frame) and unit directions
+ * -> med[ST_MED_NCH * nrays] (SoA, channel c of ray i at med[c * nrays + i]).
+ * The origins are read only with cfg.medium_origin (else they may be NULL).
+ * For ST_MEDIUM_NONE it writes zeros.  Variants 1 and 3 tie the channels as
+ * their names say. */
+int st_medium_forward(const st_field *f, st_field_ws *ws, size_t nrays, const float *ox, const float *oy,
+                      const float *oz, const float *dx, const float *dy, const float *dz, float *med);
 int st_medium_backward(st_field *f, st_field_ws *ws, size_t nrays, const float *d_med);
 
 /* Optimiser: Adam with lr given per step (the trainer owns the schedule).

@@ -266,14 +266,28 @@ int st_field_input_grad(const st_field *f, size_t n, const float *gx, const floa
 
 /* ------------------------------------------------------------------ float medium path */
 
-int st_medium_input_grad(const st_field *f, size_t nrays, const float *dx, const float *dy, const float *dz,
-                         const float *d_med, float *g_dx, float *g_dy, float *g_dz) {
+/* d u_k / d o_k of the clamped origin features (st_medium_origin_features):
+ * the scale inside the clamp, 0 on it. */
+static float origin_feature_slope(const st_field_config *c, float o, int k) {
+  float v = (o - c->medium_origin_center[k]) * c->medium_origin_scale;
+  return fabsf(v) < ST_MEDIUM_ORIGIN_CLAMP ? c->medium_origin_scale : 0.0f;
+}
+
+int st_medium_input_grad(const st_field *f, size_t nrays, const float *ox, const float *oy, const float *oz,
+                         const float *dx, const float *dy, const float *dz, const float *d_med, float *g_ox,
+                         float *g_oy, float *g_oz, float *g_dx, float *g_dy, float *g_dz) {
   const st_field_config *c = &f->cfg;
+  const int use_o = c->medium_origin && c->medium_kind != ST_MEDIUM_NONE;
+  if (use_o && nrays && (!ox || !oy || !oz))
+    return st_error_set(ST_ERR_ARG, "medium input gradient: the medium depends on the ray origin, none given");
+  const int want_o = g_ox && g_oy && g_oz;
+  if (want_o)
+    for (size_t i = 0; i < nrays; i++) g_ox[i] = g_oy[i] = g_oz[i] = 0.0f;
   if (c->medium_kind == ST_MEDIUM_NONE) {
     for (size_t i = 0; i < nrays; i++) g_dx[i] = g_dy[i] = g_dz[i] = 0.0f;
     return ST_OK;
   }
-  const int S = f->sh_dim, M = c->medium_hidden, kind = c->medium_kind;
+  const int S = f->sh_dim, I = f->med_in, M = c->medium_hidden, kind = c->medium_kind;
   const float *W0 = f->p[3] + f->med_hidden.w, *b0 = f->p[3] + f->med_hidden.b;
   const float *W1 = f->p[3] + f->med_head.w, *b1 = f->p[3] + f->med_head.b;
   /* one ray at a time: the medium runs once per ray, so this is cheap next
@@ -281,7 +295,7 @@ int st_medium_input_grad(const st_field *f, size_t nrays, const float *dx, const
   int nomem = 0;
 #pragma omp parallel
   {
-    float sh[16], sg[48], raw[ST_MED_NCH], dr[ST_MED_NCH];
+    float sh[16 + 3], sg[48], raw[ST_MED_NCH], dr[ST_MED_NCH];
     float *z = malloc(2 * (size_t)M * sizeof(float)), *dz_ = z ? z + M : NULL;
     if (!z) {
 #pragma omp atomic write
@@ -292,9 +306,10 @@ int st_medium_input_grad(const st_field *f, size_t nrays, const float *dx, const
       if (!z) continue;
       float x = dx[i], y = dy[i], zz = dz[i];
       st_sh_eval(c->dir_sh_degree, 1, &x, &y, &zz, sh, 1);
+      if (use_o) st_medium_origin_features(c, ox[i], oy[i], oz[i], sh + S);
       for (int h = 0; h < M; h++) {
         float a = b0[h];
-        for (int k = 0; k < S; k++) a += W0[(size_t)h * S + k] * sh[k];
+        for (int k = 0; k < I; k++) a += W0[(size_t)h * I + k] * sh[k];
         z[h] = a;
       }
       for (int o = 0; o < ST_MED_NCH; o++) {
@@ -328,10 +343,19 @@ int st_medium_input_grad(const st_field *f, size_t nrays, const float *dx, const
       float gd[3] = {0, 0, 0};
       for (int k = 0; k < S; k++) {
         float a = 0.0f;
-        for (int h = 0; h < M; h++) a += W0[(size_t)h * S + k] * dz_[h];
+        for (int h = 0; h < M; h++) a += W0[(size_t)h * I + k] * dz_[h];
         gd[0] += a * sg[3 * k], gd[1] += a * sg[3 * k + 1], gd[2] += a * sg[3 * k + 2];
       }
       g_dx[i] = gd[0], g_dy[i] = gd[1], g_dz[i] = gd[2];
+      if (use_o && want_o) {
+        float go[3], o[3] = {ox[i], oy[i], oz[i]};
+        for (int k = 0; k < 3; k++) {
+          float a = 0.0f;
+          for (int h = 0; h < M; h++) a += W0[(size_t)h * I + S + k] * dz_[h];
+          go[k] = a * origin_feature_slope(c, o[k], k);
+        }
+        g_ox[i] = go[0], g_oy[i] = go[1], g_oz[i] = go[2];
+      }
     }
     free(z);
   }
@@ -478,15 +502,32 @@ void st_field_input_grad_f64(const st_field *f, const double p[3], const double 
   free(b1);
 }
 
-static void medium_raw64(const st_field *f, const double dir[3], double *sh, double *z, double *raw) {
+/* The origin features in double: clamp((o - center) scale) and, in
+ * slope[3], their derivative (0 on the clamp). */
+static void origin_features64(const st_field_config *c, const double o[3], double u[3], double slope[3]) {
+  for (int k = 0; k < 3; k++) {
+    double v = (o[k] - (double)c->medium_origin_center[k]) * (double)c->medium_origin_scale;
+    double L = ST_MEDIUM_ORIGIN_CLAMP;
+    u[k] = v > L ? L : v < -L ? -L : v;
+    slope[k] = fabs(v) < L ? (double)c->medium_origin_scale : 0.0;
+  }
+}
+
+/* sh[med_in]: the SH of the direction, then the origin features */
+static void medium_raw64(const st_field *f, const double *orig, const double dir[3], double *sh, double *z,
+                         double *raw) {
   const st_field_config *c = &f->cfg;
-  const int S = f->sh_dim, M = c->medium_hidden;
+  const int S = f->sh_dim, I = f->med_in, M = c->medium_hidden;
   const float *W0 = f->p[3] + f->med_hidden.w, *b0 = f->p[3] + f->med_hidden.b;
   const float *W1 = f->p[3] + f->med_head.w, *b1 = f->p[3] + f->med_head.b;
   st_sh_eval_f64(c->dir_sh_degree, dir[0], dir[1], dir[2], sh);
+  if (I > S) {
+    double slope[3];
+    origin_features64(c, orig, sh + S, slope);
+  }
   for (int h = 0; h < M; h++) {
     double a = b0[h];
-    for (int k = 0; k < S; k++) a += (double)W0[(size_t)h * S + k] * sh[k];
+    for (int k = 0; k < I; k++) a += (double)W0[(size_t)h * I + k] * sh[k];
     z[h] = a;
   }
   for (int o = 0; o < ST_MED_NCH; o++) {
@@ -496,16 +537,16 @@ static void medium_raw64(const st_field *f, const double dir[3], double *sh, dou
   }
 }
 
-void st_medium_eval_f64(const st_field *f, const double dir[3], double med[ST_MED_NCH]) {
+void st_medium_eval_f64(const st_field *f, const double *orig, const double dir[3], double med[ST_MED_NCH]) {
   const int kind = f->cfg.medium_kind;
   if (kind == ST_MEDIUM_NONE) {
     for (int k = 0; k < ST_MED_NCH; k++) med[k] = 0.0;
     return;
   }
-  double sh[16], raw[ST_MED_NCH];
+  double sh[16 + 3], raw[ST_MED_NCH];
   double *z = malloc((size_t)f->cfg.medium_hidden * sizeof(double));
   if (!z) return;
-  medium_raw64(f, dir, sh, z, raw);
+  medium_raw64(f, orig, dir, sh, z, raw);
   for (int ch = 0; ch < 3; ch++) {
     med[ST_MED_CMED_R + ch] = st_sigmoid(raw[ST_MED_CMED_R + ch]);
     double bs, at;
@@ -523,16 +564,17 @@ void st_medium_eval_f64(const st_field *f, const double dir[3], double med[ST_ME
   free(z);
 }
 
-void st_medium_input_grad_f64(const st_field *f, const double dir[3], const double d_med[ST_MED_NCH],
-                              double ddir[3]) {
-  const int kind = f->cfg.medium_kind, S = f->sh_dim, M = f->cfg.medium_hidden;
+void st_medium_input_grad_f64(const st_field *f, const double *orig, const double dir[3],
+                              const double d_med[ST_MED_NCH], double ddir[3], double *dorig) {
+  const int kind = f->cfg.medium_kind, S = f->sh_dim, I = f->med_in, M = f->cfg.medium_hidden;
   ddir[0] = ddir[1] = ddir[2] = 0.0;
+  if (dorig) dorig[0] = dorig[1] = dorig[2] = 0.0;
   if (kind == ST_MEDIUM_NONE) return;
-  double sh[16], raw[ST_MED_NCH], dr[ST_MED_NCH] = {0}, sg[48];
+  double sh[16 + 3], raw[ST_MED_NCH], dr[ST_MED_NCH] = {0}, sg[48];
   double *z = malloc(2 * (size_t)M * sizeof(double));
   if (!z) return;
   double *dz = z + M;
-  medium_raw64(f, dir, sh, z, raw);
+  medium_raw64(f, orig, dir, sh, z, raw);
   for (int ch = 0; ch < 3; ch++) {
     double s = st_sigmoid(raw[ST_MED_CMED_R + ch]);
     dr[ST_MED_CMED_R + ch] = d_med[ST_MED_CMED_R + ch] * s * (1.0 - s);
@@ -556,8 +598,17 @@ void st_medium_input_grad_f64(const st_field *f, const double dir[3], const doub
   st_sh_grad_f64(f->cfg.dir_sh_degree, dir[0], dir[1], dir[2], sg);
   for (int k = 0; k < S; k++) {
     double a = 0.0;
-    for (int h = 0; h < M; h++) a += (double)W0[(size_t)h * S + k] * dz[h];
+    for (int h = 0; h < M; h++) a += (double)W0[(size_t)h * I + k] * dz[h];
     for (int j = 0; j < 3; j++) ddir[j] += a * sg[3 * k + j];
+  }
+  if (I > S && dorig) {
+    double u[3], slope[3];
+    origin_features64(&f->cfg, orig, u, slope);
+    for (int k = 0; k < 3; k++) {
+      double a = 0.0;
+      for (int h = 0; h < M; h++) a += (double)W0[(size_t)h * I + S + k] * dz[h];
+      dorig[k] = a * slope[k];
+    }
   }
   free(z);
 }

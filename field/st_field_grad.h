@@ -46,10 +46,13 @@ int st_field_input_grad(const st_field *f, size_t n, const float *gx, const floa
 
 /* Medium network input gradient: d_med [ST_MED_NCH][nrays] (channel-major,
  * as st_render_backward writes it) -> dL/d direction per ray, through the SH
- * polynomials of the direction as given (not renormalised, like st_sh_eval).
+ * polynomials of the direction as given (not renormalised, like st_sh_eval),
+ * and with cfg.medium_origin dL/d origin into g_ox/g_oy/g_oz (0 on a clamped
+ * axis; the origins and g_o* may be NULL without it, g_o* also with it).
  * Writes zeros for ST_MEDIUM_NONE. */
-int st_medium_input_grad(const st_field *f, size_t nrays, const float *dx, const float *dy, const float *dz,
-                         const float *d_med, float *g_dx, float *g_dy, float *g_dz);
+int st_medium_input_grad(const st_field *f, size_t nrays, const float *ox, const float *oy, const float *oz,
+                         const float *dx, const float *dy, const float *dz, const float *d_med, float *g_ox,
+                         float *g_oy, float *g_oz, float *g_dx, float *g_dy, float *g_dz);
 
 /* Vector-Jacobian product of st_field_contract at normalised points
  * (x, y, z): given dL/dg, writes dL/dx (in place allowed: gx may alias ox). */
@@ -69,9 +72,11 @@ void st_field_eval_f64(const st_field *f, const double p[3], const double *dir, 
 /* dL/dp[3] and dL/ddir[3] (ddir may be NULL) for L = d_sigma sigma + d_rgb . rgb */
 void st_field_input_grad_f64(const st_field *f, const double p[3], const double *dir, double d_sigma,
                              const double d_rgb[3], double dp[3], double *ddir);
-void st_medium_eval_f64(const st_field *f, const double dir[3], double med[ST_MED_NCH]);
-void st_medium_input_grad_f64(const st_field *f, const double dir[3], const double d_med[ST_MED_NCH],
-                              double ddir[3]);
+/* orig[3] (normalised frame) is read only with cfg.medium_origin (else
+ * may be NULL); dorig (may be NULL) receives dL/d origin. */
+void st_medium_eval_f64(const st_field *f, const double *orig, const double dir[3], double med[ST_MED_NCH]);
+void st_medium_input_grad_f64(const st_field *f, const double *orig, const double dir[3],
+                              const double d_med[ST_MED_NCH], double ddir[3], double *dorig);
 /* Contraction to the grid frame and its VJP in double. */
 void st_field_contract_f64(const double x[3], double g[3]);
 void st_field_contract_vjp_f64(const double x[3], const double gg[3], double gx[3]);

@@ -1,15 +1,18 @@
 /* Field checkpoints (st_field_save / st_field_load).
  *
- * Format, little-endian, version 1:
- *   "STFIELD\0"  u32 version  u32 config_bytes (= 76)
- *   config: 13 x i32 (n_levels n_features log2_table_size base_resolution
+ * Format, little-endian, version 2:
+ *   "STFIELD\0"  u32 version  u32 config_bytes (= 96)
+ *   config: 14 x i32 (n_levels n_features log2_table_size base_resolution
  *           max_resolution density_hidden geo_features color_hidden color_layers
- *           view_dependent dir_sh_degree medium_kind medium_hidden),
- *           2 x f32 (medium_sigma_init medium_cmed_init), u64 seed
+ *           view_dependent dir_sh_degree medium_kind medium_hidden medium_origin),
+ *           2 x f32 (medium_sigma_init medium_cmed_init),
+ *           4 x f32 (medium_origin_center[3] medium_origin_scale), u64 seed
  *   u64 adam_step
  *   4 groups: u64 count, f32 params[count], f32 adam_m[count], f32 adam_v[count]
  *   u64 extra_size, extra bytes (trainer state, opaque here)
  *   u64 FNV-1a 64 of every byte before it
+ * Version 1 (config_bytes 76: 13 ints, no medium_origin, no origin frame) is
+ * still read, as a medium that does not see the origin.
  * Pending gradients are not saved (a loaded field starts with zero grads). */
 #include <stdlib.h>
 #include <string.h>
@@ -19,8 +22,9 @@
 #include "field/st_field_priv.h"
 
 #define CKPT_MAGIC "STFIELD"
-#define CKPT_VERSION 1u
-#define CKPT_CONFIG_BYTES 76u
+#define CKPT_VERSION 2u
+#define CKPT_CONFIG_BYTES 96u
+#define CKPT_V1_CONFIG_BYTES 76u
 
 typedef struct {
   FILE *fp;
@@ -57,12 +61,14 @@ int st_field_save(const st_field *f, const char *path, const void *extra, size_t
   put(&w, CKPT_MAGIC, 8);
   put_u32(&w, CKPT_VERSION);
   put_u32(&w, CKPT_CONFIG_BYTES);
-  int32_t ints[13] = {c->n_levels,      c->n_features,   c->log2_table_size, c->base_resolution, c->max_resolution,
+  int32_t ints[14] = {c->n_levels,      c->n_features,   c->log2_table_size, c->base_resolution, c->max_resolution,
                       c->density_hidden, c->geo_features, c->color_hidden,    c->color_layers,    c->view_dependent,
-                      c->dir_sh_degree, c->medium_kind,  c->medium_hidden};
-  for (int k = 0; k < 13; k++) put_i32(&w, ints[k]);
+                      c->dir_sh_degree, c->medium_kind,  c->medium_hidden,   c->medium_origin};
+  for (int k = 0; k < 14; k++) put_i32(&w, ints[k]);
   put_f32(&w, c->medium_sigma_init);
   put_f32(&w, c->medium_cmed_init);
+  for (int k = 0; k < 3; k++) put_f32(&w, c->medium_origin_center[k]);
+  put_f32(&w, c->medium_origin_scale);
   put_u64(&w, c->seed);
   put_u64(&w, f->step);
   for (int g = 0; g < ST_NGROUPS; g++) {
@@ -110,11 +116,11 @@ int st_field_load(st_field **out, const char *path, void **extra, size_t *extra_
     rc = st_error_set(ST_ERR_FORMAT, "%s: not a seathru field checkpoint (bad magic)", path);
     goto fail;
   }
-  if (!get(&r, &ver, 4) || ver != CKPT_VERSION) {
-    rc = st_error_set(ST_ERR_FORMAT, "%s: checkpoint version %u, this build reads %u", path, ver, CKPT_VERSION);
+  if (!get(&r, &ver, 4) || ver < 1 || ver > CKPT_VERSION) {
+    rc = st_error_set(ST_ERR_FORMAT, "%s: checkpoint version %u, this build reads 1..%u", path, ver, CKPT_VERSION);
     goto fail;
   }
-  if (!get(&r, &cbytes, 4) || cbytes != CKPT_CONFIG_BYTES) {
+  if (!get(&r, &cbytes, 4) || cbytes != (ver == 1 ? CKPT_V1_CONFIG_BYTES : CKPT_CONFIG_BYTES)) {
     rc = st_error_set(ST_ERR_FORMAT, "%s: truncated or unexpected config block", path);
     goto fail;
   }
@@ -130,9 +136,13 @@ int st_field_load(st_field **out, const char *path, void **extra, size_t *extra_
   }
   st_field_config c;
   memset(&c, 0, sizeof c);
-  int32_t ints[13];
+  int32_t ints[14] = {0};
   uint64_t step;
-  if (!get(&r, ints, sizeof ints) || !get(&r, &c.medium_sigma_init, 4) || !get(&r, &c.medium_cmed_init, 4) ||
+  const size_t nints = ver == 1 ? 13 : 14;
+  c.medium_origin_scale = 1.0f;
+  if (!get(&r, ints, nints * sizeof ints[0]) || !get(&r, &c.medium_sigma_init, 4) ||
+      !get(&r, &c.medium_cmed_init, 4) ||
+      (ver >= 2 && (!get(&r, c.medium_origin_center, 12) || !get(&r, &c.medium_origin_scale, 4))) ||
       !get(&r, &c.seed, 8) || !get(&r, &step, 8)) {
     rc = st_error_set(ST_ERR_FORMAT, "%s: truncated header", path);
     goto fail;
@@ -150,6 +160,7 @@ int st_field_load(st_field **out, const char *path, void **extra, size_t *extra_
   c.dir_sh_degree = ints[10];
   c.medium_kind = ints[11];
   c.medium_hidden = ints[12];
+  c.medium_origin = ints[13];
   rc = st_field_create(&f, &c);
   if (rc) {
     rc = st_error_wrap(rc, "%s: invalid config", path);

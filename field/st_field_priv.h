@@ -38,6 +38,7 @@ struct st_field {
   size_t list_count[ST_HG_MAX_LEVELS]; /* ST_LIST_SCAN: only the flags are valid, scan them */
   /* network shape */
   int enc_dim, dens_out, sh_dim, col_in;
+  int med_in; /* medium network inputs: SH(direction), then 3 origin features with cfg.medium_origin */
   int n_layers; /* object layers: 0,1 density, 2.. colour */
   st_layer_desc layer[ST_MAX_LAYERS];
   st_layer_desc med_hidden, med_head;

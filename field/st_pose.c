@@ -49,7 +49,7 @@ struct st_pose_problem {
   size_t cap;        /* sample capacity of the buffers below */
   float *px, *py, *pz, *gx, *gy, *gz, *sdx, *sdy, *sdz, *sigma, *cr, *cg, *cb;
   float *d_sigma, *d_r, *d_g, *d_b, *ggx, *ggy, *ggz, *gdx, *gdy, *gdz;
-  float *med, *d_med, *rgb, *d_rgb, *mdx, *mdy, *mdz; /* per ray */
+  float *med, *d_med, *rgb, *d_rgb, *mdx, *mdy, *mdz, *mox, *moy, *moz; /* per ray */
   st_field_ws *ws;
   size_t ws_cap;
   st_prepass *pre;   /* staged early termination (t_min > 0) */
@@ -140,7 +140,7 @@ int st_pose_problem_create(st_pose_problem **out, const st_field *f, const st_oc
   size_t n = k ? k : 1;
   p->ox = xmalloc(8 * n * sizeof(float));
   p->dn = xmalloc(3 * n * sizeof(double));
-  p->med = xmalloc((2 * ST_MED_NCH + 6 + 3) * n * sizeof(float));
+  p->med = xmalloc((2 * ST_MED_NCH + 6 + 6) * n * sizeof(float));
   if (!p->ox || !p->dn || !p->med) {
     st_pose_problem_free(p);
     return st_error_set(ST_ERR_NOMEM, "pose problem: out of memory");
@@ -149,6 +149,7 @@ int st_pose_problem_create(st_pose_problem **out, const st_field *f, const st_oc
   p->nearv = p->dz + n, p->farv = p->nearv + n;
   p->d_med = p->med + ST_MED_NCH * n, p->rgb = p->d_med + ST_MED_NCH * n, p->d_rgb = p->rgb + 3 * n;
   p->mdx = p->d_rgb + 3 * n, p->mdy = p->mdx + n, p->mdz = p->mdy + n;
+  p->mox = p->mdz + n, p->moy = p->mox + n, p->moz = p->moy + n;
   *out = p;
   return ST_OK;
 }
@@ -284,7 +285,8 @@ int st_pose_residuals(st_pose_problem *p, const double qin[4], const double t[3]
   }
   st_field_contract(ns, p->px, p->py, p->pz, p->gx, p->gy, p->gz);
   if (ns && (rc = forward_chunked(p, ns, vd))) return rc;
-  if (has_med && (rc = st_medium_forward(p->f, p->ws, n, p->dx, p->dy, p->dz, p->med))) return rc;
+  if (has_med && (rc = st_medium_forward(p->f, p->ws, n, p->ox, p->oy, p->oz, p->dx, p->dy, p->dz, p->med)))
+    return rc;
   st_render_input in = {.nrays = n, .ray_start = p->s.ray_start, .t0 = p->s.t0, .t1 = p->s.t1, .sigma = p->sigma,
                         .r = p->cr, .g = p->cg, .b = p->cb, .med = has_med ? p->med : NULL, .far = p->farv};
   st_render_output ro = {.rgb = p->rgb};
@@ -306,11 +308,17 @@ int st_pose_residuals(st_pose_problem *p, const double qin[4], const double t[3]
       return rc;
     st_field_contract_vjp(ns, p->px, p->py, p->pz, p->ggx, p->ggy, p->ggz, p->ggx, p->ggy, p->ggz);
     if (has_med) {
-      if ((rc = st_medium_input_grad(p->f, n, p->dx, p->dy, p->dz, p->d_med, p->mdx, p->mdy, p->mdz))) return rc;
+      if ((rc = st_medium_input_grad(p->f, n, p->ox, p->oy, p->oz, p->dx, p->dy, p->dz, p->d_med, p->mox, p->moy,
+                                      p->moz, p->mdx, p->mdy, p->mdz))) return rc;
     }
     for (size_t i = 0; i < n; i++) {
       double Go[3] = {0, 0, 0}, Gd[3] = {0, 0, 0};
-      if (has_med) Gd[0] = p->mdx[i], Gd[1] = p->mdy[i], Gd[2] = p->mdz[i];
+      if (has_med) {
+        Gd[0] = p->mdx[i], Gd[1] = p->mdy[i], Gd[2] = p->mdz[i];
+        /* the ray starts at the camera centre: the medium's origin gradient
+         * (0 unless cfg.medium_origin) moves it like the samples' */
+        Go[0] = p->mox[i], Go[1] = p->moy[i], Go[2] = p->moz[i];
+      }
       for (int64_t k = p->s.ray_start[i]; k < p->s.ray_start[i + 1]; k++) {
         double tm = 0.5 * ((double)p->s.t0[k] + p->s.t1[k]);
         double g[3] = {p->ggx[k], p->ggy[k], p->ggz[k]};

@@ -265,6 +265,36 @@ static int summary_batch(st_trainer *t, st_ray_batch *rb) {
   return st_dataset_sample_batch(t->ds, &rng, (size_t)t->cfg.batch_rays, rb);
 }
 
+/* The frame of the medium's origin features (cfg.medium_origin): the mean
+ * training camera centre (normalised frame) and 1 / the largest per-axis
+ * spread of the centres, so that the training cameras' features are O(1)
+ * whatever the scene's size.  Cameras all in one place (spread ~0) give the
+ * features ~0: a medium that cannot tell them apart. */
+static void medium_origin_frame(const st_dataset *ds, float center[3], float *scale) {
+  const st_model *m = st_dataset_model(ds);
+  const st_dataset_norm *nm = st_dataset_get_norm(ds);
+  size_t n = st_dataset_num_train(ds);
+  double sum[3] = {0}, sq[3] = {0};
+  for (size_t i = 0; i < n; i++) {
+    double c[3], x[3];
+    st_image_center(&m->images[st_dataset_train_image(ds, i)], c);
+    for (int a = 0; a < 3; a++) {
+      x[a] = 0;
+      for (int b = 0; b < 3; b++) x[a] += nm->R[3 * a + b] * (c[b] - nm->center[b]);
+      x[a] *= nm->scale;
+      sum[a] += x[a], sq[a] += x[a] * x[a];
+    }
+  }
+  double spread = 0;
+  for (int a = 0; a < 3; a++) {
+    double mu = n ? sum[a] / (double)n : 0.0;
+    center[a] = (float)mu;
+    double var = n ? sq[a] / (double)n - mu * mu : 0.0;
+    if (var > spread * spread) spread = sqrt(var);
+  }
+  *scale = spread > 1e-6 ? (float)(1.0 / spread) : 1.0f;
+}
+
 /* --medium_path: known water, COLMAP units -> normalised (sigma / scale, as
  * `render --medium_path`), written into the medium network's head. */
 static int apply_fixed_medium(st_trainer *t) {
@@ -529,6 +559,7 @@ int st_trainer_create(st_trainer **out, const st_dataset *ds, const st_train_con
   } else if (!(fc.medium_cmed_init > 0)) {
     fc.medium_cmed_init = 0.2f; /* in air: unused */
   }
+  if (fc.medium_origin) medium_origin_frame(ds, fc.medium_origin_center, &fc.medium_origin_scale);
   if ((rc = st_field_create(&t->field, &fc))) goto fail;
   if (cmed_auto && (rc = st_field_set_medium_color(t->field, cmed))) goto fail;
   if ((rc = apply_fixed_medium(t))) goto fail;
@@ -714,7 +745,9 @@ int st_trainer_step(st_trainer *t, st_train_stats *st) {
       t->sdx[i] = rb->dx[ri], t->sdy[i] = rb->dy[ri], t->sdz[i] = rb->dz[ri];
     }
   const int has_med = t->medium_kind != ST_MEDIUM_NONE;
-  if (has_med && (rc = st_medium_forward(t->field, t->ws, nr, rb->dx, rb->dy, rb->dz, t->med))) return rc;
+  if (has_med &&
+      (rc = st_medium_forward(t->field, t->ws, nr, rb->ox, rb->oy, rb->oz, rb->dx, rb->dy, rb->dz, t->med)))
+    return rc;
   if (ns && t->cfg.t_min > 0) {
     /* the kept samples' features, from [E][budget] to the forward's [E][ns] */
     if ((rc = st_field_ws_set_encoding(t->field, t->ws, ns, t->enc_keep, (size_t)t->cfg.sample_budget)))
@@ -882,7 +915,7 @@ int st_trainer_medium_summary(st_trainer *t, st_medium_summary *s) {
     med = malloc(ST_MED_NCH * n * sizeof *med);
     if (!med) rc = st_error_set(ST_ERR_NOMEM, "medium summary: out of memory");
   }
-  if (!rc) rc = st_medium_forward(t->field, t->ws, n, rb.dx, rb.dy, rb.dz, med);
+  if (!rc) rc = st_medium_forward(t->field, t->ws, n, rb.ox, rb.oy, rb.oz, rb.dx, rb.dy, rb.dz, med);
   if (!rc) {
     double mean[ST_MED_NCH] = {0}, sq[ST_MED_NCH] = {0};
     for (int c = 0; c < ST_MED_NCH; c++) {
@@ -1322,7 +1355,7 @@ int st_render_view(const st_field *f, const st_occupancy *occ, const st_dataset_
       if (vc->medium_const)
         for (int c = 0; c < ST_MED_NCH; c++)
           for (size_t i = 0; i < n; i++) med[c * n + i] = vc->medium_const[c];
-      else if ((rc = st_medium_forward(f, ws, n, rb.dx, rb.dy, rb.dz, med)))
+      else if ((rc = st_medium_forward(f, ws, n, rb.ox, rb.oy, rb.oz, rb.dx, rb.dy, rb.dz, med)))
         goto done;
     }
     st_render_input in = {.nrays = n, .ray_start = s.ray_start, .t0 = s.t0, .t1 = s.t1, .sigma = sig,

@@ -25,6 +25,13 @@
 
 /* > 0: small_config's dir_sh_degree (the medium's direction encoding) */
 static int test_sh_degree = 0;
+/* 1: small_config's medium also sees the ray origin, in a frame whose
+ * clamp some of the batch's origins pass (make_batch) */
+static int test_medium_origin = 0;
+#define TEST_ORIGIN_CX 0.1f
+#define TEST_ORIGIN_CY (-0.2f)
+#define TEST_ORIGIN_CZ 0.3f
+#define TEST_ORIGIN_SCALE 2.5f
 
 static void small_config(st_field_config *c, int view_dependent) {
   st_field_config_default(c);
@@ -41,6 +48,11 @@ static void small_config(st_field_config *c, int view_dependent) {
   c->medium_hidden = 10;
   c->seed = 42;
   if (test_sh_degree) c->dir_sh_degree = test_sh_degree;
+  if (test_medium_origin) {
+    c->medium_origin = 1;
+    c->medium_origin_center[0] = TEST_ORIGIN_CX, c->medium_origin_center[1] = TEST_ORIGIN_CY;
+    c->medium_origin_center[2] = TEST_ORIGIN_CZ, c->medium_origin_scale = TEST_ORIGIN_SCALE;
+  }
 }
 
 /* Well-conditioned parameters for gradient checks: table entries O(1) (the
@@ -138,13 +150,22 @@ static void ref_object(const st_field *f, ref_params *R, double x, double y, dou
 }
 
 /* Medium network for one ray in double, kind as configured. */
-static void ref_medium(const st_field *f, ref_params *R, double dx, double dy, double dz, double med[9],
-                       const double *dmed) {
+static void ref_medium(const st_field *f, ref_params *R, double ox, double oy, double oz, double dx, double dy,
+                       double dz, double med[9], const double *dmed) {
   const st_field_config *c = st_field_get_config(f);
-  const int S = f->sh_dim, M = c->medium_hidden, kind = c->medium_kind;
-  double sh[16], zz[MAXD], a[MAXD], raw[9];
+  const int S = f->sh_dim, I = f->med_in, M = c->medium_hidden, kind = c->medium_kind;
+  double sh[16 + 3], zz[MAXD], a[MAXD], raw[9];
   st_sh_eval_f64(c->dir_sh_degree, dx, dy, dz, sh);
-  st_layer_fwd_f64(M, S, R->P[3] + f->med_hidden.w, R->P[3] + f->med_hidden.b, sh, 1, zz, 1, 1);
+  if (c->medium_origin) {
+    /* the origin's features, clamped at +-3 training-camera spreads */
+    const double o[3] = {ox, oy, oz};
+    CHECK(I == S + 3);
+    for (int k = 0; k < 3; k++)
+      sh[S + k] = fmin(3.0, fmax(-3.0, (o[k] - c->medium_origin_center[k]) * c->medium_origin_scale));
+  } else {
+    CHECK(I == S);
+  }
+  st_layer_fwd_f64(M, I, R->P[3] + f->med_hidden.w, R->P[3] + f->med_hidden.b, sh, 1, zz, 1, 1);
   for (int k = 0; k < M; k++) a[k] = st_softplus(zz[k]);
   st_layer_fwd_f64(9, M, R->P[3] + f->med_head.w, R->P[3] + f->med_head.b, a, 1, raw, 1, 1);
   for (int ch = 0; ch < 3; ch++) {
@@ -163,7 +184,7 @@ static void ref_medium(const st_field *f, ref_params *R, double dx, double dy, d
   }
   st_layer_bwd_f64(9, M, R->P[3] + f->med_head.w, dr, 1, a, 1, 1, R->G[3] + f->med_head.w, R->G[3] + f->med_head.b, da);
   for (int k = 0; k < M; k++) da[k] *= st_sigmoid(zz[k]);
-  st_layer_bwd_f64(M, S, R->P[3] + f->med_hidden.w, da, 1, sh, 1, 1, R->G[3] + f->med_hidden.w,
+  st_layer_bwd_f64(M, I, R->P[3] + f->med_hidden.w, da, 1, sh, 1, 1, R->G[3] + f->med_hidden.w,
                    R->G[3] + f->med_hidden.b, NULL);
 }
 
@@ -174,6 +195,7 @@ typedef struct {
   float x[NB], y[NB], z[NB], dx[NB], dy[NB], dz[NB];
   float ws[NB], wr[NB], wg[NB], wb[NB]; /* loss weights: L = sum ws sigma + wr r + wg g + wb b */
   float rdx[NR], rdy[NR], rdz[NR], wm[9 * NR];
+  float rox[NR], roy[NR], roz[NR]; /* ray origins (read with medium_origin) */
 } batch;
 
 static void make_batch(batch *B, uint64_t seed) {
@@ -201,6 +223,14 @@ static void make_batch(batch *B, uint64_t seed) {
     B->rdz[k] = (float)(v[2] / n);
   }
   for (int k = 0; k < 9 * NR; k++) B->wm[k] = st_rng_f32(&r) - 0.5f;
+  /* origins about the test frame's centre, 1.5 of its spreads each way:
+   * a few features beyond the clamp of 3, and one ray far outside it */
+  for (int k = 0; k < NR; k++) {
+    B->rox[k] = TEST_ORIGIN_CX + 0.6f * (float)st_rng_normal(&r);
+    B->roy[k] = TEST_ORIGIN_CY + 0.6f * (float)st_rng_normal(&r);
+    B->roz[k] = TEST_ORIGIN_CZ + 0.6f * (float)st_rng_normal(&r);
+  }
+  B->roz[NR - 1] = TEST_ORIGIN_CZ + 4.0f;
 }
 
 static double ref_loss(const st_field *f, ref_params *R, const batch *B) {
@@ -211,7 +241,7 @@ static double ref_loss(const st_field *f, ref_params *R, const batch *B) {
   }
   if (st_field_get_config(f)->medium_kind)
     for (int k = 0; k < NR; k++) {
-      ref_medium(f, R, B->rdx[k], B->rdy[k], B->rdz[k], med, NULL);
+      ref_medium(f, R, B->rox[k], B->roy[k], B->roz[k], B->rdx[k], B->rdy[k], B->rdz[k], med, NULL);
       for (int c = 0; c < 9; c++) L += B->wm[c * NR + k] * med[c];
     }
   return L;
@@ -226,7 +256,7 @@ static void ref_grad(const st_field *f, ref_params *R, const batch *B) {
   if (st_field_get_config(f)->medium_kind)
     for (int k = 0; k < NR; k++) {
       for (int c = 0; c < 9; c++) dmed[c] = B->wm[c * NR + k];
-      ref_medium(f, R, B->rdx[k], B->rdy[k], B->rdz[k], med, dmed);
+      ref_medium(f, R, B->rox[k], B->roy[k], B->roz[k], B->rdx[k], B->rdy[k], B->rdz[k], med, dmed);
     }
 }
 
@@ -234,7 +264,7 @@ static void ref_grad(const st_field *f, ref_params *R, const batch *B) {
 static double prod_loss(st_field *f, st_field_ws *ws, const batch *B, int backward) {
   float sg[NB], r[NB], g[NB], b[NB], med[9 * NR];
   CHECK_OK(st_field_forward(f, ws, NB, B->x, B->y, B->z, B->dx, B->dy, B->dz, sg, r, g, b));
-  CHECK_OK(st_medium_forward(f, ws, NR, B->rdx, B->rdy, B->rdz, med));
+  CHECK_OK(st_medium_forward(f, ws, NR, B->rox, B->roy, B->roz, B->rdx, B->rdy, B->rdz, med));
   double L = 0;
   for (int k = 0; k < NB; k++) L += (double)B->ws[k] * sg[k] + (double)B->wr[k] * r[k] + (double)B->wg[k] * g[k] + (double)B->wb[k] * b[k];
   for (int k = 0; k < 9 * NR; k++) L += (double)B->wm[k] * med[k];
@@ -323,7 +353,7 @@ static void check_production_vs_reference(int view_dependent, int kind) {
     st_field_zero_grad(f);
     float sg[NB], r[NB], g[NB], b[NB], med[9 * NR];
     CHECK_OK(st_field_forward(f, ws, NB, B.x, B.y, B.z, B.dx, B.dy, B.dz, sg, r, g, b));
-    CHECK_OK(st_medium_forward(f, ws, NR, B.rdx, B.rdy, B.rdz, med));
+    CHECK_OK(st_medium_forward(f, ws, NR, B.rox, B.roy, B.roz, B.rdx, B.rdy, B.rdz, med));
     double fw = 0;
     for (int k = 0; k < NB; k++) {
       double s, rgb[3];
@@ -333,7 +363,7 @@ static void check_production_vs_reference(int view_dependent, int kind) {
     }
     for (int k = 0; k < NR; k++) {
       double m[9];
-      ref_medium(f, &R, B.rdx[k], B.rdy[k], B.rdz[k], m, NULL);
+      ref_medium(f, &R, B.rox[k], B.roy[k], B.roz[k], B.rdx[k], B.rdy[k], B.rdz[k], m, NULL);
       for (int ch = 0; ch < 9; ch++) fw = fmax(fw, fabs(med[ch * NR + k] - m[ch]) / fmax(1.0, fabs(m[ch])));
     }
     CHECK_OK(st_field_backward(f, ws, NB, B.ws, B.wr, B.wg, B.wb));
@@ -387,7 +417,7 @@ ST_TEST(medium_sh_degree_1_is_isotropic) {
   batch B;
   open_conditioned(&f, &ws, &B, 0);
   float med[9 * NR];
-  CHECK_OK(st_medium_forward(f, ws, NR, B.rdx, B.rdy, B.rdz, med));
+  CHECK_OK(st_medium_forward(f, ws, NR, B.rox, B.roy, B.roz, B.rdx, B.rdy, B.rdz, med));
   double spread = 0;
   for (int ch = 0; ch < 9; ch++)
     for (int k = 1; k < NR; k++) spread = fmax(spread, fabs(med[ch * NR + k] - med[ch * NR]) / fabs(med[ch * NR]));
@@ -406,7 +436,7 @@ ST_TEST(medium_sh_degree_1_is_isotropic) {
  * checkpoint keeps it (derived from the zero weights on load). */
 static double medium_spread(st_field *f, st_field_ws *ws, const batch *B) {
   float med[9 * NR];
-  CHECK_OK(st_medium_forward(f, ws, NR, B->rdx, B->rdy, B->rdz, med));
+  CHECK_OK(st_medium_forward(f, ws, NR, B->rox, B->roy, B->roz, B->rdx, B->rdy, B->rdz, med));
   double spread = 0;
   for (int ch = 0; ch < 9; ch++)
     for (int k = 1; k < NR; k++) spread = fmax(spread, fabs(med[ch * NR + k] - med[ch * NR]) / fabs(med[ch * NR]));
@@ -499,7 +529,7 @@ ST_TEST(coarse_to_fine_gradients) {
 }
 
 /* (3) production backward against float central differences of the production forward */
-ST_TEST(production_gradients_float_fd) {
+static void check_float_fd(void) {
   st_field *f;
   st_field_ws *ws;
   batch B;
@@ -537,6 +567,87 @@ ST_TEST(production_gradients_float_fd) {
   st_field_free(f);
 }
 
+ST_TEST(production_gradients_float_fd) { check_float_fd(); }
+
+/* train --medium_origin 1: the medium also sees where the ray starts (water
+ * that differs between cameras).  Its weights' gradients check like the
+ * rest; it moves with the origin inside the clamp and not beyond it; the
+ * isotropic switch drops the direction, not the origin; a checkpoint keeps
+ * the origin frame. */
+ST_TEST(medium_origin_gradients_and_clamp) {
+  test_medium_origin = 1;
+  check_reference_fd(0, 6);
+  check_reference_fd(0, 1);
+  check_production_vs_reference(0, 6);
+  check_production_vs_reference(1, 3);
+  check_float_fd();
+  st_field *f;
+  st_field_ws *ws;
+  batch B;
+  open_conditioned(&f, &ws, &B, 0);
+  CHECK(f->med_in == f->sh_dim + 3);
+  float med[9 * NR], moved[9 * NR];
+  CHECK(st_medium_forward(f, ws, NR, NULL, NULL, NULL, B.rdx, B.rdy, B.rdz, med) == ST_ERR_ARG);
+  CHECK_OK(st_medium_forward(f, ws, NR, B.rox, B.roy, B.roz, B.rdx, B.rdy, B.rdz, med));
+  /* every origin 0.2 up (half a spread): each ray whose z feature stays
+   * inside the clamp changes; the last, 10 spreads out, does not */
+  batch C = B;
+  for (int k = 0; k < NR; k++) C.roz[k] += 0.2f;
+  CHECK_OK(st_medium_forward(f, ws, NR, C.rox, C.roy, C.roz, C.rdx, C.rdy, C.rdz, moved));
+  int inside = 0;
+  double least = 1e30;
+  for (int k = 0; k < NR; k++) {
+    double u0 = (B.roz[k] - TEST_ORIGIN_CZ) * TEST_ORIGIN_SCALE, u1 = (C.roz[k] - TEST_ORIGIN_CZ) * TEST_ORIGIN_SCALE;
+    double ch = 0;
+    for (int c = 0; c < 9; c++) ch = fmax(ch, fabs(moved[c * NR + k] - med[c * NR + k]) / fabs(med[c * NR + k]));
+    if (u0 >= 3.0 && u1 >= 3.0) {
+      CHECK_MSG(ch == 0.0, "ray %d beyond the clamp moved by %.3g", k, ch);
+    } else if (u1 < 3.0) {
+      inside++;
+      least = fmin(least, ch);
+    }
+  }
+  printf("  medium origin: %d rays inside the clamp, least change for half a spread %.3g\n", inside, least);
+  CHECK(inside > NR / 2 && least > 1e-4);
+  /* isotropic: one water for every direction from one origin, still
+   * another water from another origin */
+  CHECK_OK(st_field_set_medium_isotropic(f, NR, B.rdx, B.rdy, B.rdz));
+  CHECK(st_field_medium_isotropic(f) && st_field_medium_weights_isotropic(f));
+  for (int k = 0; k < NR; k++) C.rox[k] = B.rox[0], C.roy[k] = B.roy[0], C.roz[k] = B.roz[0];
+  CHECK_OK(st_medium_forward(f, ws, NR, C.rox, C.roy, C.roz, B.rdx, B.rdy, B.rdz, moved));
+  double dir_spread = 0;
+  for (int c = 0; c < 9; c++)
+    for (int k = 1; k < NR; k++)
+      dir_spread = fmax(dir_spread, fabs(moved[c * NR + k] - moved[c * NR]) / fabs(moved[c * NR]));
+  CHECK_OK(st_medium_forward(f, ws, NR, B.rox, B.roy, B.roz, B.rdx, B.rdy, B.rdz, med));
+  double org_spread = 0;
+  for (int c = 0; c < 9; c++)
+    for (int k = 1; k < NR; k++) org_spread = fmax(org_spread, fabs(med[c * NR + k] - med[c * NR]) / fabs(med[c * NR]));
+  printf("  isotropic with origin: spread over directions %.3g, over origins %.3g\n", dir_spread, org_spread);
+  CHECK(dir_spread <= 1e-6 && org_spread > 1e-3);
+  /* the checkpoint keeps the frame and the weights: the same medium */
+  const char *dir = st_test_tmpdir("field_origin");
+  char path[512];
+  snprintf(path, sizeof path, "%s/field.ckpt", dir);
+  CHECK_OK(st_field_save(f, path, NULL, 0));
+  st_field *g;
+  CHECK_OK(st_field_load(&g, path, NULL, NULL));
+  const st_field_config *gc = st_field_get_config(g);
+  CHECK(gc->medium_origin == 1 && gc->medium_origin_scale == TEST_ORIGIN_SCALE);
+  CHECK(gc->medium_origin_center[0] == TEST_ORIGIN_CX && gc->medium_origin_center[1] == TEST_ORIGIN_CY &&
+        gc->medium_origin_center[2] == TEST_ORIGIN_CZ);
+  CHECK(st_field_medium_isotropic(g));
+  st_field_ws *wg;
+  CHECK_OK(st_field_ws_create(&wg, g, NB, NR));
+  CHECK_OK(st_medium_forward(g, wg, NR, B.rox, B.roy, B.roz, B.rdx, B.rdy, B.rdz, moved));
+  CHECK(memcmp(med, moved, sizeof med) == 0);
+  st_field_ws_free(wg);
+  st_field_free(g);
+  st_field_ws_free(ws);
+  st_field_free(f);
+  test_medium_origin = 0;
+}
+
 ST_TEST(parameter_counts_and_init) {
   st_field_config c;
   st_field_config_default(&c);
@@ -562,7 +673,7 @@ ST_TEST(parameter_counts_and_init) {
   batch B;
   make_batch(&B, 1);
   float med[9 * 64];
-  CHECK_OK(st_medium_forward(f, ws, NR, B.rdx, B.rdy, B.rdz, med));
+  CHECK_OK(st_medium_forward(f, ws, NR, B.rox, B.roy, B.roz, B.rdx, B.rdy, B.rdz, med));
   for (int k = 0; k < NR; k++) {
     for (int ch = 0; ch < 3; ch++) CHECK_CLOSE(med[ch * NR + k], c.medium_cmed_init, 0.03, 0);
     for (int ch = 3; ch < 9; ch++) CHECK_CLOSE(med[ch * NR + k], c.medium_sigma_init, 0.03, 0);
@@ -599,21 +710,21 @@ ST_TEST(medium_variants_tie_channels) {
   make_batch(&B, 2);
   float med[9 * NR];
   CHECK_OK(st_field_set_medium_kind(f, 3));
-  CHECK_OK(st_medium_forward(f, ws, NR, B.rdx, B.rdy, B.rdz, med));
+  CHECK_OK(st_medium_forward(f, ws, NR, B.rox, B.roy, B.roz, B.rdx, B.rdy, B.rdz, med));
   for (int k = 0; k < NR; k++)
     for (int ch = 0; ch < 3; ch++) CHECK(med[(3 + ch) * NR + k] == med[(6 + ch) * NR + k]);
   CHECK(med[3 * NR] != med[4 * NR]);
   CHECK_OK(st_field_set_medium_kind(f, 1));
-  CHECK_OK(st_medium_forward(f, ws, NR, B.rdx, B.rdy, B.rdz, med));
+  CHECK_OK(st_medium_forward(f, ws, NR, B.rox, B.roy, B.roz, B.rdx, B.rdy, B.rdz, med));
   for (int k = 0; k < NR; k++)
     for (int ch = 4; ch < 9; ch++) CHECK(med[ch * NR + k] == med[3 * NR + k]);
   CHECK_OK(st_field_set_medium_kind(f, 6));
-  CHECK_OK(st_medium_forward(f, ws, NR, B.rdx, B.rdy, B.rdz, med));
+  CHECK_OK(st_medium_forward(f, ws, NR, B.rox, B.roy, B.roz, B.rdx, B.rdy, B.rdz, med));
   CHECK(med[3 * NR] != med[6 * NR]);
   /* NONE: zeros, and backward adds nothing */
   CHECK_OK(st_field_set_medium_kind(f, 0));
   for (int k = 0; k < 9 * NR; k++) med[k] = 7;
-  CHECK_OK(st_medium_forward(f, ws, NR, B.rdx, B.rdy, B.rdz, med));
+  CHECK_OK(st_medium_forward(f, ws, NR, B.rox, B.roy, B.roz, B.rdx, B.rdy, B.rdz, med));
   for (int k = 0; k < 9 * NR; k++) CHECK(med[k] == 0);
   st_field_zero_grad(f);
   CHECK_OK(st_medium_backward(f, ws, NR, B.wm));
@@ -731,7 +842,7 @@ ST_TEST(adam_step_sparse_clip_and_nan) {
   float sg[8], r[8], g[8], b[8], med[9 * 8];
   CHECK_OK(st_field_forward(f, ws, 8, B.x, B.y, B.z, NULL, NULL, NULL, sg, r, g, b));
   CHECK_OK(st_field_backward(f, ws, 8, B.ws, B.wr, B.wg, B.wb));
-  CHECK_OK(st_medium_forward(f, ws, 8, B.rdx, B.rdy, B.rdz, med));
+  CHECK_OK(st_medium_forward(f, ws, 8, B.rox, B.roy, B.roz, B.rdx, B.rdy, B.rdz, med));
   CHECK_OK(st_medium_backward(f, ws, 8, B.wm));
   float *grads[4];
   for (int gr = 0; gr < 4; gr++) {
@@ -751,7 +862,7 @@ ST_TEST(adam_step_sparse_clip_and_nan) {
   /* restore the gradients (the touched rows came back through backward) */
   CHECK_OK(st_field_forward(f, ws, 8, B.x, B.y, B.z, NULL, NULL, NULL, sg, r, g, b));
   CHECK_OK(st_field_backward(f, ws, 8, B.ws, B.wr, B.wg, B.wb));
-  CHECK_OK(st_medium_forward(f, ws, 8, B.rdx, B.rdy, B.rdz, med));
+  CHECK_OK(st_medium_forward(f, ws, 8, B.rox, B.roy, B.roz, B.rdx, B.rdy, B.rdz, med));
   CHECK_OK(st_medium_backward(f, ws, 8, B.wm));
   CHECK(f->g[2][3] == keep);
   double norm = st_field_grad_norm(f), sq = 0;
@@ -942,6 +1053,38 @@ ST_TEST(checkpoint_round_trip) {
   size_t size;
   CHECK_OK(st_read_file(path, &data, &size));
   char bad[512];
+  {
+    /* a version-1 checkpoint (13 config ints, no origin frame: sessions
+     * before --medium_origin) still loads, as a medium without the origin */
+    CHECK(c.medium_origin == 0);
+    const size_t cfg_at = 16, v2_cfg = 14 * 4 + 8 + 16, tail_at = cfg_at + v2_cfg;
+    uint8_t *v1 = malloc(size);
+    CHECK(v1 != NULL);
+    size_t n1 = 0;
+    uint32_t ver = 1, cb = 76;
+    memcpy(v1, data, 8), n1 = 8;
+    memcpy(v1 + n1, &ver, 4), n1 += 4;
+    memcpy(v1 + n1, &cb, 4), n1 += 4;
+    memcpy(v1 + n1, data + cfg_at, 13 * 4), n1 += 13 * 4;    /* ints without medium_origin */
+    memcpy(v1 + n1, data + cfg_at + 14 * 4, 8), n1 += 8;     /* sigma, c_med starts */
+    memcpy(v1 + n1, data + tail_at, size - 8 - tail_at), n1 += size - 8 - tail_at; /* seed .. extra */
+    uint64_t hsh = 1469598103934665603ull;
+    for (size_t k = 0; k < n1; k++) hsh = (hsh ^ v1[k]) * 1099511628211ull;
+    memcpy(v1 + n1, &hsh, 8), n1 += 8;
+    CHECK(n1 == size - 20);
+    snprintf(bad, sizeof bad, "%s/v1.ckpt", dir);
+    CHECK_OK(st_write_file_atomic(bad, v1, n1));
+    st_field *h1 = NULL;
+    CHECK_OK(st_field_load(&h1, bad, NULL, NULL));
+    CHECK(!memcmp(st_field_get_config(f), st_field_get_config(h1), sizeof c));
+    for (int gr = 0; gr < 4; gr++)
+      CHECK(!memcmp(f->p[gr], h1->p[gr], st_field_param_count(f, gr) * sizeof(float)));
+    st_field_free(h1);
+    v1[8] = 3; /* a version this build does not know */
+    CHECK_OK(st_write_file_atomic(bad, v1, n1));
+    CHECK(st_field_load(&h1, bad, NULL, NULL) == ST_ERR_FORMAT && strstr(st_error_message(), "version 3"));
+    free(v1);
+  }
   snprintf(bad, sizeof bad, "%s/trunc.ckpt", dir);
   CHECK_OK(st_write_file_atomic(bad, data, size - 100));
   st_field *h = NULL;

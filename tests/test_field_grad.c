@@ -323,62 +323,100 @@ ST_TEST(density_gradient_ascent) {
   st_field_free(f);
 }
 
-static void check_medium(int kind) {
-  st_field *f = make_field(0, kind);
+/* The medium's input gradients (direction, and with origin = 1 the ray
+ * origin through the clamped origin features) against double central
+ * differences of the double reference, the float path against the double
+ * one, and float central differences of st_medium_forward. */
+static void check_medium(int kind, int origin) {
+  st_field_config c;
+  small_config(&c, 0, kind);
+  if (origin) {
+    c.medium_origin = 1;
+    c.medium_origin_center[0] = 0.2f, c.medium_origin_center[1] = -0.1f, c.medium_origin_center[2] = 0.05f;
+    c.medium_origin_scale = 4.0f;
+  }
+  st_field *f = NULL;
+  CHECK_OK(st_field_create(&f, &c));
   if (!f) return;
+  condition_params(f, 5);
   st_rng r;
   st_rng_seed(&r, 6, (uint64_t)kind);
   const size_t n = 300;
-  float *buf = calloc((6 + ST_MED_NCH * 3) * n, sizeof(float));
+  float *buf = calloc((12 + ST_MED_NCH * 3) * n, sizeof(float));
   float *dx = buf, *dy = dx + n, *dz = dy + n, *gx = dz + n, *gy = gx + n, *gz = gy + n, *dmed = gz + n;
-  float *m1 = dmed + ST_MED_NCH * n;
+  float *m1 = dmed + ST_MED_NCH * n, *ox = m1 + ST_MED_NCH * n, *oy = ox + n, *oz = oy + n, *gox = oz + n,
+        *goy = gox + n, *goz = goy + n;
   for (size_t i = 0; i < n; i++) {
     double d[3];
     rand_dir(&r, d);
     dx[i] = (float)d[0], dy[i] = (float)d[1], dz[i] = (float)d[2];
-    for (int c = 0; c < ST_MED_NCH; c++) dmed[c * n + i] = st_rng_f32(&r) - 0.5f;
+    for (int k = 0; k < ST_MED_NCH; k++) dmed[k * n + i] = st_rng_f32(&r) - 0.5f;
+    /* origins up to 4 spreads out: about a quarter of the features clamped */
+    float *o[3] = {ox, oy, oz};
+    for (int k = 0; k < 3; k++) o[k][i] = c.medium_origin_center[k] + (2.0f * st_rng_f32(&r) - 1.0f);
   }
-  CHECK_OK(st_medium_input_grad(f, n, dx, dy, dz, dmed, gx, gy, gz));
+  CHECK_OK(st_medium_input_grad(f, n, ox, oy, oz, dx, dy, dz, dmed, gox, goy, goz, gx, gy, gz));
   st_field_ws *ws = NULL;
   CHECK_OK(st_field_ws_create(&ws, f, 1, n));
   double worst_fd = 0, worst_f = 0, worst_ffd = 0;
+  int clamped = 0, live = 0;
   for (size_t i = 0; i < n; i++) {
-    double d[3] = {dx[i], dy[i], dz[i]}, dm[ST_MED_NCH], g[3];
-    for (int c = 0; c < ST_MED_NCH; c++) dm[c] = dmed[c * n + i];
-    st_medium_input_grad_f64(f, d, dm, g);
-    for (int j = 0; j < 3; j++) {
-      double h = 1e-6, p[3] = {d[0], d[1], d[2]}, m[3] = {d[0], d[1], d[2]}, mp[ST_MED_NCH], mm[ST_MED_NCH];
+    double d[3] = {dx[i], dy[i], dz[i]}, o[3] = {ox[i], oy[i], oz[i]}, dm[ST_MED_NCH], g[6];
+    for (int k = 0; k < ST_MED_NCH; k++) dm[k] = dmed[k * n + i];
+    st_medium_input_grad_f64(f, o, d, dm, g, g + 3);
+    for (int j = 0; j < (origin ? 6 : 3); j++) {
+      double h = 1e-6, p[6] = {d[0], d[1], d[2], o[0], o[1], o[2]}, m[6], mp[ST_MED_NCH], mm[ST_MED_NCH];
+      if (j >= 3) {
+        /* not across the clamp's kink */
+        double u = fabs((o[j - 3] - c.medium_origin_center[j - 3]) * c.medium_origin_scale);
+        if (fabs(u - ST_MEDIUM_ORIGIN_CLAMP) < 1e-3) continue;
+        if (u > ST_MEDIUM_ORIGIN_CLAMP) {
+          clamped++;
+          CHECK_MSG(g[j] == 0.0, "origin gradient %g on a clamped axis", g[j]);
+        } else {
+          live++;
+        }
+      }
+      memcpy(m, p, sizeof p);
       p[j] += h, m[j] -= h;
-      st_medium_eval_f64(f, p, mp);
-      st_medium_eval_f64(f, m, mm);
+      st_medium_eval_f64(f, p + 3, p, mp);
+      st_medium_eval_f64(f, m + 3, m, mm);
       double fd = 0;
-      for (int c = 0; c < ST_MED_NCH; c++) fd += dm[c] * (mp[c] - mm[c]) / (2 * h);
+      for (int k = 0; k < ST_MED_NCH; k++) fd += dm[k] * (mp[k] - mm[k]) / (2 * h);
       worst_fd = fmax(worst_fd, fabs(fd - g[j]) / (1 + fabs(fd)));
     }
-    double gf[3] = {gx[i], gy[i], gz[i]};
-    for (int j = 0; j < 3; j++) worst_f = fmax(worst_f, fabs(gf[j] - g[j]) / (1 + fabs(g[j])));
+    double gf[6] = {gx[i], gy[i], gz[i], gox[i], goy[i], goz[i]};
+    for (int j = 0; j < 6; j++) worst_f = fmax(worst_f, fabs(gf[j] - (origin || j < 3 ? g[j] : 0.0)) / (1 + fabs(g[j])));
   }
+  if (origin) CHECK(clamped > 50 && live > 300);
   /* the double reference's forward equals the production one */
-  CHECK_OK(st_medium_forward(f, ws, n, dx, dy, dz, m1));
+  CHECK_OK(st_medium_forward(f, ws, n, ox, oy, oz, dx, dy, dz, m1));
   double worst_val = 0;
   for (size_t i = 0; i < n; i++) {
-    double d[3] = {dx[i], dy[i], dz[i]}, md[ST_MED_NCH];
-    st_medium_eval_f64(f, d, md);
-    for (int c = 0; c < ST_MED_NCH; c++) worst_val = fmax(worst_val, fabs(md[c] - m1[c * n + i]));
+    double d[3] = {dx[i], dy[i], dz[i]}, o[3] = {ox[i], oy[i], oz[i]}, md[ST_MED_NCH];
+    st_medium_eval_f64(f, o, d, md);
+    for (int k = 0; k < ST_MED_NCH; k++) worst_val = fmax(worst_val, fabs(md[k] - m1[k * n + i]));
   }
-  /* float FD of st_medium_forward */
+  /* float FD of st_medium_forward: directions, then origins */
   const float h = 1e-3f;
   for (size_t i = 0; i < 50; i++)
-    for (int j = 0; j < 3; j++) {
-      float px[2] = {dx[i], dx[i]}, py[2] = {dy[i], dy[i]}, pz[2] = {dz[i], dz[i]}, mo[2 * ST_MED_NCH];
-      float *ax = j == 0 ? px : j == 1 ? py : pz;
-      ax[0] += h, ax[1] -= h;
-      CHECK_OK(st_medium_forward(f, ws, 2, px, py, pz, mo));
+    for (int j = 0; j < (origin ? 6 : 3); j++) {
+      float p[6][2] = {{dx[i], dx[i]}, {dy[i], dy[i]}, {dz[i], dz[i]}, {ox[i], ox[i]}, {oy[i], oy[i]}, {oz[i], oz[i]}};
+      if (j >= 3) {
+        float u = fabsf((p[j][0] - c.medium_origin_center[j - 3]) * c.medium_origin_scale);
+        if (fabsf(u - ST_MEDIUM_ORIGIN_CLAMP) < 2 * h * c.medium_origin_scale) continue;
+      }
+      p[j][0] += h, p[j][1] -= h;
+      float mo[2 * ST_MED_NCH];
+      CHECK_OK(st_medium_forward(f, ws, 2, p[3], p[4], p[5], p[0], p[1], p[2], mo));
       double fd = 0;
-      for (int c = 0; c < ST_MED_NCH; c++) fd += dmed[c * n + i] * ((double)mo[c * 2] - mo[c * 2 + 1]) / (2.0 * h);
-      double an = j == 0 ? gx[i] : j == 1 ? gy[i] : gz[i];
+      for (int k = 0; k < ST_MED_NCH; k++) fd += dmed[k * n + i] * ((double)mo[k * 2] - mo[k * 2 + 1]) / (2.0 * h);
+      const float *gs[6] = {gx, gy, gz, gox, goy, goz};
+      double an = gs[j][i];
       worst_ffd = fmax(worst_ffd, fabs(fd - an) / (1 + fabs(an)));
     }
+  printf("  medium kind %d, origin %d: double FD %.3g, float vs double %.3g, float FD %.3g\n", kind, origin, worst_fd,
+         worst_f, worst_ffd);
   CHECK_MSG(worst_val < 1e-5, "kind %d: medium forward double vs float %.3g", kind, worst_val);
   CHECK_MSG(worst_fd < 1e-7, "kind %d: medium double FD %.3g", kind, worst_fd);
   CHECK_MSG(worst_f < 1e-4, "kind %d: medium float vs double %.3g", kind, worst_f);
@@ -389,13 +427,15 @@ static void check_medium(int kind) {
 }
 
 ST_TEST(medium_direction_gradient) {
-  check_medium(ST_MEDIUM_1);
-  check_medium(ST_MEDIUM_3);
-  check_medium(ST_MEDIUM_6);
+  check_medium(ST_MEDIUM_1, 0);
+  check_medium(ST_MEDIUM_3, 0);
+  check_medium(ST_MEDIUM_6, 0);
+  check_medium(ST_MEDIUM_6, 1);
+  check_medium(ST_MEDIUM_1, 1);
   /* no medium: exactly zero */
   st_field *f = make_field(0, ST_MEDIUM_NONE);
   float d[3] = {0, 0, 1}, dm[ST_MED_NCH] = {1, 1, 1, 1, 1, 1, 1, 1, 1}, g[3] = {9, 9, 9};
-  CHECK_OK(st_medium_input_grad(f, 1, d, d + 1, d + 2, dm, g, g + 1, g + 2));
+  CHECK_OK(st_medium_input_grad(f, 1, NULL, NULL, NULL, d, d + 1, d + 2, dm, NULL, NULL, NULL, g, g + 1, g + 2));
   CHECK(g[0] == 0 && g[1] == 0 && g[2] == 0);
   st_field_free(f);
 }

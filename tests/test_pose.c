@@ -15,6 +15,12 @@
 #include "field/st_sampler.h"
 #include "tests/st_test.h"
 
+/* 1: make_field's medium also sees the ray origin (train --medium_origin),
+ * in a frame about the test camera's normalised centre, with the origin's
+ * weights scaled up so that the camera centre's effect through the water
+ * is a visible part of the Jacobian */
+static int test_origin = 0;
+
 static st_field *make_field(int vd, int kind, uint64_t seed) {
   st_field_config c;
   st_field_config_default(&c);
@@ -31,6 +37,11 @@ static st_field *make_field(int vd, int kind, uint64_t seed) {
   c.medium_kind = kind;
   c.medium_hidden = 10;
   c.seed = seed;
+  if (test_origin) {
+    c.medium_origin = 1;
+    c.medium_origin_center[0] = 0.1f, c.medium_origin_center[1] = 0.2f, c.medium_origin_center[2] = -0.1f;
+    c.medium_origin_scale = 3.0f;
+  }
   st_field *f = NULL;
   CHECK_OK(st_field_create(&f, &c));
   if (!f) return NULL;
@@ -41,6 +52,13 @@ static st_field *make_field(int vd, int kind, uint64_t seed) {
   for (int g = 1; g < 4; g++) {
     float *p = st_field_params(f, g);
     for (size_t k = 0; k < st_field_param_count(f, g); k++) p[k] += 0.3f * (st_rng_f32(&r) - 0.5f);
+  }
+  if (test_origin) {
+    /* the hidden layer's origin columns (after the 16 SH ones) x 20 */
+    const int I = 16 + 3, M = c.medium_hidden;
+    float *p3 = st_field_params(f, 3);
+    for (int h = 0; h < M; h++)
+      for (int k = 16; k < I; k++) p3[(size_t)h * I + k] *= 20.0f;
   }
   /* density head bias down so rays see through a few layers of structure */
   float *p1 = st_field_params(f, 1);
@@ -163,6 +181,11 @@ ST_TEST(jacobian_vs_numeric) {
   check_jacobian(1, ST_MEDIUM_6, 1);
   check_jacobian(0, ST_MEDIUM_NONE, 1);
   check_jacobian(1, ST_MEDIUM_3, 0);
+  /* the medium also depends on where the ray starts: the camera centre */
+  test_origin = 1;
+  check_jacobian(0, ST_MEDIUM_6, 0);
+  check_jacobian(1, ST_MEDIUM_1, 1);
+  test_origin = 0;
 }
 
 /* ---- refinement on a scene whose true poses are known exactly ----

@@ -5,6 +5,7 @@
 #include "colmap_ext/st_bounds.h"
 #include "colmap_ext/st_dataset.h"
 #include "colmap_ext/st_image.h"
+#include "colmap_ext/st_model.h"
 #include "core/st_error.h"
 #include "core/st_fs.h"
 #include "core/st_json.h"
@@ -377,6 +378,39 @@ ST_TEST(train_resume_is_bit_exact) {
   ti.auto_isotropic_spread = 1e3;
   check_resume_bit_exact(ds, ti, ck, &iso);
   CHECK(iso == 1);
+  /* the medium that sees the camera (--medium_origin 1) resumes bit-exactly
+   * too, and its checkpoint holds the training cameras' frame: their mean
+   * normalised centre and 1 / the largest per-axis spread */
+  st_train_config to = tc;
+  to.field.medium_origin = 1;
+  check_resume_bit_exact(ds, to, ck, &iso);
+  CHECK(iso == 0);
+  {
+    const st_model *m = st_dataset_model(ds);
+    const st_dataset_norm *nm = st_dataset_get_norm(ds);
+    size_t n = st_dataset_num_train(ds);
+    double mean[3] = {0}, sq[3] = {0};
+    for (size_t i = 0; i < n; i++) {
+      double c[3], x[3];
+      st_image_center(&m->images[st_dataset_train_image(ds, i)], c);
+      for (int a = 0; a < 3; a++) {
+        x[a] = nm->scale * (nm->R[3 * a] * (c[0] - nm->center[0]) + nm->R[3 * a + 1] * (c[1] - nm->center[1]) +
+                            nm->R[3 * a + 2] * (c[2] - nm->center[2]));
+        mean[a] += x[a] / (double)n, sq[a] += x[a] * x[a] / (double)n;
+      }
+    }
+    double spread = 0;
+    for (int a = 0; a < 3; a++) spread = fmax(spread, sqrt(sq[a] - mean[a] * mean[a]));
+    st_field *g = NULL;
+    CHECK_OK(st_field_load(&g, ck, NULL, NULL));
+    if (g) {
+      const st_field_config *gc = st_field_get_config(g);
+      CHECK(gc->medium_origin == 1 && spread > 0.01);
+      for (int a = 0; a < 3; a++) CHECK_CLOSE(gc->medium_origin_center[a], mean[a], 1e-5, 1e-5);
+      CHECK_CLOSE(gc->medium_origin_scale, 1.0 / spread, 1e-4, 1e-5);
+      st_field_free(g);
+    }
+  }
   /* a checkpoint of other data is refused */
   st_dataset *ds2 = NULL;
   {
@@ -517,7 +551,7 @@ ST_TEST(train_medium_colour_starts_at_pixel_median) {
       if (!t) break;
       st_field_ws *ws = NULL;
       CHECK_OK(st_field_ws_create(&ws, st_trainer_field(t), 16, NR));
-      CHECK_OK(st_medium_forward(st_trainer_field(t), ws, NR, dx, dy, dz, med));
+      CHECK_OK(st_medium_forward(st_trainer_field(t), ws, NR, NULL, NULL, NULL, dx, dy, dz, med));
       for (int k = 0; k < NR; k++)
         for (int c = 0; c < 3; c++)
           CHECK_CLOSE(med[(ST_MED_CMED_R + c) * NR + k], pass ? 0.3 : want[c], 0.05, 0.003);

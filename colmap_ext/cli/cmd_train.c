@@ -167,7 +167,7 @@ int st_cmd_train(int argc, char **argv) {
   int64_t max_iter = -1, num_threads = 0, seed = 0, batch = -1, ckpt_every = -1, log_every = -1, stop_at = 0;
   int64_t occ_res = -1, occ_every = -1, hash_log2 = -1, sh_degree = -1, hash_maxres = -1, auto_decide = 0, prepass_stage = -1;
   double coarse_to_fine = -1, coarse_levels = -1, auto_iso = -1;
-  int resume = 0, quiet = 0, view_dep = 0, refine_poses = 0;
+  int resume = 0, quiet = 0, view_dep = 0, refine_poses = 0, medium_origin = 0;
   int64_t refine_rounds = 2, refine_pixels = 512, refine_iters = 10;
   int refine_tracks_first = 1;
   double refine_min_gain = 0.01;
@@ -257,6 +257,10 @@ int st_cmd_train(int argc, char **argv) {
       {"direction_sh_degree", ST_OPT_INT, &sh_degree, 0,
        "spherical-harmonic degree of the view direction fed to the medium network (and to the colour with "
        "--view_dependent 1): degree^2 coefficients; 1 = the same water in every direction (4)",
+       0},
+      {"medium_origin", ST_OPT_BOOL, &medium_origin, 0,
+       "the medium network also sees the camera's position: water that changes between cameras, as the light "
+       "fading with depth makes it (still constant along each ray; 0)",
        0},
       {"checkpoint_every", ST_OPT_INT, &ckpt_every, 0, "checkpoint period in iterations (1000)", 0},
       {"log_every", ST_OPT_INT, &log_every, 0, "log/CSV period in iterations (100)", 0},
@@ -370,6 +374,7 @@ int st_cmd_train(int argc, char **argv) {
   if (occ_res > 0) tc.occ_resolution = (int)occ_res;
   if (occ_every > 0) tc.occ_update_every = occ_every;
   tc.field.view_dependent = view_dep;
+  tc.field.medium_origin = medium_origin;
   if (dt_min > 0) tc.march.dt_min = (float)dt_min;
   if (object_radius > 0) tc.object_radius = object_radius;
   if (t_min >= 0) tc.t_min = t_min;
