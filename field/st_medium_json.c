@@ -36,7 +36,8 @@ int st_medium_json_write(const char *path, const st_medium_summary *s, double sc
   st_jw_kv_int(&w, "num_directions", (int64_t)s->num_directions);
   st_jw_kv_string(&w, "note",
                   "beta_D = sigma_attn (direct attenuation), beta_B = sigma_bs (backscatter), B_inf = c_med; "
-                  "mean and spread over the training view directions");
+                  "mean and spread over training rays (their view directions and, when the medium sees the ray "
+                  "origin, their cameras)");
   st_jw_end_object(&w);
   int rc = st_jw_write_file(&w, path);
   st_jw_free(&w);

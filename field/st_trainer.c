@@ -869,7 +869,7 @@ int st_trainer_step(st_trainer *t, st_train_stats *st) {
       t->auto_pending = 0;
       if (t->cfg.progress)
         fprintf(stderr, "seathru train: iteration %lld: medium auto -> %s%s (beta_D %.3g %.3g %.3g, beta_B %.3g %.3g %.3g"
-                        " per normalised unit; B_inf %.3g %.3g %.3g, relative spread over the directions %.2f %.2f %.2f)\n",
+                        " per normalised unit; B_inf %.3g %.3g %.3g, relative spread over the training rays %.2f %.2f %.2f)\n",
                 (long long)t->iteration, st_medium_kind_name(k), iso ? ", isotropic" : "", sm.beta_D[0], sm.beta_D[1], sm.beta_D[2],
                 sm.beta_B[0], sm.beta_B[1], sm.beta_B[2], sm.B_inf[0], sm.B_inf[1], sm.B_inf[2],
                 sm.B_inf_std[0] / fmax(sm.B_inf[0], 1e-12), sm.B_inf_std[1] / fmax(sm.B_inf[1], 1e-12),
