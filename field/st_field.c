@@ -133,20 +133,15 @@ static void init_layer(st_field *f, const st_layer_desc *d, st_rng *r, int relu,
 static float inv_sigmoid(double v) { return (float)log(v / (1.0 - v)); }
 static float inv_softplus(double v) { return (float)(v > 20 ? v + log(-expm1(-v)) : log(expm1(v))); }
 
-int st_field_create(st_field **out, const st_field_config *cfg) {
-  *out = NULL;
+/* The network's shape from the config: what st_field_create allocates and
+ * what a checkpoint must hold, computed without allocating. */
+static int field_layout(st_field *f, const st_field_config *cfg) {
   int rc = check_config(cfg);
   if (rc) return rc;
-  st_field *f = calloc(1, sizeof *f);
-  if (!f) return st_error_set(ST_ERR_NOMEM, "field: out of memory");
   f->cfg = *cfg;
   rc = st_hashgrid_init(&f->hg, cfg->n_levels, cfg->n_features, cfg->log2_table_size, cfg->base_resolution,
                         cfg->max_resolution);
-  if (rc) {
-    free(f);
-    return rc;
-  }
-  f->simd = st_cpu_simd_level();
+  if (rc) return rc;
   f->enc_dim = cfg->n_levels * cfg->n_features;
   f->dens_out = 1 + cfg->geo_features;
   f->sh_dim = st_sh_num_coeffs(cfg->dir_sh_degree);
@@ -166,6 +161,28 @@ int st_field_create(st_field **out, const st_field_config *cfg) {
   f->count[1] = c1;
   f->count[2] = c2;
   f->count[3] = c3;
+  return ST_OK;
+}
+
+int st_field_config_param_counts(const st_field_config *cfg, size_t count[ST_NGROUPS]) {
+  st_field *f = calloc(1, sizeof *f);
+  if (!f) return st_error_set(ST_ERR_NOMEM, "field: out of memory");
+  int rc = field_layout(f, cfg);
+  if (!rc) memcpy(count, f->count, sizeof f->count);
+  free(f);
+  return rc;
+}
+
+int st_field_create(st_field **out, const st_field_config *cfg) {
+  *out = NULL;
+  st_field *f = calloc(1, sizeof *f);
+  if (!f) return st_error_set(ST_ERR_NOMEM, "field: out of memory");
+  int rc = field_layout(f, cfg);
+  if (rc) {
+    free(f);
+    return rc;
+  }
+  f->simd = st_cpu_simd_level();
   for (int g = 0; g < ST_NGROUPS; g++) {
     f->p[g] = xcalloc(f->count[g], sizeof(float));
     f->g[g] = xcalloc(f->count[g], sizeof(float));

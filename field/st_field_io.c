@@ -161,6 +161,34 @@ int st_field_load(st_field **out, const char *path, void **extra, size_t *extra_
   c.medium_kind = ints[11];
   c.medium_hidden = ints[12];
   c.medium_origin = ints[13];
+  {
+    /* the file must hold the parameters its config implies before the
+     * field is allocated: a corrupt config cannot ask for gigabytes */
+    size_t want[ST_NGROUPS], at = r.at;
+    rc = st_field_config_param_counts(&c, want);
+    if (rc) {
+      rc = st_error_wrap(rc, "%s: invalid config", path);
+      goto fail;
+    }
+    for (int g = 0; g < ST_NGROUPS; g++) {
+      uint64_t cnt;
+      if (!get(&r, &cnt, 8)) {
+        rc = st_error_set(ST_ERR_FORMAT, "%s: truncated before parameter group %d", path, g);
+        goto fail;
+      }
+      if (cnt != want[g]) {
+        rc = st_error_set(ST_ERR_FORMAT, "%s: parameter group %d has %llu values, the config implies %zu", path, g,
+                          (unsigned long long)cnt, want[g]);
+        goto fail;
+      }
+      if (want[g] > (r.n - r.at) / (3 * sizeof(float))) {
+        rc = st_error_set(ST_ERR_FORMAT, "%s: truncated in parameter group %d", path, g);
+        goto fail;
+      }
+      r.at += 3 * want[g] * sizeof(float);
+    }
+    r.at = at;
+  }
   rc = st_field_create(&f, &c);
   if (rc) {
     rc = st_error_wrap(rc, "%s: invalid config", path);

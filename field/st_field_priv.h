@@ -48,4 +48,9 @@ struct st_field {
   int med_iso;
 };
 
+/* Parameters per group that a field of this config holds (validates the
+ * config; allocates nothing of that size): a checkpoint loader checks a
+ * file against them before it allocates the field. */
+int st_field_config_param_counts(const st_field_config *cfg, size_t count[ST_NGROUPS]);
+
 #endif

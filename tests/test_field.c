@@ -1080,6 +1080,22 @@ ST_TEST(checkpoint_round_trip) {
     for (int gr = 0; gr < 4; gr++)
       CHECK(!memcmp(f->p[gr], h1->p[gr], st_field_param_count(f, gr) * sizeof(float)));
     st_field_free(h1);
+    /* a config that implies ~275 GB of table (32 levels of 2^28 rows x 8
+     * features) in a file of a few kB, checksum intact: refused as the wrong
+     * size before anything of that size is allocated (else ST_ERR_NOMEM) */
+    uint8_t *big = malloc(size);
+    CHECK(big != NULL);
+    memcpy(big, data, size);
+    int32_t L = 32, F = 8, T = 28, maxres = 1 << 20;
+    memcpy(big + cfg_at, &L, 4), memcpy(big + cfg_at + 4, &F, 4), memcpy(big + cfg_at + 8, &T, 4);
+    memcpy(big + cfg_at + 16, &maxres, 4);
+    uint64_t hb = 1469598103934665603ull;
+    for (size_t k = 0; k + 8 < size; k++) hb = (hb ^ big[k]) * 1099511628211ull;
+    memcpy(big + size - 8, &hb, 8);
+    CHECK_OK(st_write_file_atomic(bad, big, size));
+    CHECK(st_field_load(&h1, bad, NULL, NULL) == ST_ERR_FORMAT && h1 == NULL);
+    CHECK_MSG(strstr(st_error_message(), "the config implies") != NULL, "%s", st_error_message());
+    free(big);
     v1[8] = 3; /* a version this build does not know */
     CHECK_OK(st_write_file_atomic(bad, v1, n1));
     CHECK(st_field_load(&h1, bad, NULL, NULL) == ST_ERR_FORMAT && strstr(st_error_message(), "version 3"));
