@@ -443,6 +443,17 @@ static double medium_spread(st_field *f, st_field_ws *ws, const batch *B) {
   return spread;
 }
 
+/* f through a checkpoint in the test's folder `name`: the loaded field */
+static st_field *save_and_load(const st_field *f, const char *name) {
+  const char *dir = st_test_tmpdir(name);
+  char path[512];
+  snprintf(path, sizeof path, "%s/field.ckpt", dir);
+  CHECK_OK(st_field_save(f, path, NULL, 0));
+  st_field *g = NULL;
+  CHECK_OK(st_field_load(&g, path, NULL, NULL));
+  return g;
+}
+
 ST_TEST(medium_set_isotropic_folds_and_holds) {
   st_field *f;
   st_field_ws *ws;
@@ -483,12 +494,7 @@ ST_TEST(medium_set_isotropic_folds_and_holds) {
   }
   CHECK(st_field_medium_weights_isotropic(f) && medium_spread(f, ws, &B) <= 1e-6);
   /* and so does a checkpoint */
-  const char *dir = st_test_tmpdir("field_iso");
-  char path[512];
-  snprintf(path, sizeof path, "%s/field.ckpt", dir);
-  CHECK_OK(st_field_save(f, path, NULL, 0));
-  st_field *g;
-  CHECK_OK(st_field_load(&g, path, NULL, NULL));
+  st_field *g = save_and_load(f, "field_iso");
   CHECK(st_field_medium_isotropic(g));
   st_field_ws *wg;
   CHECK_OK(st_field_ws_create(&wg, g, NB, NR));
@@ -501,8 +507,7 @@ ST_TEST(medium_set_isotropic_folds_and_holds) {
   st_field_free(f);
   /* a directional field's checkpoint loads directional */
   open_conditioned(&f, &ws, &B, 0);
-  CHECK_OK(st_field_save(f, path, NULL, 0));
-  CHECK_OK(st_field_load(&g, path, NULL, NULL));
+  g = save_and_load(f, "field_iso");
   CHECK(!st_field_medium_isotropic(g));
   st_field_free(g);
   st_field_ws_free(ws);
@@ -613,25 +618,14 @@ ST_TEST(medium_origin_gradients_and_clamp) {
    * another water from another origin */
   CHECK_OK(st_field_set_medium_isotropic(f, NR, B.rdx, B.rdy, B.rdz));
   CHECK(st_field_medium_isotropic(f) && st_field_medium_weights_isotropic(f));
+  C = B;
   for (int k = 0; k < NR; k++) C.rox[k] = B.rox[0], C.roy[k] = B.roy[0], C.roz[k] = B.roz[0];
-  CHECK_OK(st_medium_forward(f, ws, NR, C.rox, C.roy, C.roz, B.rdx, B.rdy, B.rdz, moved));
-  double dir_spread = 0;
-  for (int c = 0; c < 9; c++)
-    for (int k = 1; k < NR; k++)
-      dir_spread = fmax(dir_spread, fabs(moved[c * NR + k] - moved[c * NR]) / fabs(moved[c * NR]));
+  double dir_spread = medium_spread(f, ws, &C), org_spread = medium_spread(f, ws, &B);
   CHECK_OK(st_medium_forward(f, ws, NR, B.rox, B.roy, B.roz, B.rdx, B.rdy, B.rdz, med));
-  double org_spread = 0;
-  for (int c = 0; c < 9; c++)
-    for (int k = 1; k < NR; k++) org_spread = fmax(org_spread, fabs(med[c * NR + k] - med[c * NR]) / fabs(med[c * NR]));
   printf("  isotropic with origin: spread over directions %.3g, over origins %.3g\n", dir_spread, org_spread);
   CHECK(dir_spread <= 1e-6 && org_spread > 1e-3);
   /* the checkpoint keeps the frame and the weights: the same medium */
-  const char *dir = st_test_tmpdir("field_origin");
-  char path[512];
-  snprintf(path, sizeof path, "%s/field.ckpt", dir);
-  CHECK_OK(st_field_save(f, path, NULL, 0));
-  st_field *g;
-  CHECK_OK(st_field_load(&g, path, NULL, NULL));
+  st_field *g = save_and_load(f, "field_origin");
   const st_field_config *gc = st_field_get_config(g);
   CHECK(gc->medium_origin == 1 && gc->medium_origin_scale == TEST_ORIGIN_SCALE);
   CHECK(gc->medium_origin_center[0] == TEST_ORIGIN_CX && gc->medium_origin_center[1] == TEST_ORIGIN_CY &&
