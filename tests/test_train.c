@@ -9,6 +9,7 @@
 #include "core/st_error.h"
 #include "core/st_fs.h"
 #include "core/st_json.h"
+#include "field/st_field.h"
 #include "field/st_medium_json.h"
 #include "field/st_trainer.h"
 #include "tests/st_test.h"
@@ -799,6 +800,48 @@ ST_TEST(train_cli_fixed_medium) {
   snprintf(p, sizeof p, "%s/m3", dir);
   CHECK(rc != 0 && !st_path_exists(p));
   CHECK(st_test_system("grep -q 'none.json' %s/e3", dir) == 0);
+}
+
+/* train --medium_origin 1 end to end: the checkpoint's medium sees the
+ * origin, and render and eval run on it (their rays carry origins); a
+ * value other than 0/1 is refused before anything is written. */
+ST_TEST(train_cli_medium_origin) {
+  const char *w = scene();
+  const char *dir = st_test_tmpdir("medium_origin");
+  const char *cli = st_test_cli();
+  const char *small = "--max_iterations 12 " TINY_TRAIN;
+  int rc = st_test_system("%s train --workspace_path %s --input_path %s/sparse_gt/0 --linear_image_path %s/linear "
+                          "--test_image_list_path %s/test_images.txt --output_path %s/m --medium 6 --medium_origin 1 "
+                          "%s >/dev/null",
+                          cli, w, w, w, w, dir, small);
+  CHECK(rc == 0);
+  char p[8400];
+  snprintf(p, sizeof p, "%s/m/field.ckpt", dir);
+  st_field *f = NULL;
+  CHECK_OK(st_field_load(&f, p, NULL, NULL));
+  if (f) {
+    const st_field_config *fc = st_field_get_config(f);
+    CHECK(fc->medium_origin == 1 && fc->medium_origin_scale > 0);
+    st_field_free(f);
+  }
+  snprintf(p, sizeof p, "%s/list.txt", dir);
+  FILE *fl = fopen(p, "w");
+  CHECK(fl != NULL);
+  if (fl) fprintf(fl, "img_002.png\n"), fclose(fl);
+  rc = st_test_system("%s render --model_path %s/m --output_path %s/r --image_list_path %s --num_threads 2 --quiet 1 "
+                      ">/dev/null",
+                      cli, dir, dir, p);
+  CHECK(rc == 0);
+  snprintf(p, sizeof p, "%s/r/img_002.medium.exr", dir);
+  CHECK_MSG(st_path_exists(p), "missing %s", p);
+  rc = st_test_system("%s eval --model_path %s/m --workspace_path %s --test_image_list_path %s/test_images.txt "
+                      "--quiet 1 --num_threads 2 >/dev/null",
+                      cli, dir, w, w);
+  CHECK(rc == 0);
+  rc = st_test_system("%s train --workspace_path %s --output_path %s/m2 --medium_origin 2 %s 2>/dev/null", cli, w, dir,
+                      small);
+  snprintf(p, sizeof p, "%s/m2", dir);
+  CHECK(rc == 2 && !st_path_exists(p));
 }
 
 /* train_log.csv carries the pre-pass sample count (the roofline's other
