@@ -161,33 +161,32 @@ int st_field_load(st_field **out, const char *path, void **extra, size_t *extra_
   c.medium_kind = ints[11];
   c.medium_hidden = ints[12];
   c.medium_origin = ints[13];
-  {
-    /* the file must hold the parameters its config implies before the
-     * field is allocated: a corrupt config cannot ask for gigabytes */
-    size_t want[ST_NGROUPS], at = r.at;
-    rc = st_field_config_param_counts(&c, want);
-    if (rc) {
-      rc = st_error_wrap(rc, "%s: invalid config", path);
+  /* the file must hold the parameters its config implies before the field
+   * is allocated: a corrupt config cannot ask for gigabytes.  One pass
+   * checks every group's count and length and notes where its values start. */
+  size_t want[ST_NGROUPS], group_at[ST_NGROUPS];
+  rc = st_field_config_param_counts(&c, want);
+  if (rc) {
+    rc = st_error_wrap(rc, "%s: invalid config", path);
+    goto fail;
+  }
+  for (int g = 0; g < ST_NGROUPS; g++) {
+    uint64_t cnt;
+    if (!get(&r, &cnt, 8)) {
+      rc = st_error_set(ST_ERR_FORMAT, "%s: truncated before parameter group %d", path, g);
       goto fail;
     }
-    for (int g = 0; g < ST_NGROUPS; g++) {
-      uint64_t cnt;
-      if (!get(&r, &cnt, 8)) {
-        rc = st_error_set(ST_ERR_FORMAT, "%s: truncated before parameter group %d", path, g);
-        goto fail;
-      }
-      if (cnt != want[g]) {
-        rc = st_error_set(ST_ERR_FORMAT, "%s: parameter group %d has %llu values, the config implies %zu", path, g,
-                          (unsigned long long)cnt, want[g]);
-        goto fail;
-      }
-      if (want[g] > (r.n - r.at) / (3 * sizeof(float))) {
-        rc = st_error_set(ST_ERR_FORMAT, "%s: truncated in parameter group %d", path, g);
-        goto fail;
-      }
-      r.at += 3 * want[g] * sizeof(float);
+    if (cnt != want[g]) {
+      rc = st_error_set(ST_ERR_FORMAT, "%s: parameter group %d has %llu values, the config implies %zu", path, g,
+                        (unsigned long long)cnt, want[g]);
+      goto fail;
     }
-    r.at = at;
+    if (want[g] > (r.n - r.at) / (3 * sizeof(float))) {
+      rc = st_error_set(ST_ERR_FORMAT, "%s: truncated in parameter group %d", path, g);
+      goto fail;
+    }
+    group_at[g] = r.at;
+    r.at += 3 * want[g] * sizeof(float);
   }
   rc = st_field_create(&f, &c);
   if (rc) {
@@ -196,21 +195,11 @@ int st_field_load(st_field **out, const char *path, void **extra, size_t *extra_
   }
   f->step = step;
   for (int g = 0; g < ST_NGROUPS; g++) {
-    uint64_t cnt;
-    if (!get(&r, &cnt, 8)) {
-      rc = st_error_set(ST_ERR_FORMAT, "%s: truncated before parameter group %d", path, g);
-      goto fail;
-    }
-    if (cnt != f->count[g]) {
-      rc = st_error_set(ST_ERR_FORMAT, "%s: parameter group %d has %llu values, the config implies %zu", path, g,
-                        (unsigned long long)cnt, f->count[g]);
-      goto fail;
-    }
     size_t bytes = f->count[g] * sizeof(float);
-    if (!get(&r, f->p[g], bytes) || !get(&r, f->m[g], bytes) || !get(&r, f->v[g], bytes)) {
-      rc = st_error_set(ST_ERR_FORMAT, "%s: truncated in parameter group %d", path, g);
-      goto fail;
-    }
+    const uint8_t *src = r.p + group_at[g];
+    memcpy(f->p[g], src, bytes);
+    memcpy(f->m[g], src + bytes, bytes);
+    memcpy(f->v[g], src + 2 * bytes, bytes);
   }
   uint64_t xs;
   if (!get(&r, &xs, 8) || xs != r.n - r.at - 8) {
