@@ -650,15 +650,32 @@ ST_TEST(medium_json_round_trip_units) {
 /* A field small and coarse enough to train in seconds (the CLI tests). */
 #define TINY_TRAIN "--batch_rays 256 --dt_min 0.05 --occupancy_resolution 16 --hash_table_log2 14 --num_threads 2 --quiet 1"
 
+/* 12 tiny iterations of `seathru train` on the test scene (true cameras,
+ * linear images, its test split) into DIR/m with the extra options; the
+ * command's exit status. */
+static int train_tiny_cli(const char *dir, const char *extra) {
+  const char *w = scene();
+  return st_test_system("%s train --workspace_path %s --input_path %s/sparse_gt/0 --linear_image_path %s/linear "
+                        "--test_image_list_path %s/test_images.txt --output_path %s/m %s --max_iterations 12 "
+                        TINY_TRAIN " >/dev/null",
+                        st_test_cli(), w, w, w, w, dir, extra);
+}
+
+/* DIR/list.txt naming the one view img_002.png; its path in p[n]. */
+static void one_view_list(const char *dir, char *p, size_t n) {
+  snprintf(p, n, "%s/list.txt", dir);
+  FILE *f = fopen(p, "w");
+  CHECK(f != NULL);
+  if (f) fprintf(f, "img_002.png\n"), fclose(f);
+}
+
 /* The CLI end to end (tiny run) and its refusals. */
 ST_TEST(train_cli_outputs_and_bad_input) {
   const char *w = scene();
   const char *dir = st_test_tmpdir("cli");
   const char *cli = st_test_cli();
   const char *small = "--max_iterations 12 " TINY_TRAIN;
-  int rc = st_test_system("%s train --workspace_path %s --input_path %s/sparse_gt/0 --linear_image_path %s/linear "
-                          "--test_image_list_path %s/test_images.txt --output_path %s/m --medium 3 %s >/dev/null",
-                          cli, w, w, w, w, dir, small);
+  int rc = train_tiny_cli(dir, "--medium 3");
   CHECK(rc == 0);
   const char *outs[] = {"field.ckpt", "medium.json", "normalization.json", "train_log.csv", "sparse/cameras.bin",
                         "sparse/images.bin"};
@@ -674,10 +691,7 @@ ST_TEST(train_cli_outputs_and_bad_input) {
   CHECK(kind == 3);
   for (int k = 0; k < 3; k++) CHECK_NEAR(med[ST_MED_ATTN_R + k], med[ST_MED_BS_R + k], 1e-6 * med[ST_MED_BS_R + k]);
   /* render one view, under other water too */
-  snprintf(p, sizeof p, "%s/list.txt", dir);
-  FILE *f = fopen(p, "w");
-  fprintf(f, "img_002.png\n");
-  fclose(f);
+  one_view_list(dir, p, sizeof p);
   rc = st_test_system("%s render --model_path %s/m --output_path %s/r --image_list_path %s --medium_path %s/gt/medium.json "
                       "--num_threads 2 --quiet 1 >/dev/null",
                       cli, dir, dir, p, w);
@@ -810,10 +824,7 @@ ST_TEST(train_cli_medium_origin) {
   const char *dir = st_test_tmpdir("medium_origin");
   const char *cli = st_test_cli();
   const char *small = "--max_iterations 12 " TINY_TRAIN;
-  int rc = st_test_system("%s train --workspace_path %s --input_path %s/sparse_gt/0 --linear_image_path %s/linear "
-                          "--test_image_list_path %s/test_images.txt --output_path %s/m --medium 6 --medium_origin 1 "
-                          "%s >/dev/null",
-                          cli, w, w, w, w, dir, small);
+  int rc = train_tiny_cli(dir, "--medium 6 --medium_origin 1");
   CHECK(rc == 0);
   char p[8400];
   snprintf(p, sizeof p, "%s/m/field.ckpt", dir);
@@ -824,10 +835,7 @@ ST_TEST(train_cli_medium_origin) {
     CHECK(fc->medium_origin == 1 && fc->medium_origin_scale > 0);
     st_field_free(f);
   }
-  snprintf(p, sizeof p, "%s/list.txt", dir);
-  FILE *fl = fopen(p, "w");
-  CHECK(fl != NULL);
-  if (fl) fprintf(fl, "img_002.png\n"), fclose(fl);
+  one_view_list(dir, p, sizeof p);
   rc = st_test_system("%s render --model_path %s/m --output_path %s/r --image_list_path %s --num_threads 2 --quiet 1 "
                       ">/dev/null",
                       cli, dir, dir, p);
