@@ -511,12 +511,18 @@ typedef struct {
   double pscale, escale;
   int prior_on;
   const ggrad *gr;
+  int per_ray;      /* per-ray prior: each ray's samples weigh ray_scale / their count */
+  double ray_scale;
 } backward_ctx;
 
 static double backward_ray_fn(const gin *in, size_t r, double *scratch, const void *ctx) {
   const backward_ctx *c = ctx;
-  double ps = 0.0;
-  backward_ray(in, c->d_rgb_d, c->d_rgb_f, c->pscale, c->prior_on, c->escale, c->gr, scratch, r, &ps);
+  double ps = 0.0, pscale = c->pscale;
+  if (c->per_ray) {
+    int64_t n = in->ray_start[r + 1] - in->ray_start[r];
+    pscale = n > 0 ? c->ray_scale / (double)n : 0.0;
+  }
+  backward_ray(in, c->d_rgb_d, c->d_rgb_f, pscale, c->prior_on, c->escale, c->gr, scratch, r, &ps);
   return ps;
 }
 
@@ -530,8 +536,10 @@ static int backward_gen(const gin *in, const double *d_rgb_d, const float *d_rgb
   size_t nr = in->nrays;
   if (nr == 0) return ST_OK;
   int64_t ntot = in->ray_start[nr] - in->ray_start[0];
-  backward_ctx c = {d_rgb_d, d_rgb_f, 0.0, end_weight / (double)nr, prior_weight != 0.0 && ntot > 0, gr};
+  backward_ctx c = {d_rgb_d, d_rgb_f, 0.0, end_weight / (double)nr, prior_weight != 0.0 && ntot > 0, gr, 0, 0.0};
   c.pscale = c.prior_on ? prior_weight / (double)ntot : 0.0;
+  c.per_ray = c.prior_on && prior && prior->per_ray;
+  if (c.per_ray) c.ray_scale = prior_weight / (double)nr;
   /* per-ray prior sums */
   double *psum = NULL;
   if (c.prior_on || c.escale != 0.0) {
@@ -558,7 +566,7 @@ int st_render_backward_ex(const st_render_input *in, const float *d_rgb, const s
 
 int st_render_backward(const st_render_input *in, const float *d_rgb, float prior_weight, st_render_grads *grads,
                        double *prior_loss) {
-  st_render_prior p = {(double)prior_weight, 0.0};
+  st_render_prior p = {(double)prior_weight, 0.0, 0};
   return st_render_backward_ex(in, d_rgb, &p, grads, prior_loss);
 }
 
@@ -572,7 +580,7 @@ int st_render_backward_ex_d(const st_render_input_d *in, const double *d_rgb, co
 
 int st_render_backward_d(const st_render_input_d *in, const double *d_rgb, double prior_weight, st_render_grads_d *grads,
                          double *prior_loss) {
-  st_render_prior p = {prior_weight, 0.0};
+  st_render_prior p = {prior_weight, 0.0, 0};
   return st_render_backward_ex_d(in, d_rgb, &p, grads, prior_loss);
 }
 

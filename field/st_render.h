@@ -107,6 +107,13 @@ int st_render_backward(const st_render_input *in, const float *d_rgb, float prio
  * mimics the attenuation e^{-beta z} and lets the medium collapse). */
 typedef struct {
   double sample_weight, end_weight;
+  /* 0: sample_weight times the mean over all samples of the batch; 1: the
+   * mean over each ray's samples, then over the rays.  The two agree when
+   * every ray has as many samples as the others (the official code's
+   * sampler); with early termination a ray that turns semi-transparent
+   * takes many more samples, and under 0 its share of the prior grows with
+   * them (docs/training.md, session 19). */
+  int per_ray;
 } st_render_prior;
 int st_render_backward_ex(const st_render_input *in, const float *d_rgb, const st_render_prior *prior,
                           st_render_grads *grads, double *prior_loss);

@@ -65,7 +65,12 @@ const char *st_loss_kind_name(int k) {
 
 void st_train_config_default(st_train_config *c) {
   memset(c, 0, sizeof *c);
-  c->max_iterations = 20000;
+  /* Long enough for every converged reference the benchmarks compare with
+   * (reef-b-eq7's 4000-iteration runs); longer runs of the 1e-2 -> 1e-3
+   * schedule gave way to fog on reef-b-eq7 (at ~3900 of 8000 and ~4100 of
+   * 20000 iterations before session 19, ~5900 of 8000 since), docs/training.md,
+   * session 19 and "Known limits". */
+  c->max_iterations = 4000;
   c->batch_rays = 4096;
   c->medium = ST_MEDIUM_AUTO;
   c->loss = ST_LOSS_AUTO;
@@ -74,6 +79,7 @@ void st_train_config_default(st_train_config *c) {
   c->lr_warmup = 100;
   c->prior_weight = 1e-3;
   c->end_prior_weight = 1e-1;
+  c->prior_per_ray = 1; /* docs/training.md, session 19 */
   c->water_weight = 0.0;
   c->distortion_weight = 0.0;
   c->depth_weight = 0.03;
@@ -790,7 +796,7 @@ int st_trainer_step(st_trainer *t, st_train_stats *st) {
   st_render_grads gr = {.d_sigma = t->d_sigma, .d_r = t->d_r, .d_g = t->d_g, .d_b = t->d_b,
                         .d_med = has_med ? t->d_med : NULL};
   double prior = 0;
-  st_render_prior rp = {t->cfg.prior_weight, t->cfg.end_prior_weight};
+  st_render_prior rp = {t->cfg.prior_weight, t->cfg.end_prior_weight, t->cfg.prior_per_ray};
   if ((rc = st_render_backward_ex(&in, t->d_pred, &rp, &gr, &prior))) return rc;
   if (has_med && t->cfg.water_weight > 0) {
     double wl = 0;

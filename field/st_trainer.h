@@ -36,7 +36,7 @@ int st_loss_kind_from_name(const char *s);
 const char *st_loss_kind_name(int kind);
 
 typedef struct {
-  int64_t max_iterations;   /* 20000 */
+  int64_t max_iterations;   /* 4000 (docs/training.md, session 19) */
   double max_time_s;        /* 0: no limit */
   int64_t stop_at_iteration;/* 0: off; stop (checkpointed) at this iteration as if killed, for resume tests */
   int batch_rays;           /* 4096 */
@@ -50,6 +50,8 @@ typedef struct {
   int64_t lr_warmup;        /* 100 (capped at max_iterations / 8) */
   double prior_weight;      /* 1e-3 (eq. 24 lambda; the official 1e-4 averages over samples spread through empty space too) */
   double end_prior_weight;  /* 1e-1: the same prior on each ray's final object transmittance (st_render_prior) */
+  int prior_per_ray;        /* 1: the per-sample prior is a mean over each ray's samples, then over the rays, as
+                               the official code's fixed samples per ray make it; 0: over all samples of the batch */
   double water_weight;      /* 0 (off): the water term (st_render_water_loss) on the medium, against the open-water wall */
   double water_kappa;       /* 0.1: its Geman-McClure scale (relative colour error) */
   double distortion_weight; /* 0 (off): mip-NeRF 360's distortion loss on the object weights (st_render_distortion_loss) */

@@ -140,8 +140,10 @@ static int render_d(const batch *b, outs *o) {
   return st_render_forward_d(&in, &out);
 }
 
-/* weight of the end-of-ray prior in loss_d and gradcheck (st_render_prior) */
+/* weight of the end-of-ray prior in loss_d and gradcheck, and the per-ray
+ * mean of the per-sample one (st_render_prior) */
 static double g_end_weight = 0.0;
+static int g_per_ray = 0;
 /* L = sum d_rgb . rgb + w mean P(T_i) + g_end_weight mean_rays P(T_n), from
  * the production forward (and the production prior value). */
 
@@ -154,7 +156,7 @@ static double loss_d(const batch *b, const double *drgb, double w) {
     st_render_input_d in = as_input(b);
     st_render_grads_d g = {0};
     double pl = NAN;
-    st_render_prior pr = {w, g_end_weight};
+    st_render_prior pr = {w, g_end_weight, g_per_ray};
     if (st_render_backward_ex_d(&in, drgb, &pr, &g, &pl)) return NAN;
     L += pl;
   }
@@ -210,7 +212,7 @@ static double gradcheck(batch *b, st_rng *rng, double w, const char *label) {
   st_render_input_d in = as_input(b);
   st_render_grads_d g = {gs, gc[0], gc[1], gc[2], b->has_med ? gm : NULL};
   double pl;
-  st_render_prior pr = {w, g_end_weight};
+  st_render_prior pr = {w, g_end_weight, g_per_ray};
   CHECK_OK(st_render_backward_ex_d(&in, drgb, &pr, &g, &pl));
   /* scale for the absolute tolerance: the size of the loss terms */
   double scale = 1e-9;
@@ -565,9 +567,29 @@ ST_TEST(prior_loss_is_weighted_mean_over_all_samples) {
     for (int64_t k = b->rs[r]; k < b->rs[r + 1]; k++) S += b->sigma[k] * (b->t1[k] - b->t0[k]);
     esum += st_prior_value(exp(-S), NULL);
   }
-  st_render_prior pr = {0.25, 0.5};
+  st_render_prior pr = {0.25, 0.5, 0};
   CHECK_OK(st_render_backward_ex_d(&in, NULL, &pr, &gr, &pl));
   CHECK_CLOSE(pl, 0.25 * sum / (double)b->rs[b->nrays] + 0.5 * esum / (double)b->nrays, 1e-13, 0);
+  /* per ray: the mean of each ray's samples, then over the rays (rays of
+   * 1..9 samples here, so it differs from the batch mean); a ray without
+   * samples adds nothing */
+  double rsum = 0.0;
+  int differ = 0;
+  for (size_t r = 0; r < b->nrays; r++) {
+    double S = 0.0, s = 0.0;
+    int64_t n = b->rs[r + 1] - b->rs[r];
+    for (int64_t k = b->rs[r]; k < b->rs[r + 1]; k++) {
+      s += st_prior_value(exp(-S), NULL);
+      S += b->sigma[k] * (b->t1[k] - b->t0[k]);
+    }
+    if (n > 0) rsum += s / (double)n;
+    differ |= n != b->rs[1] - b->rs[0];
+  }
+  CHECK(differ);
+  st_render_prior pq = {0.25, 0.5, 1};
+  CHECK_OK(st_render_backward_ex_d(&in, NULL, &pq, &gr, &pl));
+  CHECK_CLOSE(pl, 0.25 * rsum / (double)b->nrays + 0.5 * esum / (double)b->nrays, 1e-13, 0);
+  CHECK(fabs(rsum / (double)b->nrays - sum / (double)b->rs[b->nrays]) > 1e-6);
   free(b);
 }
 
@@ -811,17 +833,20 @@ ST_TEST(gradcheck_regimes) {
       {"s large, strong medium", {1, 4, 1e4, 0.1, 5.0, -1, 0.5, 6, 0.5, 1.5, 2}},
       {"sigma_bs tiny", {1, 8, 1.0, 0.01, 0.5, -1, 1, 6, 0.0, 1e-8, 1}},
   };
-  /* (per-sample prior, end-of-ray prior) */
-  const double weights[][2] = {{0.0, 0.0}, {0.3, 0.0}, {0.3, 0.7}};
+  /* (per-sample prior, end-of-ray prior, per-ray mean) */
+  const double weights[][3] = {{0.0, 0.0, 0}, {0.3, 0.0, 0}, {0.3, 0.7, 0}, {0.3, 0.7, 1}};
   for (size_t ci = 0; ci < sizeof cases / sizeof cases[0]; ci++) {
-    for (int wi = 0; wi < 3; wi++) {
+    for (int wi = 0; wi < 4; wi++) {
       batch *b = batch_new(5);
       gen_batch(b, &rng, &cases[ci].g);
       char label[128];
-      snprintf(label, sizeof label, "%s, prior %g end %g", cases[ci].name, weights[wi][0], weights[wi][1]);
+      snprintf(label, sizeof label, "%s, prior %g end %g%s", cases[ci].name, weights[wi][0], weights[wi][1],
+               weights[wi][2] ? " per ray" : "");
       g_end_weight = weights[wi][1];
+      g_per_ray = (int)weights[wi][2];
       double worst = gradcheck(b, &rng, weights[wi][0], label);
       g_end_weight = 0.0;
+      g_per_ray = 0;
       printf("  gradcheck %-36s worst rel err %.2e\n", label, worst);
       free(b);
     }

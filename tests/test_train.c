@@ -434,6 +434,40 @@ ST_TEST(train_resume_is_bit_exact) {
   st_dataset_free(ds);
 }
 
+/* The trainer hands --prior_per_ray to the backward: one step with the
+ * per-ray and the batch mean of the per-sample prior gives other parameters
+ * (rays have different sample counts), and the same ones without the prior. */
+ST_TEST(train_prior_per_ray_reaches_the_backward) {
+  omp_set_num_threads(2);
+  st_dataset *ds = NULL;
+  CHECK_OK(load_scene(&ds, 0));
+  if (!ds) return;
+  st_train_config cfg[2];
+  small_config(&cfg[0], 40);
+  CHECK(cfg[0].prior_per_ray == 1 && cfg[0].prior_weight == 1e-3);
+  for (int wz = 0; wz < 2; wz++) {
+    cfg[0].prior_weight = wz ? 0.0 : 1e-2;
+    cfg[1] = cfg[0];
+    cfg[1].prior_per_ray = 0;
+    st_trainer *t[2] = {NULL, NULL};
+    for (int k = 0; k < 2; k++) {
+      CHECK_OK(st_trainer_create(&t[k], ds, &cfg[k]));
+      if (t[k]) CHECK_OK(st_trainer_step(t[k], NULL));
+    }
+    if (t[0] && t[1]) {
+      int same = 1;
+      for (int g = 0; g < 3; g++)
+        same &= !memcmp(st_field_params(st_trainer_field(t[0]), g), st_field_params(st_trainer_field(t[1]), g),
+                        st_field_param_count(st_trainer_field(t[0]), g) * sizeof(float));
+      CHECK_MSG(same == wz, "prior weight %g: per-ray and batch means gave %s parameters", cfg[0].prior_weight,
+                same ? "the same" : "other");
+    }
+    st_trainer_free(t[0]);
+    st_trainer_free(t[1]);
+  }
+  st_dataset_free(ds);
+}
+
 /* The occupancy grid's auto resolution: 128 in water (and for auto, which
  * starts in water), 64 in air, an explicit value as given. */
 ST_TEST(train_occupancy_resolution_auto) {

@@ -167,7 +167,7 @@ int st_cmd_train(int argc, char **argv) {
   int64_t max_iter = -1, num_threads = 0, seed = 0, batch = -1, ckpt_every = -1, log_every = -1, stop_at = 0;
   int64_t occ_res = -1, occ_every = -1, hash_log2 = -1, sh_degree = -1, hash_maxres = -1, auto_decide = 0, prepass_stage = -1;
   double coarse_to_fine = -1, coarse_levels = -1, auto_iso = -1;
-  int resume = 0, quiet = 0, view_dep = 0, refine_poses = 0, medium_origin = 0;
+  int resume = 0, quiet = 0, view_dep = 0, refine_poses = 0, medium_origin = 0, prior_per_ray = -1;
   int64_t refine_rounds = 2, refine_pixels = 512, refine_iters = 10;
   int refine_tracks_first = 1;
   double refine_min_gain = 0.01;
@@ -179,7 +179,7 @@ int st_cmd_train(int argc, char **argv) {
       {"input_path", ST_OPT_STRING, &input_path, 0, "sparse model (default W/sparse/0)", 0},
       {"test_image_list_path", ST_OPT_STRING, &test_list, 0, "image names (one a line) never trained on", 0},
       {"max_time_s", ST_OPT_DOUBLE, &max_time, 0, "stop after this many seconds (0 = no limit)", 0},
-      {"max_iterations", ST_OPT_INT, &max_iter, 0, "iterations (20000); the lr schedule spans them", 0},
+      {"max_iterations", ST_OPT_INT, &max_iter, 0, "iterations (4000); the lr schedule spans them; longer runs may collapse on some water (docs/training.md)", 0},
       {"medium", ST_OPT_STRING, &medium, 0, "auto | none | 1 | 3 | 6 (auto)", 0},
       {"medium_path", ST_OPT_STRING, &medium_path, 0,
        "medium.json (beta_D, beta_B, B_inf in COLMAP units, e.g. a gt/medium.json or an earlier M/medium.json): hold "
@@ -214,6 +214,10 @@ int st_cmd_train(int argc, char **argv) {
       {"depth_rays", ST_OPT_DOUBLE, &depth_rays, 0, "share of each batch's rays through SfM keypoints, with --depth_weight (1/16)", 0},
       {"end_prior_weight", ST_OPT_DOUBLE, &end_prior_weight, 0,
        "weight of the same prior on each ray's final object transmittance (1e-1)", 0},
+      {"prior_per_ray", ST_OPT_BOOL, &prior_per_ray, 0,
+       "1: the prior's mean over samples is taken per ray, then over the rays, as the official code's fixed samples per "
+       "ray make it; 0: over all samples of the batch, so rays with more samples weigh more (1)",
+       0},
       {"depth_force", ST_OPT_DOUBLE, &depth_force, 0,
        "in water, the SfM depth rays march through the cells within this fraction of their point's distance, occupied "
        "or not, so the depth loss always has samples there (0.1; 0: off)",
@@ -357,6 +361,7 @@ int st_cmd_train(int argc, char **argv) {
   if (lr_final > 0) tc.lr_final = lr_final;
   if (prior_weight >= 0) tc.prior_weight = prior_weight;
   if (end_prior_weight >= 0) tc.end_prior_weight = end_prior_weight;
+  if (prior_per_ray >= 0) tc.prior_per_ray = prior_per_ray;
   if (water_weight > 0) tc.water_weight = water_weight;
   if (distortion_weight >= 0) tc.distortion_weight = distortion_weight;
   if (depth_weight >= 0) tc.depth_weight = depth_weight;
