@@ -539,7 +539,7 @@ ST_TEST(prior_value_derivative_and_kinks) {
   CHECK_CLOSE(st_prior_value(1e6, NULL), 10.0 * (1e6 - 1) - log(6.0), 1e-12, 0);
 }
 
-ST_TEST(prior_loss_is_weighted_mean_over_all_samples) {
+ST_TEST(prior_loss_is_a_weighted_mean_over_samples_or_rays) {
   st_rng rng;
   st_rng_seed(&rng, 13, 1);
   batch *b = batch_new(6);
