@@ -732,7 +732,7 @@ int st_field_backward(st_field *f, st_field_ws *ws, size_t n, const float *d_sig
       }
       /* cur = d(density MLP output) [D][TILE]; row 0 through trunc_exp */
       for (size_t s = 0; s < ns; s++)
-        cur[s] = d_sigma ? d_sigma[n0 + s] * st_trunc_expf(ws->dout[n0 + s]) : 0.0f;
+        cur[s] = d_sigma ? d_sigma[n0 + s] * st_trunc_exp_gradf(ws->dout[n0 + s]) : 0.0f;
       const st_layer_desc *L1 = &f->layer[1], *L0 = &f->layer[0];
       st_layer_bwd_w(f->simd, D, H, cur, ST_TILE_LD, ws->h1 + n0, ld, ns, partial_of(ws, f, t, 1, L1->w),
                      partial_of(ws, f, t, 1, L1->b));

@@ -234,9 +234,9 @@ int st_field_input_grad(const st_field *f, size_t n, const float *gx, const floa
           if (g_dz) g_dz[n0 + s] = gd[2];
         }
       }
-      /* d(density MLP output) into nxt: row 0 through trunc_exp (its
-       * clamped exponential, as in st_field_backward), rows 1..G geo */
-      for (size_t s = 0; s < ns; s++) nxt[s] = d_sigma ? d_sigma[n0 + s] * st_trunc_expf(dout[s]) : 0.0f;
+      /* d(density MLP output) into nxt: row 0 through trunc_exp (0 past
+       * its bound, as in st_field_backward), rows 1..G geo */
+      for (size_t s = 0; s < ns; s++) nxt[s] = d_sigma ? d_sigma[n0 + s] * st_trunc_exp_gradf(dout[s]) : 0.0f;
       for (int k = 0; k < G; k++) memcpy(nxt + (size_t)(1 + k) * GT, cur + (size_t)k * GT, ns * sizeof(float));
       st_layer_fwd(f->simd, H, D, wtg[1] + f->layer[1].w, NULL, nxt, GT, cur, GT, ns);
       for (int h = 0; h < H; h++)
@@ -484,7 +484,7 @@ void st_field_input_grad_f64(const st_field *f, const double p[3], const double 
         for (int j = 0; j < 3; j++) ddir[j] += cur[G + k] * sg[3 * k + j];
     }
   }
-  nxt[0] = d_sigma * st_trunc_exp(a->dout[0]);
+  nxt[0] = d_sigma * st_trunc_exp_grad(a->dout[0]);
   for (int k = 0; k < G; k++) nxt[1 + k] = cur[k];
   dense64_t(f, &f->layer[1], nxt, cur);
   for (int h = 0; h < c->density_hidden; h++)

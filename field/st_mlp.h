@@ -50,17 +50,31 @@ static inline double st_sigmoid(double x) {
   double e = exp(-fabs(x));
   return x >= 0 ? 1.0 / (1.0 + e) : e / (1.0 + e);
 }
-/* trunc_exp (instant-ngp): sigma = exp(clamp(x, -ST_TRUNC_EXP_MAX, ST_TRUNC_EXP_MAX)),
- * and the gradient used in backward is that same clamped exponential, so a
- * saturated density can still come back.  exp(15) = 3.3e6 per normalised unit
- * is opaque over any sample interval longer than ~1e-5 yet sigma * delta * (a
- * few thousand samples) stays far from float overflow. */
+/* trunc_exp: sigma = exp(clamp(x, -ST_TRUNC_EXP_MAX, ST_TRUNC_EXP_MAX)).
+ * exp(15) = 3.3e6 per normalised unit is opaque over any sample interval
+ * longer than ~1e-5 yet sigma * delta * (a few thousand samples) stays far
+ * from float overflow; exp(-15) = 3e-7 is empty over any ray.
+ * Its derivative is the true one, exp(x) inside the bound and 0 outside
+ * (st_trunc_exp_grad), not instant-ngp's clamped exponential everywhere:
+ * with that, the transmittance prior's push on empty space kept reaching
+ * samples already at the floor, and Adam, whose steps do not shrink with
+ * the gradient, turned those vanishing pushes into full-size steps of the
+ * shared hash entries and weights, the same sign every iteration, until the
+ * surfaces thinned and a long run gave way to fog (docs/training.md,
+ * session 20). */
 #define ST_TRUNC_EXP_MAX 15.0f
 static inline float st_trunc_expf(float x) {
   return expf(fminf(fmaxf(x, -ST_TRUNC_EXP_MAX), ST_TRUNC_EXP_MAX));
 }
 static inline double st_trunc_exp(double x) {
   return exp(fmin(fmax(x, -(double)ST_TRUNC_EXP_MAX), (double)ST_TRUNC_EXP_MAX));
+}
+/* d trunc_exp / dx; NaN stays NaN */
+static inline float st_trunc_exp_gradf(float x) {
+  return fabsf(x) > ST_TRUNC_EXP_MAX ? 0.0f : expf(x);
+}
+static inline double st_trunc_exp_grad(double x) {
+  return fabs(x) > (double)ST_TRUNC_EXP_MAX ? 0.0 : exp(x);
 }
 
 #ifdef __cplusplus

@@ -137,7 +137,7 @@ static void ref_object(const st_field *f, ref_params *R, double x, double y, dou
     memcpy(da, db, sizeof(double) * Lk->I);
   }
   double dd[MAXD];
-  dd[0] = *dsig * st_trunc_exp(dout[0]);
+  dd[0] = *dsig * st_trunc_exp_grad(dout[0]);
   for (int k = 0; k < G; k++) dd[1 + k] = da[k];
   double dh[MAXD], de[MAXD];
   st_layer_bwd_f64(D, H, R->P[1] + L[1].w, dd, 1, h1, 1, 1, R->G[1] + L[1].w, R->G[1] + L[1].b, dh);
@@ -741,13 +741,27 @@ ST_TEST(trunc_exp_bound_and_density) {
   CHECK_OK(st_field_forward(f, ws, NB, B.x, B.y, B.z, NULL, NULL, NULL, sg, r, g, b));
   CHECK_OK(st_field_density(f, ws, NB, B.x, B.y, B.z, sd));
   for (int k = 0; k < NB; k++) CHECK(sg[k] == sd[k]);
-  /* a huge density bias saturates at exp(15), still with a finite gradient */
+  /* a huge density bias saturates at exp(15); the colour still has a gradient */
   f->p[1][f->layer[1].b] = 1e6f;
   CHECK_OK(st_field_forward(f, ws, NB, B.x, B.y, B.z, NULL, NULL, NULL, sg, r, g, b));
   for (int k = 0; k < NB; k++) CHECK(sg[k] == expf(ST_TRUNC_EXP_MAX));
   CHECK_OK(st_field_backward(f, ws, NB, B.ws, B.wr, B.wg, B.wb));
   CHECK(isfinite(st_field_grad_norm(f)) && st_field_grad_norm(f) > 0);
   CHECK(st_field_backward(f, ws, NB - 1, B.ws, B.wr, B.wg, B.wb) == ST_ERR_STATE);
+  /* past the bound, on either side, the density is constant: a loss on the
+   * density alone moves nothing (the clamped exponential as a gradient would
+   * hand Adam a vanishing push it scales to a full step every iteration) */
+  float zero[NB] = {0};
+  for (int side = 0; side < 3; side++) {
+    f->p[1][f->layer[1].b] = side == 0 ? 1e6f : side == 1 ? -1e6f : 0.0f;
+    CHECK_OK(st_field_forward(f, ws, NB, B.x, B.y, B.z, NULL, NULL, NULL, sg, r, g, b));
+    st_field_zero_grad(f);
+    CHECK_OK(st_field_backward(f, ws, NB, B.ws, zero, zero, zero));
+    if (side < 2)
+      CHECK(st_field_grad_norm(f) == 0);
+    else /* inside the bound the same loss has a gradient */
+      CHECK(st_field_grad_norm(f) > 0);
+  }
   CHECK(st_field_forward(f, ws, NB + 1, B.x, B.y, B.z, NULL, NULL, NULL, sg, r, g, b) == ST_ERR_ARG);
   /* a workspace of another network shape is refused, not overrun */
   st_field_config c2 = c;

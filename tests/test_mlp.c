@@ -223,7 +223,7 @@ ST_TEST(activations) {
   double worst = 0;
   for (double x = -40; x <= 40; x += 0.37) {
     const double h = 1e-5;
-    /* d softplus = sigmoid; d sigmoid = s (1 - s); d trunc_exp = trunc_exp inside the bound */
+    /* d softplus = sigmoid; d sigmoid = s (1 - s); d trunc_exp = trunc_exp inside the bound, 0 outside */
     double fd1 = (st_softplus(x + h) - st_softplus(x - h)) / (2 * h);
     /* sigmoid' is even: difference on the negative side, where sigmoid is
      * small and the central difference does not cancel */
@@ -234,10 +234,15 @@ ST_TEST(activations) {
     CHECK_CLOSE(fd2, sn * (1 - sn), 1e-6, 1e-20);
     CHECK_CLOSE(s * (1 - s), sn * (1 - sn), 1e-6, 1e-15);
     worst = fmax(worst, fabs(fd1 - s) / fmax(s, 1e-12));
+    double fd3 = (st_trunc_exp(x + h) - st_trunc_exp(x - h)) / (2 * h);
     if (fabs(x) < ST_TRUNC_EXP_MAX - 0.01) {
-      double fd3 = (st_trunc_exp(x + h) - st_trunc_exp(x - h)) / (2 * h);
       CHECK_CLOSE(fd3, st_trunc_exp(x), 1e-6, 0);
+      CHECK_CLOSE(fd3, st_trunc_exp_grad(x), 1e-6, 0);
+    } else if (fabs(x) > ST_TRUNC_EXP_MAX + 0.01) {
+      /* constant past the bound: the derivative the backward uses is 0 */
+      CHECK(fd3 == 0.0 && st_trunc_exp_grad(x) == 0.0 && st_trunc_exp_gradf((float)x) == 0.0f);
     }
+    CHECK_CLOSE(st_trunc_exp_gradf((float)x), st_trunc_exp_grad((float)x), 1e-6, 0);
     /* float versions agree with double */
     CHECK_CLOSE(st_softplusf((float)x), st_softplus((float)x), 1e-6, 1e-30);
     CHECK_CLOSE(st_sigmoidf((float)x), st_sigmoid((float)x), 1e-6, 1e-30);
