@@ -90,6 +90,7 @@ void st_train_config_default(st_train_config *c) {
   c->water_kappa = 0.1;
   c->seed_iterations = 0;
   c->grad_clip = 0;
+  c->mlp_weight_decay = 0;
   c->occ_resolution = 0; /* auto: st_train_occ_resolution */
   c->occ_update_every = 0; /* auto: st_train_occ_update_every */
   c->occ_warmup = 4;
@@ -827,6 +828,7 @@ int st_trainer_step(st_trainer *t, st_train_stats *st) {
   double lr = st_train_lr_progress(&t->cfg, t->iteration, progress);
   ac.lr = (float)lr;
   ac.clip_norm = (float)t->cfg.grad_clip;
+  ac.weight_decay_mlp = (float)t->cfg.mlp_weight_decay;
   rc = st_field_adam_step(t->field, &ac);
   if (rc == ST_ERR_NUMERIC)
     return st_error_wrap(rc, "iteration %lld: NaN/Inf gradient; training stopped, parameters not updated",

@@ -907,6 +907,54 @@ ST_TEST(adam_step_sparse_clip_and_nan) {
   st_field_free(f);
 }
 
+/* Weight decay (the L2 term wd p added to each MLP gradient, session 21):
+ * with no loss gradient at all, Adam's first step moves every MLP parameter
+ * by exactly lr toward zero (m = 0.1 wd p, v = 0.01 (wd p)^2), while the hash
+ * table, which takes no decay, stays put; a second step keeps shrinking them.
+ * Off (wd 0), a step without gradients moves nothing. */
+ST_TEST(adam_weight_decay_mlp_only) {
+  st_field_config c;
+  small_config(&c, 0);
+  st_field *f;
+  CHECK_OK(st_field_create(&f, &c));
+  float *before[4];
+  size_t nonzero = 0;
+  for (int g = 0; g < 4; g++) {
+    size_t n = st_field_param_count(f, g);
+    before[g] = malloc(sizeof(float) * (n ? n : 1));
+    if (n) memcpy(before[g], st_field_params(f, g), sizeof(float) * n);
+  }
+  st_adam_config ac;
+  st_adam_config_default(&ac);
+  CHECK(ac.weight_decay_mlp == 0);
+  CHECK_OK(st_field_adam_step(f, &ac));
+  for (int g = 0; g < 4; g++)
+    CHECK(!memcmp(before[g], st_field_params(f, g), sizeof(float) * st_field_param_count(f, g)));
+  ac.weight_decay_mlp = 1e-3f;
+  ac.lr = 1e-4f;
+  CHECK_OK(st_field_adam_step(f, &ac));
+  CHECK(!memcmp(before[0], st_field_params(f, 0), sizeof(float) * st_field_param_count(f, 0)));
+  for (int g = 1; g < 4; g++)
+    for (size_t k = 0; k < st_field_param_count(f, g); k++) {
+      float p0 = before[g][k], p1 = st_field_params(f, g)[k];
+      if (p0 == 0) {
+        CHECK(p1 == 0);
+        continue;
+      }
+      nonzero++;
+      /* the first step of this field's optimiser state is step 2 (the wd 0
+       * step counted, with m = v = 0 left behind): the bias corrections differ
+       * from the first step's, so the move is lr sqrt(1-b2^2)/(1-b1^2) m/sqrt(v) */
+      double b1 = 0.9, b2 = 0.99, m = (1 - b1) * 1e-3 * p0, v = (1 - b2) * 1e-6 * (double)p0 * p0;
+      double want = -1e-4 * sqrt(1 - b2 * b2) / (1 - b1 * b1) * m / sqrt(v);
+      CHECK_CLOSE(p1 - p0, want, 1e-3, 3e-7 * fabs(p0)); /* the float rounding of p1 */
+      CHECK(fabsf(p1) < fabsf(p0) || fabs(p0) < fabs(want)); /* toward zero, or through it */
+    }
+  CHECK_MSG(nonzero > 500, "%zu non-zero MLP parameters", nonzero);
+  st_field_free(f);
+  for (int g = 0; g < 4; g++) free(before[g]);
+}
+
 /* The optimiser's scan path (levels with most rows touched) moves exactly
  * the touched rows, and its AVX-512 twin gives the scalar reference's bits:
  * two identical fields, one forced to the scalar level, three steps of

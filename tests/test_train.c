@@ -468,6 +468,55 @@ ST_TEST(train_prior_per_ray_reaches_the_backward) {
   st_dataset_free(ds);
 }
 
+/* --mlp_weight_decay reaches Adam: with a decay so large that it outweighs
+ * every loss gradient, the first step (whose Adam update is lr sign(g + wd p))
+ * moves each non-zero MLP parameter by the same lr toward zero, while the
+ * hash table, which takes no decay, steps exactly as without it. */
+ST_TEST(train_mlp_weight_decay_reaches_adam) {
+  omp_set_num_threads(2);
+  st_dataset *ds = NULL;
+  CHECK_OK(load_scene(&ds, 0));
+  if (!ds) return;
+  st_train_config cfg[2];
+  small_config(&cfg[0], 40);
+  CHECK(cfg[0].mlp_weight_decay == 0);
+  cfg[1] = cfg[0];
+  cfg[1].mlp_weight_decay = 1e10; /* (wd p)^2 stays finite in float */
+  st_trainer *t[2] = {NULL, NULL};
+  float *p0[4] = {NULL, NULL, NULL, NULL};
+  for (int k = 0; k < 2; k++) {
+    CHECK_OK(st_trainer_create(&t[k], ds, &cfg[k]));
+    if (!t[k]) continue;
+    if (k == 1)
+      for (int g = 1; g < 4; g++) {
+        size_t n = st_field_param_count(st_trainer_field(t[1]), g);
+        p0[g] = malloc(sizeof(float) * (n ? n : 1));
+        if (n) memcpy(p0[g], st_field_params(st_trainer_field(t[1]), g), sizeof(float) * n);
+      }
+    CHECK_OK(st_trainer_step(t[k], NULL));
+  }
+  if (t[0] && t[1]) {
+    st_field *f0 = st_trainer_field(t[0]), *f1 = st_trainer_field(t[1]);
+    CHECK(!memcmp(st_field_params(f0, 0), st_field_params(f1, 0), st_field_param_count(f0, 0) * sizeof(float)));
+    size_t moved = 0, bad = 0;
+    const double step = st_train_lr(&cfg[1], 0);
+    for (int g = 1; g < 4; g++)
+      for (size_t i = 0; i < st_field_param_count(f1, g); i++) {
+        float a = p0[g][i], b = st_field_params(f1, g)[i];
+        if (fabsf(a) < 1e-6f) continue; /* where a loss gradient might still outweigh wd p */
+        double d = (double)b - a;
+        /* exact up to the float rounding of b (2.4e-7 |a|) */
+        bad += !(d * a < 0 && fabs(fabs(d) - step) <= 1e-5 * step + 2.4e-7 * fabs(a));
+        moved++;
+      }
+    CHECK_MSG(bad == 0 && moved > 500, "%zu of %zu MLP parameters did not step %g toward zero", bad, moved, step);
+  }
+  for (int g = 1; g < 4; g++) free(p0[g]);
+  st_trainer_free(t[0]);
+  st_trainer_free(t[1]);
+  st_dataset_free(ds);
+}
+
 /* The occupancy grid's auto resolution: 128 in water (and for auto, which
  * starts in water), 64 in air, an explicit value as given. */
 ST_TEST(train_occupancy_resolution_auto) {
