@@ -189,7 +189,7 @@ int st_medium_backward(st_field *f, st_field_ws *ws, size_t nrays, const float *
  * and leaves the parameters unchanged if a gradient is NaN/Inf. */
 typedef struct {
   float lr, beta1, beta2, eps, clip_norm;
-  float weight_decay_mlp; /* L2 on MLP weights, 0 = off */
+  float weight_decay_mlp; /* L2 on the object MLPs' weight matrices (not biases, not the medium), 0 = off */
 } st_adam_config;
 void st_adam_config_default(st_adam_config *c); /* lr 1e-2, 0.9, 0.99, 1e-15 as instant-ngp; clip 0 */
 int st_field_adam_step(st_field *f, const st_adam_config *c);

@@ -834,7 +834,7 @@ int st_trainer_step(st_trainer *t, st_train_stats *st) {
     return st_error_wrap(rc, "iteration %lld: NaN/Inf gradient; training stopped, parameters not updated",
                          (long long)t->iteration + 1);
   if (rc) return rc;
-  /* Adam's weight decay moved the head: back to the constants */
+  /* the held head takes no gradient and no decay; set it again so nothing can move it */
   if ((rc = apply_fixed_medium(t))) return rc;
   t->iteration++;
 

@@ -907,22 +907,32 @@ ST_TEST(adam_step_sparse_clip_and_nan) {
   st_field_free(f);
 }
 
-/* Weight decay (the L2 term wd p added to each MLP gradient, session 21):
- * with no loss gradient at all, Adam's first step moves every MLP parameter
- * by exactly lr toward zero (m = 0.1 wd p, v = 0.01 (wd p)^2), while the hash
- * table, which takes no decay, stays put; a second step keeps shrinking them.
- * Off (wd 0), a step without gradients moves nothing. */
-ST_TEST(adam_weight_decay_mlp_only) {
+/* Weight decay (the L2 term wd p added to the gradient, session 21): with no
+ * loss gradient at all, an Adam step moves every weight of the object MLPs
+ * by the same lr-sized step toward zero (m = 0.1 wd p, v = 0.01 (wd p)^2),
+ * while their biases, the medium network and the hash table, which take no
+ * decay, stay put.  Off (wd 0), a step without gradients moves nothing. */
+ST_TEST(adam_weight_decay_object_weights_only) {
   st_field_config c;
   small_config(&c, 0);
+  c.density_bias_init = -2.0f;
   st_field *f;
   CHECK_OK(st_field_create(&f, &c));
   float *before[4];
-  size_t nonzero = 0;
   for (int g = 0; g < 4; g++) {
     size_t n = st_field_param_count(f, g);
     before[g] = malloc(sizeof(float) * (n ? n : 1));
     if (n) memcpy(before[g], st_field_params(f, g), sizeof(float) * n);
+  }
+  /* which parameters are object-MLP weights */
+  uint8_t *is_w[4] = {NULL, NULL, NULL, NULL};
+  for (int g = 1; g < 4; g++) is_w[g] = calloc(st_field_param_count(f, g) + 1, 1);
+  size_t n_weights = 0;
+  for (int l = 0; l < f->n_layers; l++) {
+    const st_layer_desc *L = &f->layer[l];
+    CHECK(L->group == 1 || L->group == 2);
+    memset(is_w[L->group] + L->w, 1, (size_t)L->O * L->I);
+    n_weights += (size_t)L->O * L->I;
   }
   st_adam_config ac;
   st_adam_config_default(&ac);
@@ -934,25 +944,32 @@ ST_TEST(adam_weight_decay_mlp_only) {
   ac.lr = 1e-4f;
   CHECK_OK(st_field_adam_step(f, &ac));
   CHECK(!memcmp(before[0], st_field_params(f, 0), sizeof(float) * st_field_param_count(f, 0)));
+  size_t moved = 0, kept = 0;
   for (int g = 1; g < 4; g++)
     for (size_t k = 0; k < st_field_param_count(f, g); k++) {
       float p0 = before[g][k], p1 = st_field_params(f, g)[k];
-      if (p0 == 0) {
-        CHECK(p1 == 0);
+      if (!is_w[g][k] || p0 == 0) {
+        CHECK(p1 == p0);
+        kept += p0 != 0;
         continue;
       }
-      nonzero++;
-      /* the first step of this field's optimiser state is step 2 (the wd 0
-       * step counted, with m = v = 0 left behind): the bias corrections differ
-       * from the first step's, so the move is lr sqrt(1-b2^2)/(1-b1^2) m/sqrt(v) */
+      moved++;
+      /* this is the optimiser's step 2 (the wd 0 step counted and left m =
+       * v = 0 behind), so the bias corrections are step 2's */
       double b1 = 0.9, b2 = 0.99, m = (1 - b1) * 1e-3 * p0, v = (1 - b2) * 1e-6 * (double)p0 * p0;
       double want = -1e-4 * sqrt(1 - b2 * b2) / (1 - b1 * b1) * m / sqrt(v);
       CHECK_CLOSE(p1 - p0, want, 1e-3, 3e-7 * fabs(p0)); /* the float rounding of p1 */
       CHECK(fabsf(p1) < fabsf(p0) || fabs(p0) < fabs(want)); /* toward zero, or through it */
     }
-  CHECK_MSG(nonzero > 500, "%zu non-zero MLP parameters", nonzero);
+  /* the medium's weights and the density head's bias are non-zero and kept */
+  CHECK_MSG(moved > n_weights / 2 && kept > 100, "%zu weights moved of %zu, %zu other parameters kept", moved,
+            n_weights, kept);
+  CHECK(before[1][f->layer[1].b] != 0 && st_field_params(f, 1)[f->layer[1].b] == before[1][f->layer[1].b]);
   st_field_free(f);
-  for (int g = 0; g < 4; g++) free(before[g]);
+  for (int g = 0; g < 4; g++) {
+    free(before[g]);
+    free(is_w[g]);
+  }
 }
 
 /* The optimiser's scan path (levels with most rows touched) moves exactly

@@ -470,8 +470,9 @@ ST_TEST(train_prior_per_ray_reaches_the_backward) {
 
 /* --mlp_weight_decay reaches Adam: with a decay so large that it outweighs
  * every loss gradient, the first step (whose Adam update is lr sign(g + wd p))
- * moves each non-zero MLP parameter by the same lr toward zero, while the
- * hash table, which takes no decay, steps exactly as without it. */
+ * moves each object-MLP weight by the same lr toward zero; what takes no decay
+ * (the hash table, the medium network, the biases: test_field) steps exactly
+ * as without it. */
 ST_TEST(train_mlp_weight_decay_reaches_adam) {
   omp_set_num_threads(2);
   st_dataset *ds = NULL;
@@ -498,18 +499,24 @@ ST_TEST(train_mlp_weight_decay_reaches_adam) {
   if (t[0] && t[1]) {
     st_field *f0 = st_trainer_field(t[0]), *f1 = st_trainer_field(t[1]);
     CHECK(!memcmp(st_field_params(f0, 0), st_field_params(f1, 0), st_field_param_count(f0, 0) * sizeof(float)));
-    size_t moved = 0, bad = 0;
+    CHECK(!memcmp(st_field_params(f0, 3), st_field_params(f1, 3), st_field_param_count(f0, 3) * sizeof(float)));
+    size_t moved = 0, same = 0, bad = 0;
     const double step = st_train_lr(&cfg[1], 0);
-    for (int g = 1; g < 4; g++)
+    for (int g = 1; g < 3; g++)
       for (size_t i = 0; i < st_field_param_count(f1, g); i++) {
         float a = p0[g][i], b = st_field_params(f1, g)[i];
+        if (b == st_field_params(f0, g)[i]) {
+          same++;
+          continue;
+        }
         if (fabsf(a) < 1e-6f) continue; /* where a loss gradient might still outweigh wd p */
         double d = (double)b - a;
         /* exact up to the float rounding of b (2.4e-7 |a|) */
         bad += !(d * a < 0 && fabs(fabs(d) - step) <= 1e-5 * step + 2.4e-7 * fabs(a));
         moved++;
       }
-    CHECK_MSG(bad == 0 && moved > 500, "%zu of %zu MLP parameters did not step %g toward zero", bad, moved, step);
+    CHECK_MSG(bad == 0 && moved > 500 && same > 10, "%zu of %zu MLP parameters did not step %g toward zero (%zu as without decay)",
+              bad, moved, step, same);
   }
   for (int g = 1; g < 4; g++) free(p0[g]);
   st_trainer_free(t[0]);
