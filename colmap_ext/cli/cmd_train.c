@@ -204,7 +204,7 @@ int st_cmd_train(int argc, char **argv) {
       {"lr_init", ST_OPT_DOUBLE, &lr_init, 0, "initial learning rate (1e-2)", 0},
       {"lr_final", ST_OPT_DOUBLE, &lr_final, 0, "final learning rate (1e-3)", 0},
       {"mlp_weight_decay", ST_OPT_DOUBLE, &mlp_wd, 0,
-       "L2 weight decay on the MLPs in Adam's gradient: holds long runs against drift (0 = off)", 0},
+       "L2 weight decay on the object MLPs' weights, in Adam's gradient, against long runs' drift (0 = off; experimental)", 0},
       {"prior_weight", ST_OPT_DOUBLE, &prior_weight, 0, "transmittance prior weight, mean over samples (1e-3; the official code 1e-4)", 0},
       {"water_weight", ST_OPT_DOUBLE, &water_weight, 0,
        "weight of the water term: the medium alone explains the rays it nearly explains (0 = off; experimental)", 0},
