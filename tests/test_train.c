@@ -434,16 +434,21 @@ ST_TEST(train_resume_is_bit_exact) {
   st_dataset_free(ds);
 }
 
+/* The simulated scene and the small config of the one-step comparisons. */
+static int one_step_setup(st_dataset **ds, st_train_config *cfg) {
+  omp_set_num_threads(2);
+  small_config(cfg, 40);
+  return load_scene(ds, 0);
+}
+
 /* The trainer hands --prior_per_ray to the backward: one step with the
  * per-ray and the batch mean of the per-sample prior gives other parameters
  * (rays have different sample counts), and the same ones without the prior. */
 ST_TEST(train_prior_per_ray_reaches_the_backward) {
-  omp_set_num_threads(2);
   st_dataset *ds = NULL;
-  CHECK_OK(load_scene(&ds, 0));
-  if (!ds) return;
   st_train_config cfg[2];
-  small_config(&cfg[0], 40);
+  CHECK_OK(one_step_setup(&ds, &cfg[0]));
+  if (!ds) return;
   CHECK(cfg[0].prior_per_ray == 1 && cfg[0].prior_weight == 1e-3);
   for (int wz = 0; wz < 2; wz++) {
     cfg[0].prior_weight = wz ? 0.0 : 1e-2;
@@ -474,12 +479,10 @@ ST_TEST(train_prior_per_ray_reaches_the_backward) {
  * (the hash table, the medium network, the biases: test_field) steps exactly
  * as without it. */
 ST_TEST(train_mlp_weight_decay_reaches_adam) {
-  omp_set_num_threads(2);
   st_dataset *ds = NULL;
-  CHECK_OK(load_scene(&ds, 0));
-  if (!ds) return;
   st_train_config cfg[2];
-  small_config(&cfg[0], 40);
+  CHECK_OK(one_step_setup(&ds, &cfg[0]));
+  if (!ds) return;
   CHECK(cfg[0].mlp_weight_decay == 0);
   cfg[1] = cfg[0];
   cfg[1].mlp_weight_decay = 1e10; /* (wd p)^2 stays finite in float */
