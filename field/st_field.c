@@ -1072,7 +1072,7 @@ int st_field_adam_step(st_field *f, const st_adam_config *c) {
    * explain), and the medium network's biases are the water's coefficients:
    * decayed, both drift (reef-b-eq7, 4000 iterations, every
    * MLP parameter decayed at 1e-5: open water resolved as water on 71% of
-   * its pixels against 97%, beta_B 2x further off; docs/training.md,
+   * its pixels against 97%, beta_B 2-4x further off; docs/training.md,
    * session 21). */
   if (wd > 0)
     for (int l = 0; l < f->n_layers; l++) {

@@ -63,9 +63,9 @@ typedef struct {
                                are occupied for its march (st_occ_force_cells); 0: off */
   int64_t seed_iterations;  /* 0: Adam steps fitting the initial density to the SfM points (water only, seed_density) */
   double grad_clip;         /* global-norm clip, 0: off */
-  double mlp_weight_decay;  /* 0 (off): L2 on the MLP parameters in Adam's gradient (st_adam_config.weight_decay_mlp);
-                               a weight whose loss gradient vanishes is pulled back instead of drifting (docs/training.md,
-                               session 21) */
+  double mlp_weight_decay;  /* 0 (off): L2 on the object MLPs' weight matrices in Adam's gradient
+                               (st_adam_config.weight_decay_mlp); 1e-5 holds long runs that collapse without it, at a
+                               cost in every test-view measure (docs/training.md, session 21) */
   int occ_resolution;       /* 0: auto (st_train_occ_resolution: 64 with medium none, else 128) */
   int occ_update_every;     /* 0: auto (st_train_occ_update_every: 4 at 64^3 or coarser, else 16) */
   int64_t occ_clamp_until;  /* -1 (never): iteration from which the occupancy threshold is absolute (st_occ_set_mean_clamp) */
