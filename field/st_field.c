@@ -1063,10 +1063,8 @@ int st_field_adam_step(st_field *f, const st_adam_config *c) {
   double bc1 = 1.0 - pow((double)c->beta1, (double)f->step), bc2 = 1.0 - pow((double)c->beta2, (double)f->step);
   float lr_t = (float)(c->lr * sqrt(bc2) / bc1), eps_t = (float)(c->eps * sqrt(bc2));
   float b1 = c->beta1, b2 = c->beta2, wd = c->weight_decay_mlp;
-  for (int g = 1; g < ST_NGROUPS; g++)
-    if (scale != 1.0f)
-      for (size_t k = 0; k < f->count[g]; k++) f->g[g][k] *= scale;
-  /* The decay (an L2 term in the gradient) acts on the object MLPs' weight
+  /* The MLPs densely, layer by layer (their layers tile groups 1-3).  The
+   * decay (an L2 term in the gradient) acts on the object MLPs' weight
    * matrices only.  Their biases hold levels the model needs away from 0
    * (the density head's bias is the log density of what the features do not
    * explain), and the medium network's biases are the water's coefficients:
@@ -1074,16 +1072,13 @@ int st_field_adam_step(st_field *f, const st_adam_config *c) {
    * MLP parameter decayed at 1e-5: open water resolved as water on 71% of
    * its pixels against 97%, beta_B 2-4x further off; docs/training.md,
    * session 21). */
-  if (wd > 0)
-    for (int l = 0; l < f->n_layers; l++) {
-      const st_layer_desc *L = &f->layer[l];
-      float *p = f->p[L->group] + L->w, *gr = f->g[L->group] + L->w;
-      for (size_t k = 0, n = (size_t)L->O * L->I; k < n; k++) gr[k] += wd * p[k];
-    }
-  for (int g = 1; g < ST_NGROUPS; g++) {
-    float *p = f->p[g], *gr = f->g[g], *m = f->m[g], *v = f->v[g];
-    size_t cnt = f->count[g];
-    for (size_t k = 0; k < cnt; k++) adam_update(p + k, m + k, v + k, gr[k], b1, b2, lr_t, eps_t);
+  for (int l = 0; l < f->n_layers + 2; l++) {
+    const st_layer_desc *L = l < f->n_layers ? &f->layer[l] : l == f->n_layers ? &f->med_hidden : &f->med_head;
+    float *p = f->p[L->group], *gr = f->g[L->group], *m = f->m[L->group], *v = f->v[L->group];
+    const size_t w_end = L->w + (size_t)L->O * L->I, b_end = L->b + (size_t)L->O;
+    const float lwd = l < f->n_layers ? wd : 0.0f;
+    for (size_t k = L->w; k < w_end; k++) adam_update(p + k, m + k, v + k, gr[k] * scale + lwd * p[k], b1, b2, lr_t, eps_t);
+    for (size_t k = L->b; k < b_end; k++) adam_update(p + k, m + k, v + k, gr[k] * scale, b1, b2, lr_t, eps_t);
   }
   const int F = f->hg.n_features;
 #pragma omp parallel for schedule(dynamic, 1)
