@@ -831,6 +831,14 @@ ST_TEST(encode_once_paths_match) {
   st_field_free(f);
 }
 
+/* A copy of group g's parameters (the caller frees it). */
+static float *params_copy(st_field *f, int g) {
+  size_t n = st_field_param_count(f, g);
+  float *c = malloc(sizeof(float) * (n ? n : 1));
+  if (c && n) memcpy(c, st_field_params(f, g), sizeof(float) * n);
+  return c;
+}
+
 ST_TEST(adam_step_sparse_clip_and_nan) {
   st_field_config c;
   small_config(&c, 0);
@@ -842,10 +850,7 @@ ST_TEST(adam_step_sparse_clip_and_nan) {
   make_batch(&B, 4);
   size_t n0 = st_field_param_count(f, 0);
   float *before[4];
-  for (int g = 0; g < 4; g++) {
-    before[g] = malloc(sizeof(float) * st_field_param_count(f, g));
-    memcpy(before[g], st_field_params(f, g), sizeof(float) * st_field_param_count(f, g));
-  }
+  for (int g = 0; g < 4; g++) before[g] = params_copy(f, g);
   /* only a few samples: most table rows stay untouched */
   float sg[8], r[8], g[8], b[8], med[9 * 8];
   CHECK_OK(st_field_forward(f, ws, 8, B.x, B.y, B.z, NULL, NULL, NULL, sg, r, g, b));
@@ -919,11 +924,7 @@ ST_TEST(adam_weight_decay_object_weights_only) {
   st_field *f;
   CHECK_OK(st_field_create(&f, &c));
   float *before[4];
-  for (int g = 0; g < 4; g++) {
-    size_t n = st_field_param_count(f, g);
-    before[g] = malloc(sizeof(float) * (n ? n : 1));
-    if (n) memcpy(before[g], st_field_params(f, g), sizeof(float) * n);
-  }
+  for (int g = 0; g < 4; g++) before[g] = params_copy(f, g);
   /* which parameters are object-MLP weights */
   uint8_t *is_w[4] = {NULL, NULL, NULL, NULL};
   for (int g = 1; g < 4; g++) is_w[g] = calloc(st_field_param_count(f, g) + 1, 1);

@@ -487,41 +487,42 @@ ST_TEST(train_mlp_weight_decay_reaches_adam) {
   cfg[1] = cfg[0];
   cfg[1].mlp_weight_decay = 1e10; /* (wd p)^2 stays finite in float */
   st_trainer *t[2] = {NULL, NULL};
-  float *p0[4] = {NULL, NULL, NULL, NULL};
+  float *p0 = NULL, *q[2] = {NULL, NULL};
+  size_t n = 0;
   for (int k = 0; k < 2; k++) {
     CHECK_OK(st_trainer_create(&t[k], ds, &cfg[k]));
     if (!t[k]) continue;
-    if (k == 1)
-      for (int g = 1; g < 4; g++) {
-        size_t n = st_field_param_count(st_trainer_field(t[1]), g);
-        p0[g] = malloc(sizeof(float) * (n ? n : 1));
-        if (n) memcpy(p0[g], st_field_params(st_trainer_field(t[1]), g), sizeof(float) * n);
-      }
+    if (k == 1) params_of(t[1], &p0, &n);
     CHECK_OK(st_trainer_step(t[k], NULL));
+    params_of(t[k], &q[k], &n);
   }
   if (t[0] && t[1]) {
-    st_field *f0 = st_trainer_field(t[0]), *f1 = st_trainer_field(t[1]);
-    CHECK(!memcmp(st_field_params(f0, 0), st_field_params(f1, 0), st_field_param_count(f0, 0) * sizeof(float)));
-    CHECK(!memcmp(st_field_params(f0, 3), st_field_params(f1, 3), st_field_param_count(f0, 3) * sizeof(float)));
+    /* params_of's order: table, density MLP, colour MLP, medium */
+    st_field *f1 = st_trainer_field(t[1]);
+    const size_t mlp_lo = st_field_param_count(f1, 0), mlp_hi = mlp_lo + st_field_param_count(f1, 1) +
+                                                                st_field_param_count(f1, 2);
+    CHECK(!memcmp(q[0], q[1], mlp_lo * sizeof(float)));
+    CHECK(!memcmp(q[0] + mlp_hi, q[1] + mlp_hi, (n - mlp_hi) * sizeof(float)));
     size_t moved = 0, same = 0, bad = 0;
     const double step = st_train_lr(&cfg[1], 0);
-    for (int g = 1; g < 3; g++)
-      for (size_t i = 0; i < st_field_param_count(f1, g); i++) {
-        float a = p0[g][i], b = st_field_params(f1, g)[i];
-        if (b == st_field_params(f0, g)[i]) {
-          same++;
-          continue;
-        }
-        if (fabsf(a) < 1e-6f) continue; /* where a loss gradient might still outweigh wd p */
-        double d = (double)b - a;
-        /* exact up to the float rounding of b (2.4e-7 |a|) */
-        bad += !(d * a < 0 && fabs(fabs(d) - step) <= 1e-5 * step + 2.4e-7 * fabs(a));
-        moved++;
+    for (size_t i = mlp_lo; i < mlp_hi; i++) {
+      float a = p0[i], b = q[1][i];
+      if (b == q[0][i]) {
+        same++;
+        continue;
       }
+      if (fabsf(a) < 1e-6f) continue; /* where a loss gradient might still outweigh wd p */
+      double d = (double)b - a;
+      /* exact up to the float rounding of b (2.4e-7 |a|) */
+      bad += !(d * a < 0 && fabs(fabs(d) - step) <= 1e-5 * step + 2.4e-7 * fabs(a));
+      moved++;
+    }
     CHECK_MSG(bad == 0 && moved > 500 && same > 10, "%zu of %zu MLP parameters did not step %g toward zero (%zu as without decay)",
               bad, moved, step, same);
   }
-  for (int g = 1; g < 4; g++) free(p0[g]);
+  free(p0);
+  free(q[0]);
+  free(q[1]);
   st_trainer_free(t[0]);
   st_trainer_free(t[1]);
   st_dataset_free(ds);
