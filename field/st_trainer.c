@@ -91,6 +91,7 @@ void st_train_config_default(st_train_config *c) {
   c->seed_iterations = 0;
   c->grad_clip = 0;
   c->mlp_weight_decay = 0;
+  c->adam_beta2 = 0.99;
   c->occ_resolution = 0; /* auto: st_train_occ_resolution */
   c->occ_update_every = 0; /* auto: st_train_occ_update_every */
   c->occ_warmup = 4;
@@ -520,6 +521,8 @@ int st_trainer_create(st_trainer **out, const st_dataset *ds, const st_train_con
   if (cfg->max_iterations <= 0) return st_error_set(ST_ERR_ARG, "trainer: max_iterations must be positive");
   if (!(cfg->lr_init > 0) || !(cfg->lr_final > 0))
     return st_error_set(ST_ERR_ARG, "trainer: learning rates must be positive");
+  if (!(cfg->adam_beta2 > 0 && cfg->adam_beta2 < 1))
+    return st_error_set(ST_ERR_ARG, "trainer: adam_beta2 %g outside (0, 1)", cfg->adam_beta2);
   st_trainer *t = calloc(1, sizeof *t);
   if (!t) return st_error_set(ST_ERR_NOMEM, "trainer: out of memory");
   t->ds = ds;
@@ -829,6 +832,7 @@ int st_trainer_step(st_trainer *t, st_train_stats *st) {
   ac.lr = (float)lr;
   ac.clip_norm = (float)t->cfg.grad_clip;
   ac.weight_decay_mlp = (float)t->cfg.mlp_weight_decay;
+  ac.beta2 = (float)t->cfg.adam_beta2;
   rc = st_field_adam_step(t->field, &ac);
   if (rc == ST_ERR_NUMERIC)
     return st_error_wrap(rc, "iteration %lld: NaN/Inf gradient; training stopped, parameters not updated",

@@ -973,6 +973,67 @@ ST_TEST(adam_weight_decay_object_weights_only) {
   }
 }
 
+/* Adam's two moments against the textbook update in double, over two steps
+ * of known gradients on the density MLP (dense): p -= lr mhat / (sqrt(vhat) +
+ * eps), mhat = m / (1 - b1^t), vhat = v / (1 - b2^t).  Two steps, because the
+ * first is lr sign(g) whatever b2; b2 = 0.5 and 0.999 (train --adam_beta2,
+ * session 22) as well as the default 0.99, and the two gradients of a row
+ * differ in size and sign, so a b2 that did not reach the second moment would
+ * show. */
+ST_TEST(adam_two_steps_match_textbook_for_any_beta2) {
+  const float b2s[3] = {0.99f, 0.5f, 0.999f};
+  for (int bi = 0; bi < 3; bi++) {
+    st_field_config c;
+    small_config(&c, 0);
+    st_field *f;
+    CHECK_OK(st_field_create(&f, &c));
+    const size_t n = st_field_param_count(f, 1);
+    float *p0 = params_copy(f, 1);
+    double *g = malloc(sizeof(double) * 2 * n);
+    st_rng r;
+    st_rng_seed(&r, 21, (uint64_t)bi);
+    for (size_t k = 0; k < 2 * n; k++) g[k] = 1e-3 * st_rng_normal(&r);
+    st_adam_config ac;
+    st_adam_config_default(&ac);
+    ac.beta2 = b2s[bi];
+    ac.lr = 1e-3f;
+    for (int t = 0; t < 2; t++) {
+      for (size_t k = 0; k < n; k++) f->g[1][k] = (float)g[t * n + k];
+      CHECK_OK(st_field_adam_step(f, &ac));
+    }
+    const double b1 = ac.beta1, b2 = ac.beta2;
+    size_t bad = 0, off_b2 = 0;
+    for (size_t k = 0; k < n; k++) {
+      double want = p0[k], m = 0, v = 0;
+      for (int t = 1; t <= 2; t++) {
+        double gt = (float)g[(t - 1) * n + k];
+        m = b1 * m + (1 - b1) * gt;
+        v = b2 * v + (1 - b2) * gt * gt;
+        want -= 1e-3 * (m / (1 - pow(b1, t))) / (sqrt(v / (1 - pow(b2, t))) + 1e-15);
+      }
+      /* float steps (relative 1e-5 of the 2e-3 they can add up to) and
+       * float parameters */
+      const double got = st_field_params(f, 1)[k], tol = 1e-5 * 2e-3 + 2.4e-7 * fabs(want);
+      bad += !(fabs(got - want) <= tol);
+      /* where the default's b2 would have failed the same check */
+      double m9 = 0, v9 = 0, w9 = p0[k];
+      for (int t = 1; t <= 2; t++) {
+        double gt = (float)g[(t - 1) * n + k];
+        m9 = b1 * m9 + (1 - b1) * gt;
+        v9 = 0.99 * v9 + 0.01 * gt * gt;
+        w9 -= 1e-3 * (m9 / (1 - pow(b1, t))) / (sqrt(v9 / (1 - pow(0.99, t))) + 1e-15);
+      }
+      off_b2 += fabs(w9 - want) > tol;
+    }
+    CHECK_MSG(bad == 0, "beta2 %g: %zu of %zu parameters off the textbook update", b2, bad, n);
+    if (bi > 0) CHECK_MSG(off_b2 > n / 4, "beta2 %g: only %zu of %zu parameters tell it from 0.99", b2, off_b2, n);
+    CHECK(st_field_grad_norm(f) == 0); /* the step clears what it used */
+    free(p0);
+    free(g);
+    st_field_free(f);
+  }
+}
+
 /* The optimiser's scan path (levels with most rows touched) moves exactly
  * the touched rows, and its AVX-512 twin gives the scalar reference's bits:
  * two identical fields, one forced to the scalar level, three steps of

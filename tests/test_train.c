@@ -528,6 +528,58 @@ ST_TEST(train_mlp_weight_decay_reaches_adam) {
   st_dataset_free(ds);
 }
 
+/* --adam_beta2 reaches Adam: Adam's first step is lr sign(g) whatever beta2,
+ * so after one step beta2 0.5 and the default 0.99 agree to float rounding;
+ * the second step divides by other second moments and most parameters that
+ * move part by more than a thousandth of a step.  Outside (0, 1) the trainer
+ * refuses it. */
+ST_TEST(train_adam_beta2_reaches_adam) {
+  st_dataset *ds = NULL;
+  st_train_config cfg[2];
+  CHECK_OK(one_step_setup(&ds, &cfg[0]));
+  if (!ds) return;
+  CHECK(cfg[0].adam_beta2 == 0.99);
+  cfg[1] = cfg[0];
+  const double bad_b2[3] = {0.0, 1.0, NAN};
+  for (int i = 0; i < 3; i++) {
+    st_trainer *x = NULL;
+    cfg[1].adam_beta2 = bad_b2[i];
+    CHECK(st_trainer_create(&x, ds, &cfg[1]) == ST_ERR_ARG && !x);
+  }
+  cfg[1].adam_beta2 = 0.5;
+  st_trainer *t[2] = {NULL, NULL};
+  float *q[2][2] = {{NULL, NULL}, {NULL, NULL}};
+  size_t n = 0;
+  for (int k = 0; k < 2; k++) {
+    CHECK_OK(st_trainer_create(&t[k], ds, &cfg[k]));
+    if (!t[k]) continue;
+    for (int s = 0; s < 2; s++) {
+      CHECK_OK(st_trainer_step(t[k], NULL));
+      params_of(t[k], &q[k][s], &n);
+    }
+  }
+  if (t[0] && t[1]) {
+    const double lr1 = st_train_lr(&cfg[0], 0), lr2 = st_train_lr(&cfg[0], 1);
+    size_t off1 = 0, apart2 = 0, moved2 = 0;
+    for (size_t i = 0; i < n; i++) {
+      off1 += !(fabsf(q[0][0][i] - q[1][0][i]) <= 1e-5 * lr1 + 2.4e-7 * fabsf(q[0][0][i]));
+      if (q[0][1][i] != q[0][0][i]) {
+        moved2++;
+        apart2 += fabsf(q[0][1][i] - q[1][1][i]) > 1e-3 * lr2;
+      }
+    }
+    CHECK_MSG(off1 == 0, "%zu of %zu parameters differ after one step with beta2 0.5 and 0.99", off1, n);
+    CHECK_MSG(moved2 > 1000 && apart2 > moved2 / 2, "beta2 0.5 against 0.99: %zu of the %zu parameters step 2 moved differ",
+              apart2, moved2);
+  }
+  for (int k = 0; k < 2; k++) {
+    free(q[k][0]);
+    free(q[k][1]);
+    st_trainer_free(t[k]);
+  }
+  st_dataset_free(ds);
+}
+
 /* The occupancy grid's auto resolution: 128 in water (and for auto, which
  * starts in water), 64 in air, an explicit value as given. */
 ST_TEST(train_occupancy_resolution_auto) {
