@@ -68,7 +68,8 @@ typedef struct {
                                cost in every test-view measure (docs/training.md, session 21) */
   double adam_beta2;        /* 0.99 (instant-ngp's): Adam's second-moment decay; 0.999 remembers the early, larger
                                gradients ~1000 steps, so the late, vanishing ones take smaller steps: it held the
-                               runs longer than 4000 iterations that collapse with 0.99 (docs/training.md, session 22) */
+                               8000-iteration runs that collapse with 0.99, not the 20000-iteration schedule, and costs
+                               0.3-0.4 dB at 4000 (docs/training.md, session 22) */
   int occ_resolution;       /* 0: auto (st_train_occ_resolution: 64 with medium none, else 128) */
   int occ_update_every;     /* 0: auto (st_train_occ_update_every: 4 at 64^3 or coarser, else 16) */
   int64_t occ_clamp_until;  /* -1 (never): iteration from which the occupancy threshold is absolute (st_occ_set_mean_clamp) */
