@@ -206,7 +206,7 @@ int st_cmd_train(int argc, char **argv) {
       {"mlp_weight_decay", ST_OPT_DOUBLE, &mlp_wd, 0,
        "L2 weight decay on the object MLPs' weights, in Adam's gradient, against long runs' drift (0 = off; experimental)", 0},
       {"adam_beta2", ST_OPT_DOUBLE, &adam_beta2, 0,
-       "Adam's second-moment decay (0.99; 0.999 for runs longer than 4000 iterations, which can collapse with 0.99)", 0},
+       "Adam's second-moment decay (0.99; 0.999 held 8000-iteration runs that collapse with 0.99, not 20000)", 0},
       {"prior_weight", ST_OPT_DOUBLE, &prior_weight, 0, "transmittance prior weight, mean over samples (1e-3; the official code 1e-4)", 0},
       {"water_weight", ST_OPT_DOUBLE, &water_weight, 0,
        "weight of the water term: the medium alone explains the rays it nearly explains (0 = off; experimental)", 0},
