@@ -973,6 +973,19 @@ ST_TEST(adam_weight_decay_object_weights_only) {
   }
 }
 
+/* Two textbook Adam steps in double from p (gradients g1 then g2, as the
+ * floats the optimiser was handed): p -= lr mhat / (sqrt(vhat) + eps). */
+static double adam_textbook_two_steps(double p, float g1, float g2, double b1, double b2, double lr) {
+  double m = 0, v = 0;
+  for (int t = 1; t <= 2; t++) {
+    double gt = t == 1 ? g1 : g2;
+    m = b1 * m + (1 - b1) * gt;
+    v = b2 * v + (1 - b2) * gt * gt;
+    p -= lr * (m / (1 - pow(b1, t))) / (sqrt(v / (1 - pow(b2, t))) + 1e-15);
+  }
+  return p;
+}
+
 /* Adam's two moments against the textbook update in double, over two steps
  * of known gradients on the density MLP (dense): p -= lr mhat / (sqrt(vhat) +
  * eps), mhat = m / (1 - b1^t), vhat = v / (1 - b2^t).  Two steps, because the
@@ -1004,26 +1017,14 @@ ST_TEST(adam_two_steps_match_textbook_for_any_beta2) {
     const double b1 = ac.beta1, b2 = ac.beta2;
     size_t bad = 0, off_b2 = 0;
     for (size_t k = 0; k < n; k++) {
-      double want = p0[k], m = 0, v = 0;
-      for (int t = 1; t <= 2; t++) {
-        double gt = (float)g[(t - 1) * n + k];
-        m = b1 * m + (1 - b1) * gt;
-        v = b2 * v + (1 - b2) * gt * gt;
-        want -= 1e-3 * (m / (1 - pow(b1, t))) / (sqrt(v / (1 - pow(b2, t))) + 1e-15);
-      }
+      const float g1 = (float)g[k], g2 = (float)g[n + k];
+      const double want = adam_textbook_two_steps(p0[k], g1, g2, b1, b2, 1e-3);
       /* float steps (relative 1e-5 of the 2e-3 they can add up to) and
        * float parameters */
       const double got = st_field_params(f, 1)[k], tol = 1e-5 * 2e-3 + 2.4e-7 * fabs(want);
       bad += !(fabs(got - want) <= tol);
       /* where the default's b2 would have failed the same check */
-      double m9 = 0, v9 = 0, w9 = p0[k];
-      for (int t = 1; t <= 2; t++) {
-        double gt = (float)g[(t - 1) * n + k];
-        m9 = b1 * m9 + (1 - b1) * gt;
-        v9 = 0.99 * v9 + 0.01 * gt * gt;
-        w9 -= 1e-3 * (m9 / (1 - pow(b1, t))) / (sqrt(v9 / (1 - pow(0.99, t))) + 1e-15);
-      }
-      off_b2 += fabs(w9 - want) > tol;
+      off_b2 += fabs(adam_textbook_two_steps(p0[k], g1, g2, b1, 0.99, 1e-3) - want) > tol;
     }
     CHECK_MSG(bad == 0, "beta2 %g: %zu of %zu parameters off the textbook update", b2, bad, n);
     if (bi > 0) CHECK_MSG(off_b2 > n / 4, "beta2 %g: only %zu of %zu parameters tell it from 0.99", b2, off_b2, n);
