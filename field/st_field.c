@@ -893,6 +893,7 @@ void st_adam_config_default(st_adam_config *c) {
   c->eps = 1e-15f;
   c->clip_norm = 0.0f;
   c->weight_decay_mlp = 0.0f;
+  c->medium_lr_scale = 1.0f;
 }
 
 /* Visits the touched rows of level l.  When many rows of a level are touched
@@ -1077,8 +1078,12 @@ int st_field_adam_step(st_field *f, const st_adam_config *c) {
     float *p = f->p[L->group], *gr = f->g[L->group], *m = f->m[L->group], *v = f->v[L->group];
     const size_t w_end = L->w + (size_t)L->O * L->I, b_end = L->b + (size_t)L->O;
     const float lwd = l < f->n_layers ? wd : 0.0f;
-    for (size_t k = L->w; k < w_end; k++) adam_update(p + k, m + k, v + k, gr[k] * scale + lwd * p[k], b1, b2, lr_t, eps_t);
-    for (size_t k = L->b; k < b_end; k++) adam_update(p + k, m + k, v + k, gr[k] * scale, b1, b2, lr_t, eps_t);
+    /* A held medium keeps its moments as well as its weights: with only a
+     * zero gradient, Adam's momentum would still carry it on for ~10 steps. */
+    if (l >= f->n_layers && c->medium_lr_scale == 0.0f) continue;
+    const float llr = l < f->n_layers ? lr_t : lr_t * c->medium_lr_scale;
+    for (size_t k = L->w; k < w_end; k++) adam_update(p + k, m + k, v + k, gr[k] * scale + lwd * p[k], b1, b2, llr, eps_t);
+    for (size_t k = L->b; k < b_end; k++) adam_update(p + k, m + k, v + k, gr[k] * scale, b1, b2, llr, eps_t);
   }
   const int F = f->hg.n_features;
 #pragma omp parallel for schedule(dynamic, 1)

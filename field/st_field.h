@@ -190,8 +190,9 @@ int st_medium_backward(st_field *f, st_field_ws *ws, size_t nrays, const float *
 typedef struct {
   float lr, beta1, beta2, eps, clip_norm;
   float weight_decay_mlp; /* L2 on the object MLPs' weight matrices (not biases, not the medium), 0 = off */
+  float medium_lr_scale;  /* the medium network's step size is lr x this; 0 holds it (its moments too), 1 = default */
 } st_adam_config;
-void st_adam_config_default(st_adam_config *c); /* lr 1e-2, 0.9, 0.99, 1e-15 as instant-ngp; clip 0 */
+void st_adam_config_default(st_adam_config *c); /* lr 1e-2, 0.9, 0.99, 1e-15 as instant-ngp; clip 0; medium 1 */
 int st_field_adam_step(st_field *f, const st_adam_config *c);
 void st_field_zero_grad(st_field *f);
 /* Forgets the optimiser's moments and step count (a pre-fit hands a fresh

@@ -92,6 +92,8 @@ void st_train_config_default(st_train_config *c) {
   c->grad_clip = 0;
   c->mlp_weight_decay = 0;
   c->adam_beta2 = 0.99;
+  c->medium_hold = 0;
+  c->prior_until = 0;
   c->occ_resolution = 0; /* auto: st_train_occ_resolution */
   c->occ_update_every = 0; /* auto: st_train_occ_update_every */
   c->occ_warmup = 4;
@@ -523,6 +525,10 @@ int st_trainer_create(st_trainer **out, const st_dataset *ds, const st_train_con
     return st_error_set(ST_ERR_ARG, "trainer: learning rates must be positive");
   if (!(cfg->adam_beta2 > 0 && cfg->adam_beta2 < 1))
     return st_error_set(ST_ERR_ARG, "trainer: adam_beta2 %g outside (0, 1)", cfg->adam_beta2);
+  if (!(cfg->medium_hold >= 0 && cfg->medium_hold <= 1))
+    return st_error_set(ST_ERR_ARG, "trainer: medium_hold %g outside [0, 1]", cfg->medium_hold);
+  if (!(cfg->prior_until >= 0 && cfg->prior_until <= 1))
+    return st_error_set(ST_ERR_ARG, "trainer: prior_until %g outside [0, 1]", cfg->prior_until);
   st_trainer *t = calloc(1, sizeof *t);
   if (!t) return st_error_set(ST_ERR_NOMEM, "trainer: out of memory");
   t->ds = ds;
@@ -799,8 +805,18 @@ int st_trainer_step(st_trainer *t, st_train_stats *st) {
                         (long long)t->iteration + 1, loss);
   st_render_grads gr = {.d_sigma = t->d_sigma, .d_r = t->d_r, .d_g = t->d_g, .d_b = t->d_b,
                         .d_med = has_med ? t->d_med : NULL};
+  /* A time budget is a length too: the decay follows whichever of the
+   * iteration count and the wall clock is further along, so a run stopped by
+   * --max_time_s still ends at lr_final instead of mid-schedule. */
+  double progress = run_progress(t);
   double prior = 0;
   st_render_prior rp = {t->cfg.prior_weight, t->cfg.end_prior_weight, t->cfg.prior_per_ray};
+  /* The transmittance priors make the surfaces early; once they stand, the
+   * mixture's pull towards T = 1 on every sample past T = 0.41 is what erodes
+   * low-contrast ones (far seabed, nearly the water's colour: the images'
+   * pull on them is ~10x weaker than the end prior's), docs/training.md,
+   * session 23. */
+  if (t->cfg.prior_until > 0 && progress >= t->cfg.prior_until) rp.sample_weight = rp.end_weight = 0;
   if ((rc = st_render_backward_ex(&in, t->d_pred, &rp, &gr, &prior))) return rc;
   if (has_med && t->cfg.water_weight > 0) {
     double wl = 0;
@@ -820,14 +836,21 @@ int st_trainer_step(st_trainer *t, st_train_stats *st) {
     prior += dl;
   }
   if (ns && (rc = st_field_backward(t->field, t->ws, ns, t->d_sigma, t->d_r, t->d_g, t->d_b))) return rc;
-  /* a held medium (--medium_path) takes no gradient: its head is re-set below anyway */
-  if (has_med && !t->cfg.medium_fixed && (rc = st_medium_backward(t->field, t->ws, nr, t->d_med))) return rc;
+  /* The held medium: its 9 numbers are fitted on every pixel long before the
+   * field is.  Left free, Adam moves them ~lr a step however small their
+   * gradient, and in water where distant seabed and open water look alike
+   * that walk and the surfaces' opacity feed each other: reef-b-eq7's long
+   * runs gave way when the medium moved ~10% in 40 steps (B_inf blue -5%,
+   * beta_B green +7%) and the rays' opacity fell from 1.00 to 0.59 within
+   * 200; resumed with the medium held, the same state trained on with every
+   * ray opaque (docs/training.md, session 23). */
+  const int med_hold = t->cfg.medium_hold > 0 && progress >= t->cfg.medium_hold;
+  /* a held medium (--medium_path, medium_hold) takes no gradient: a fixed one's head is re-set below anyway */
+  if (has_med && !t->cfg.medium_fixed && !med_hold && (rc = st_medium_backward(t->field, t->ws, nr, t->d_med)))
+    return rc;
   st_adam_config ac;
   st_adam_config_default(&ac);
-  /* A time budget is a length too: the decay follows whichever of the
-   * iteration count and the wall clock is further along, so a run stopped by
-   * --max_time_s still ends at lr_final instead of mid-schedule. */
-  double progress = run_progress(t);
+  ac.medium_lr_scale = med_hold ? 0.0f : 1.0f;
   double lr = st_train_lr_progress(&t->cfg, t->iteration, progress);
   ac.lr = (float)lr;
   ac.clip_norm = (float)t->cfg.grad_clip;

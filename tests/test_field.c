@@ -1035,6 +1035,73 @@ ST_TEST(adam_two_steps_match_textbook_for_any_beta2) {
   }
 }
 
+/* st_adam_config.medium_lr_scale (train --medium_hold, session 23): the
+ * medium network's steps are lr x scale and the object MLPs' lr, checked
+ * against the textbook two steps in double; scale 0 holds the medium's
+ * weights and both moments bit for bit while its gradient is not 0 and its
+ * momentum from the first step would otherwise carry it on. */
+ST_TEST(adam_medium_lr_scale_scales_and_holds) {
+  const float scales[2] = {0.25f, 0.0f};
+  for (int si = 0; si < 2; si++) {
+    st_field_config c;
+    small_config(&c, 0);
+    st_field *f;
+    CHECK_OK(st_field_create(&f, &c));
+    const size_t n1 = st_field_param_count(f, 1), n3 = st_field_param_count(f, 3);
+    CHECK(n3 > 0);
+    float *p1 = params_copy(f, 1), *p3 = params_copy(f, 3);
+    double *g = malloc(sizeof(double) * 2 * (n1 + n3));
+    st_rng r;
+    st_rng_seed(&r, 23, (uint64_t)si);
+    for (size_t k = 0; k < 2 * (n1 + n3); k++) g[k] = 1e-3 * st_rng_normal(&r);
+    st_adam_config ac;
+    st_adam_config_default(&ac);
+    ac.lr = 1e-3f;
+    float *p3_one = NULL, *m3_one = NULL, *v3_one = NULL;
+    for (int t = 0; t < 2; t++) {
+      for (size_t k = 0; k < n1; k++) f->g[1][k] = (float)g[t * (n1 + n3) + k];
+      for (size_t k = 0; k < n3; k++) f->g[3][k] = (float)g[t * (n1 + n3) + n1 + k];
+      /* the held case: the first step free, the second held */
+      ac.medium_lr_scale = scales[si] == 0.0f && t == 0 ? 1.0f : scales[si];
+      CHECK_OK(st_field_adam_step(f, &ac));
+      if (t == 0) {
+        p3_one = params_copy(f, 3);
+        m3_one = malloc(sizeof(float) * n3), v3_one = malloc(sizeof(float) * n3);
+        memcpy(m3_one, f->m[3], sizeof(float) * n3);
+        memcpy(v3_one, f->v[3], sizeof(float) * n3);
+      }
+    }
+    const double b1 = ac.beta1, b2 = ac.beta2;
+    size_t bad1 = 0, bad3 = 0, moved3 = 0;
+    for (size_t k = 0; k < n1; k++) {
+      const double want = adam_textbook_two_steps(p1[k], (float)g[k], (float)g[n1 + n3 + k], b1, b2, 1e-3);
+      bad1 += !(fabs(st_field_params(f, 1)[k] - want) <= 1e-5 * 2e-3 + 2.4e-7 * fabs(want));
+    }
+    for (size_t k = 0; k < n3; k++) {
+      const float got = st_field_params(f, 3)[k];
+      if (scales[si] == 0.0f) {
+        bad3 += got != p3_one[k] || f->m[3][k] != m3_one[k] || f->v[3][k] != v3_one[k];
+        moved3 += p3_one[k] != p3[k];
+      } else {
+        const double lr = 1e-3 * scales[si];
+        const double want = adam_textbook_two_steps(p3[k], (float)g[n1 + k], (float)g[2 * n1 + n3 + k], b1, b2, lr);
+        bad3 += !(fabs(got - want) <= 1e-5 * 2 * lr + 2.4e-7 * fabs(want));
+        /* the step of the unscaled lr would be 4x as far */
+        moved3 += fabs(adam_textbook_two_steps(p3[k], (float)g[n1 + k], (float)g[2 * n1 + n3 + k], b1, b2, 1e-3) - want) >
+                  1e-5 * 2 * lr + 2.4e-7 * fabs(want);
+      }
+    }
+    CHECK_MSG(bad1 == 0, "medium scale %g: %zu of %zu object MLP parameters off the textbook update", scales[si], bad1, n1);
+    CHECK_MSG(bad3 == 0, "medium scale %g: %zu of %zu medium parameters off (scaled update, or not held)", scales[si],
+              bad3, n3);
+    CHECK_MSG(moved3 > n3 / 2, "medium scale %g: only %zu of %zu medium parameters tell the case apart", scales[si],
+              moved3, n3);
+    CHECK(st_field_grad_norm(f) == 0);
+    free(p1), free(p3), free(p3_one), free(m3_one), free(v3_one), free(g);
+    st_field_free(f);
+  }
+}
+
 /* The optimiser's scan path (levels with most rows touched) moves exactly
  * the touched rows, and its AVX-512 twin gives the scalar reference's bits:
  * two identical fields, one forced to the scalar level, three steps of

@@ -580,6 +580,116 @@ ST_TEST(train_adam_beta2_reaches_adam) {
   st_dataset_free(ds);
 }
 
+/* --medium_hold reaches the step: with the hold at 3/40 of a 40-iteration
+ * schedule the medium network steps on iterations 1-3 exactly as without it
+ * (same bits), then stays at its iteration-3 bits while the twin's medium and
+ * the held run's object field go on moving.  Outside [0, 1] the trainer
+ * refuses it. */
+ST_TEST(train_medium_hold_holds_the_medium_only) {
+  st_dataset *ds = NULL;
+  st_train_config cfg[2];
+  CHECK_OK(one_step_setup(&ds, &cfg[0]));
+  if (!ds) return;
+  CHECK(cfg[0].medium_hold == 0 && cfg[0].medium == ST_MEDIUM_6);
+  cfg[1] = cfg[0];
+  const double bad[3] = {-0.1, 1.5, NAN};
+  for (int i = 0; i < 3; i++) {
+    st_trainer *x = NULL;
+    cfg[1].medium_hold = bad[i];
+    CHECK(st_trainer_create(&x, ds, &cfg[1]) == ST_ERR_ARG && !x);
+  }
+  cfg[1].medium_hold = 2.5 / 40; /* progress 3/40 (iteration 4's step) is the first at or past it */
+  enum { STEPS = 5 };
+  st_trainer *t[2] = {NULL, NULL};
+  float *med[2][STEPS] = {{NULL}}, *obj[2][STEPS] = {{NULL}};
+  size_t n_med = 0, n_obj = 0;
+  for (int k = 0; k < 2; k++) {
+    CHECK_OK(st_trainer_create(&t[k], ds, &cfg[k]));
+    if (!t[k]) continue;
+    st_field *f = st_trainer_field(t[k]);
+    n_med = st_field_param_count(f, 3), n_obj = st_field_param_count(f, 1);
+    for (int s = 0; s < STEPS; s++) {
+      CHECK_OK(st_trainer_step(t[k], NULL));
+      med[k][s] = malloc(n_med * sizeof(float)), obj[k][s] = malloc(n_obj * sizeof(float));
+      memcpy(med[k][s], st_field_params(f, 3), n_med * sizeof(float));
+      memcpy(obj[k][s], st_field_params(f, 1), n_obj * sizeof(float));
+    }
+  }
+  if (t[0] && t[1]) {
+    for (int s = 0; s < STEPS; s++) {
+      const int held = s >= 3; /* steps 4, 5 */
+      CHECK_MSG(!memcmp(med[1][s], med[0][s], n_med * sizeof(float)) == !held,
+                "step %d: the held run's medium %s the free one's", s + 1, held ? "equals" : "differs from");
+      if (held) {
+        CHECK_MSG(!memcmp(med[1][s], med[1][2], n_med * sizeof(float)), "step %d: the held medium moved", s + 1);
+        CHECK_MSG(memcmp(med[0][s], med[0][s - 1], n_med * sizeof(float)), "step %d: the free medium did not move", s + 1);
+        CHECK_MSG(memcmp(obj[1][s], obj[1][s - 1], n_obj * sizeof(float)), "step %d: the held run's density MLP did not move",
+                  s + 1);
+      }
+    }
+  }
+  for (int k = 0; k < 2; k++) {
+    for (int s = 0; s < STEPS; s++) free(med[k][s]), free(obj[k][s]);
+    st_trainer_free(t[k]);
+  }
+  st_dataset_free(ds);
+}
+
+/* --prior_until reaches the backward: with it at 2.5/40 the first three
+ * steps are those of the priors on (same bits); the fourth, from a
+ * checkpoint of the third, is that of a run with both prior weights 0 and not
+ * that of the priors on.  Outside [0, 1] the trainer refuses it. */
+ST_TEST(train_prior_until_turns_both_priors_off) {
+  st_dataset *ds = NULL;
+  st_train_config on;
+  CHECK_OK(one_step_setup(&ds, &on));
+  if (!ds) return;
+  CHECK(on.prior_until == 0 && on.prior_weight > 0 && on.end_prior_weight > 0);
+  st_train_config until = on, off = on;
+  const double bad[3] = {-0.1, 1.5, NAN};
+  for (int i = 0; i < 3; i++) {
+    st_trainer *x = NULL;
+    until.prior_until = bad[i];
+    CHECK(st_trainer_create(&x, ds, &until) == ST_ERR_ARG && !x);
+  }
+  until.prior_until = 2.5 / 40;
+  off.prior_weight = off.end_prior_weight = 0;
+  const char *dir = st_test_tmpdir("prior_until");
+  char ck[4200];
+  snprintf(ck, sizeof ck, "%s/field.ckpt", dir);
+  st_trainer *a = NULL, *c = NULL, *e = NULL;
+  CHECK_OK(st_trainer_create(&a, ds, &until));
+  CHECK_OK(st_trainer_create(&c, ds, &on));
+  CHECK_OK(st_trainer_create(&e, ds, &off));
+  if (a && c && e) {
+    for (int s = 0; s < 3; s++) {
+      CHECK_OK(st_trainer_step(a, NULL));
+      CHECK_OK(st_trainer_step(c, NULL));
+    }
+    float *pa, *pc, *pe;
+    size_t na, nc, ne;
+    params_of(a, &pa, &na);
+    params_of(c, &pc, &nc);
+    CHECK_MSG(na == nc && !memcmp(pa, pc, na * sizeof(float)), "before prior_until the priors were not on");
+    free(pa), free(pc);
+    CHECK_OK(st_trainer_save(a, ck));
+    CHECK_OK(st_trainer_resume(e, ck));
+    CHECK_OK(st_trainer_step(a, NULL));
+    CHECK_OK(st_trainer_step(c, NULL));
+    CHECK_OK(st_trainer_step(e, NULL));
+    params_of(a, &pa, &na);
+    params_of(c, &pc, &nc);
+    params_of(e, &pe, &ne);
+    CHECK_MSG(na == ne && !memcmp(pa, pe, na * sizeof(float)), "past prior_until the step is not that of priors off");
+    CHECK_MSG(na == nc && memcmp(pa, pc, na * sizeof(float)), "past prior_until the step is that of the priors on");
+    free(pa), free(pc), free(pe);
+  }
+  st_trainer_free(a);
+  st_trainer_free(c);
+  st_trainer_free(e);
+  st_dataset_free(ds);
+}
+
 /* The occupancy grid's auto resolution: 128 in water (and for auto, which
  * starts in water), 64 in air, an explicit value as given. */
 ST_TEST(train_occupancy_resolution_auto) {
