@@ -813,9 +813,10 @@ int st_trainer_step(st_trainer *t, st_train_stats *st) {
   st_render_prior rp = {t->cfg.prior_weight, t->cfg.end_prior_weight, t->cfg.prior_per_ray};
   /* The transmittance priors make the surfaces early; once they stand, the
    * mixture's pull towards T = 1 on every sample past T = 0.41 is what erodes
-   * low-contrast ones (far seabed, nearly the water's colour: the images'
-   * pull on them is ~10x weaker than the end prior's), docs/training.md,
-   * session 23. */
+   * low-contrast ones (far seabed, nearly the water's colour, whose images
+   * pull on their transmittance far less than the end prior does): with it
+   * off from half-way, reef-b-eq7's 8000-iteration runs held on every seed
+   * and gained on all (docs/training.md, session 23). */
   if (t->cfg.prior_until > 0 && progress >= t->cfg.prior_until) rp.sample_weight = rp.end_weight = 0;
   if ((rc = st_render_backward_ex(&in, t->d_pred, &rp, &gr, &prior))) return rc;
   if (has_med && t->cfg.water_weight > 0) {
@@ -836,14 +837,14 @@ int st_trainer_step(st_trainer *t, st_train_stats *st) {
     prior += dl;
   }
   if (ns && (rc = st_field_backward(t->field, t->ws, ns, t->d_sigma, t->d_r, t->d_g, t->d_b))) return rc;
-  /* The held medium: its 9 numbers are fitted on every pixel long before the
-   * field is.  Left free, Adam moves them ~lr a step however small their
+  /* The held medium: the water is fitted on every pixel long before the
+   * field is.  Left free, Adam moves it ~lr a step however small its
    * gradient, and in water where distant seabed and open water look alike
-   * that walk and the surfaces' opacity feed each other: reef-b-eq7's long
-   * runs gave way when the medium moved ~10% in 40 steps (B_inf blue -5%,
-   * beta_B green +7%) and the rays' opacity fell from 1.00 to 0.59 within
-   * 200; resumed with the medium held, the same state trained on with every
-   * ray opaque (docs/training.md, session 23). */
+   * that walk can tip surfaces over: reef-b-eq7's 20000-iteration run gave
+   * way when its medium moved ~10% in 40 steps (B_inf blue -5%, beta_B green
+   * +7%).  Held, the same state trained 1350 iterations further before it
+   * collapsed all the same: a trigger, not the cause (docs/training.md,
+   * session 23; prior_until is what held). */
   const int med_hold = t->cfg.medium_hold > 0 && progress >= t->cfg.medium_hold;
   /* a held medium (--medium_path, medium_hold) takes no gradient: a fixed one's head is re-set below anyway */
   if (has_med && !t->cfg.medium_fixed && !med_hold && (rc = st_medium_backward(t->field, t->ws, nr, t->d_med)))

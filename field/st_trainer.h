@@ -70,9 +70,11 @@ typedef struct {
                                gradients ~1000 steps, so the late, vanishing ones take smaller steps: it held the
                                8000-iteration runs that collapse with 0.99, not the 20000-iteration schedule, and costs
                                0.3-0.4 dB at 4000 (docs/training.md, session 22) */
-  double prior_until;       /* 0 (off): from this fraction of the schedule on, both transmittance priors are off */
-  double medium_hold;       /* 0 (off): from this fraction of the schedule on (run progress, as the lr decay) the
-                               medium network takes no step; the object field trains on (docs/training.md, session 23) */
+  double prior_until;       /* 0 (off): from this fraction of the schedule on (run progress, as the lr decay) both
+                               transmittance priors are off; 0.5 held reef-b-eq7's long runs and gained on every
+                               measure (docs/training.md, session 23) */
+  double medium_hold;       /* 0 (off): from this fraction of the schedule on the medium network takes no step; the
+                               object field trains on.  Delays the long-run collapse only (session 23) */
   int occ_resolution;       /* 0: auto (st_train_occ_resolution: 64 with medium none, else 128) */
   int occ_update_every;     /* 0: auto (st_train_occ_update_every: 4 at 64^3 or coarser, else 16) */
   int64_t occ_clamp_until;  /* -1 (never): iteration from which the occupancy threshold is absolute (st_occ_set_mean_clamp) */
