@@ -94,6 +94,7 @@ void st_train_config_default(st_train_config *c) {
   c->adam_beta2 = 0.99;
   c->medium_hold = 0;
   c->prior_until = 0;
+  c->sample_prior_until = 0;
   c->occ_resolution = 0; /* auto: st_train_occ_resolution */
   c->occ_update_every = 0; /* auto: st_train_occ_update_every */
   c->occ_warmup = 4;
@@ -529,6 +530,8 @@ int st_trainer_create(st_trainer **out, const st_dataset *ds, const st_train_con
     return st_error_set(ST_ERR_ARG, "trainer: medium_hold %g outside [0, 1]", cfg->medium_hold);
   if (!(cfg->prior_until >= 0 && cfg->prior_until <= 1))
     return st_error_set(ST_ERR_ARG, "trainer: prior_until %g outside [0, 1]", cfg->prior_until);
+  if (!(cfg->sample_prior_until >= 0 && cfg->sample_prior_until <= 1))
+    return st_error_set(ST_ERR_ARG, "trainer: sample_prior_until %g outside [0, 1]", cfg->sample_prior_until);
   st_trainer *t = calloc(1, sizeof *t);
   if (!t) return st_error_set(ST_ERR_NOMEM, "trainer: out of memory");
   t->ds = ds;
@@ -818,6 +821,10 @@ int st_trainer_step(st_trainer *t, st_train_stats *st) {
    * off from half-way, reef-b-eq7's 8000-iteration runs held on every seed
    * and gained on all (docs/training.md, session 23). */
   if (t->cfg.prior_until > 0 && progress >= t->cfg.prior_until) rp.sample_weight = rp.end_weight = 0;
+  /* The replays from 6400 (session 23) had the per-sample prior as the
+   * eroder (it off: mean opacity 0.985, the end prior off: 0.700); the end
+   * prior alone may still keep sunlit open water clear of walls. */
+  if (t->cfg.sample_prior_until > 0 && progress >= t->cfg.sample_prior_until) rp.sample_weight = 0;
   if ((rc = st_render_backward_ex(&in, t->d_pred, &rp, &gr, &prior))) return rc;
   if (has_med && t->cfg.water_weight > 0) {
     double wl = 0;

@@ -16,6 +16,7 @@
 
 #include <math.h>
 #include <omp.h>
+#include <stddef.h>
 #include <stdlib.h>
 #include <string.h>
 
@@ -635,59 +636,79 @@ ST_TEST(train_medium_hold_holds_the_medium_only) {
   st_dataset_free(ds);
 }
 
-/* --prior_until reaches the backward: with it at 2.5/40 the first three
+/* A prior cut-off reaches the backward: with it at 2.5/40 the first three
  * steps are those of the priors on (same bits); the fourth, from a
- * checkpoint of the third, is that of a run with both prior weights 0 and not
- * that of the priors on.  Outside [0, 1] the trainer refuses it. */
-ST_TEST(train_prior_until_turns_both_priors_off) {
+ * checkpoint of the third, is that of a run with the cut prior weights 0
+ * (`off`) and neither that of the priors on nor that of `other` (the wrong
+ * prior cut).  Outside [0, 1] the trainer refuses it. */
+static void check_prior_cut(const char *name, size_t until_offset, int cut_end) {
   st_dataset *ds = NULL;
   st_train_config on;
   CHECK_OK(one_step_setup(&ds, &on));
   if (!ds) return;
-  CHECK(on.prior_until == 0 && on.prior_weight > 0 && on.end_prior_weight > 0);
-  st_train_config until = on, off = on;
+  CHECK(on.prior_until == 0 && on.sample_prior_until == 0 && on.prior_weight > 0 && on.end_prior_weight > 0);
+  st_train_config until = on, off = on, other = on;
+  double *cut = (double *)((char *)&until + until_offset);
   const double bad[3] = {-0.1, 1.5, NAN};
   for (int i = 0; i < 3; i++) {
     st_trainer *x = NULL;
-    until.prior_until = bad[i];
+    *cut = bad[i];
     CHECK(st_trainer_create(&x, ds, &until) == ST_ERR_ARG && !x);
   }
-  until.prior_until = 2.5 / 40;
-  off.prior_weight = off.end_prior_weight = 0;
-  const char *dir = st_test_tmpdir("prior_until");
+  *cut = 2.5 / 40;
+  /* both off, or the per-sample prior alone: `other` is the one not asked for */
+  off.prior_weight = 0;
+  if (cut_end) off.end_prior_weight = 0, other.prior_weight = 0;
+  else other.prior_weight = other.end_prior_weight = 0;
+  const char *dir = st_test_tmpdir(name);
   char ck[4200];
   snprintf(ck, sizeof ck, "%s/field.ckpt", dir);
-  st_trainer *a = NULL, *c = NULL, *e = NULL;
+  st_trainer *a = NULL, *c = NULL, *e = NULL, *o = NULL;
   CHECK_OK(st_trainer_create(&a, ds, &until));
   CHECK_OK(st_trainer_create(&c, ds, &on));
   CHECK_OK(st_trainer_create(&e, ds, &off));
-  if (a && c && e) {
+  CHECK_OK(st_trainer_create(&o, ds, &other));
+  if (a && c && e && o) {
     for (int s = 0; s < 3; s++) {
       CHECK_OK(st_trainer_step(a, NULL));
       CHECK_OK(st_trainer_step(c, NULL));
     }
-    float *pa, *pc, *pe;
-    size_t na, nc, ne;
+    float *pa, *pc, *pe, *po;
+    size_t na, nc, ne, no;
     params_of(a, &pa, &na);
     params_of(c, &pc, &nc);
-    CHECK_MSG(na == nc && !memcmp(pa, pc, na * sizeof(float)), "before prior_until the priors were not on");
+    CHECK_MSG(na == nc && !memcmp(pa, pc, na * sizeof(float)), "%s: before the cut the priors were not on", name);
     free(pa), free(pc);
     CHECK_OK(st_trainer_save(a, ck));
     CHECK_OK(st_trainer_resume(e, ck));
+    CHECK_OK(st_trainer_resume(o, ck));
     CHECK_OK(st_trainer_step(a, NULL));
     CHECK_OK(st_trainer_step(c, NULL));
     CHECK_OK(st_trainer_step(e, NULL));
+    CHECK_OK(st_trainer_step(o, NULL));
     params_of(a, &pa, &na);
     params_of(c, &pc, &nc);
     params_of(e, &pe, &ne);
-    CHECK_MSG(na == ne && !memcmp(pa, pe, na * sizeof(float)), "past prior_until the step is not that of priors off");
-    CHECK_MSG(na == nc && memcmp(pa, pc, na * sizeof(float)), "past prior_until the step is that of the priors on");
-    free(pa), free(pc), free(pe);
+    params_of(o, &po, &no);
+    CHECK_MSG(na == ne && !memcmp(pa, pe, na * sizeof(float)), "%s: past the cut the step is not that of its priors off", name);
+    CHECK_MSG(na == nc && memcmp(pa, pc, na * sizeof(float)), "%s: past the cut the step is that of the priors on", name);
+    CHECK_MSG(na == no && memcmp(pa, po, na * sizeof(float)), "%s: past the cut the wrong priors are off", name);
+    free(pa), free(pc), free(pe), free(po);
   }
   st_trainer_free(a);
   st_trainer_free(c);
   st_trainer_free(e);
+  st_trainer_free(o);
   st_dataset_free(ds);
+}
+
+ST_TEST(train_prior_until_turns_both_priors_off) {
+  check_prior_cut("prior_until", offsetof(st_train_config, prior_until), 1);
+}
+
+/* --sample_prior_until: the per-sample prior off, the end prior kept */
+ST_TEST(train_sample_prior_until_keeps_the_end_prior) {
+  check_prior_cut("sample_prior_until", offsetof(st_train_config, sample_prior_until), 0);
 }
 
 /* The occupancy grid's auto resolution: 128 in water (and for auto, which
