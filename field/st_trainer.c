@@ -822,8 +822,10 @@ int st_trainer_step(st_trainer *t, st_train_stats *st) {
    * and gained on all (docs/training.md, session 23). */
   if (t->cfg.prior_until > 0 && progress >= t->cfg.prior_until) rp.sample_weight = rp.end_weight = 0;
   /* The replays from 6400 (session 23) had the per-sample prior as the
-   * eroder (it off: mean opacity 0.985, the end prior off: 0.700); the end
-   * prior alone may still keep sunlit open water clear of walls. */
+   * eroder (it off: mean opacity 0.985, the end prior off: 0.700).  Whole
+   * runs with only it cut (session 24) showed it is also what keeps the water
+   * clear: the end prior alone let walls into reef-b-cycles' sunlit water and
+   * one in front of a reef-b-eq7 test camera. */
   if (t->cfg.sample_prior_until > 0 && progress >= t->cfg.sample_prior_until) rp.sample_weight = 0;
   if ((rc = st_render_backward_ex(&in, t->d_pred, &rp, &gr, &prior))) return rc;
   if (has_med && t->cfg.water_weight > 0) {

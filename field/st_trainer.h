@@ -73,8 +73,9 @@ typedef struct {
   double prior_until;       /* 0 (off): from this fraction of the schedule on (run progress, as the lr decay) both
                                transmittance priors are off; 0.5 held reef-b-eq7's long runs and gained on every
                                measure (docs/training.md, session 23) */
-  double sample_prior_until; /* 0 (off): as prior_until for the per-sample prior only; the end prior stays.  In the
-                               replays of session 23 the per-sample prior was the one eroding the far seabed */
+  double sample_prior_until; /* 0 (off): as prior_until for the per-sample prior only; the end prior stays.  Worse
+                               than prior_until: the end prior alone keeps neither the sunlit open water nor the
+                               water by the cameras clear of walls (docs/training.md, session 24) */
   double medium_hold;       /* 0 (off): from this fraction of the schedule on the medium network takes no step; the
                                object field trains on.  Delays the long-run collapse only (session 23) */
   int occ_resolution;       /* 0: auto (st_train_occ_resolution: 64 with medium none, else 128) */
