@@ -71,8 +71,9 @@ typedef struct {
                                8000-iteration runs that collapse with 0.99, not the 20000-iteration schedule, and costs
                                0.3-0.4 dB at 4000 (docs/training.md, session 22) */
   double prior_until;       /* 0 (off): from this fraction of the schedule on (run progress, as the lr decay) both
-                               transmittance priors are off; 0.5 held reef-b-eq7's long runs and gained on every
-                               measure (docs/training.md, session 23) */
+                               transmittance priors are off; 0.5 held reef-b-eq7's 8000-iteration runs, 0.25 its 20000
+                               (the cut must come before its collapse at ~6000 iterations; 0.5 of 20000 did
+                               not), both gaining on every measure (docs/training.md, sessions 23-24) */
   double sample_prior_until; /* 0 (off): as prior_until for the per-sample prior only; the end prior stays.  Worse
                                than prior_until: the end prior alone keeps neither the sunlit open water nor the
                                water by the cameras clear of walls (docs/training.md, session 24) */
