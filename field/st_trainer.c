@@ -526,12 +526,15 @@ int st_trainer_create(st_trainer **out, const st_dataset *ds, const st_train_con
     return st_error_set(ST_ERR_ARG, "trainer: learning rates must be positive");
   if (!(cfg->adam_beta2 > 0 && cfg->adam_beta2 < 1))
     return st_error_set(ST_ERR_ARG, "trainer: adam_beta2 %g outside (0, 1)", cfg->adam_beta2);
-  if (!(cfg->medium_hold >= 0 && cfg->medium_hold <= 1))
-    return st_error_set(ST_ERR_ARG, "trainer: medium_hold %g outside [0, 1]", cfg->medium_hold);
-  if (!(cfg->prior_until >= 0 && cfg->prior_until <= 1))
-    return st_error_set(ST_ERR_ARG, "trainer: prior_until %g outside [0, 1]", cfg->prior_until);
-  if (!(cfg->sample_prior_until >= 0 && cfg->sample_prior_until <= 1))
-    return st_error_set(ST_ERR_ARG, "trainer: sample_prior_until %g outside [0, 1]", cfg->sample_prior_until);
+  const struct {
+    const char *name;
+    double at;
+  } cuts[] = {{"medium_hold", cfg->medium_hold},
+              {"prior_until", cfg->prior_until},
+              {"sample_prior_until", cfg->sample_prior_until}};
+  for (size_t i = 0; i < sizeof cuts / sizeof cuts[0]; i++)
+    if (!(cuts[i].at >= 0 && cuts[i].at <= 1))
+      return st_error_set(ST_ERR_ARG, "trainer: %s %g outside [0, 1]", cuts[i].name, cuts[i].at);
   st_trainer *t = calloc(1, sizeof *t);
   if (!t) return st_error_set(ST_ERR_NOMEM, "trainer: out of memory");
   t->ds = ds;
@@ -680,6 +683,10 @@ static double run_progress(const st_trainer *t) {
   return p;
 }
 
+/* The schedule cuts (medium_hold, prior_until, sample_prior_until): 0 is off,
+ * otherwise the cut holds from that fraction of the run on. */
+static int past_cut(double at, double progress) { return at > 0 && progress >= at; }
+
 int st_trainer_step(st_trainer *t, st_train_stats *st) {
   const size_t B = (size_t)t->cfg.batch_rays;
   int rc;
@@ -820,13 +827,13 @@ int st_trainer_step(st_trainer *t, st_train_stats *st) {
    * pull on their transmittance far less than the end prior does): with it
    * off from half-way, reef-b-eq7's 8000-iteration runs held on every seed
    * and gained on all (docs/training.md, session 23). */
-  if (t->cfg.prior_until > 0 && progress >= t->cfg.prior_until) rp.sample_weight = rp.end_weight = 0;
+  if (past_cut(t->cfg.prior_until, progress)) rp.sample_weight = rp.end_weight = 0;
   /* The replays from 6400 (session 23) had the per-sample prior as the
    * eroder (it off: mean opacity 0.985, the end prior off: 0.700).  Whole
    * runs with only it cut (session 24) showed it is also what keeps the water
    * clear: the end prior alone let walls into reef-b-cycles' sunlit water and
    * one in front of a reef-b-eq7 test camera. */
-  if (t->cfg.sample_prior_until > 0 && progress >= t->cfg.sample_prior_until) rp.sample_weight = 0;
+  if (past_cut(t->cfg.sample_prior_until, progress)) rp.sample_weight = 0;
   if ((rc = st_render_backward_ex(&in, t->d_pred, &rp, &gr, &prior))) return rc;
   if (has_med && t->cfg.water_weight > 0) {
     double wl = 0;
@@ -854,7 +861,7 @@ int st_trainer_step(st_trainer *t, st_train_stats *st) {
    * +7%).  Held, the same state trained 1350 iterations further before it
    * collapsed all the same: a trigger, not the cause (docs/training.md,
    * session 23; prior_until is what held). */
-  const int med_hold = t->cfg.medium_hold > 0 && progress >= t->cfg.medium_hold;
+  const int med_hold = past_cut(t->cfg.medium_hold, progress);
   /* a held medium (--medium_path, medium_hold) takes no gradient: a fixed one's head is re-set below anyway */
   if (has_med && !t->cfg.medium_fixed && !med_hold && (rc = st_medium_backward(t->field, t->ws, nr, t->d_med)))
     return rc;
