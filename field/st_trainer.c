@@ -832,13 +832,14 @@ int st_trainer_step(st_trainer *t, st_train_stats *st) {
    * off from half-way, reef-b-eq7's 8000-iteration runs held on every seed
    * and gained on all (docs/training.md, session 23). */
   if (past_cut(t->cfg.prior_until, progress)) {
-    rp.end_weight = 0;
-    /* ...but the same pull is what clears walls from reef-b-cycles' sunlit
-     * water (both off there: open water invalid 0.153 -> 0.057 at 2700
-     * iterations, 0.314 -> 0.073 at 8000, session 25).  The rays still open
-     * keep it; the formed surfaces, whose T_n is low, lose it. */
+    /* ...but the priors are also what keeps walls out of reef-b-cycles'
+     * sunlit water (both off there: open water invalid 0.153 -> 0.057 at
+     * 2700 iterations, 0.314 -> 0.073 at 8000; the per-sample prior alone on
+     * the open rays: 0.057 too, session 25).  With the gate the end prior
+     * stays on every ray and the per-sample one on the rays still open; the
+     * formed surfaces, whose T_n is low, lose only the per-sample pull. */
     if (t->cfg.prior_open_above > 0) rp.open_above = t->cfg.prior_open_above;
-    else rp.sample_weight = 0;
+    else rp.sample_weight = rp.end_weight = 0;
   }
   /* The replays from 6400 (session 23) had the per-sample prior as the
    * eroder (it off: mean opacity 0.985, the end prior off: 0.700).  Whole

@@ -717,18 +717,18 @@ ST_TEST(train_sample_prior_until_keeps_the_end_prior) {
   check_prior_cut("sample_prior_until", offsetof(st_train_config, sample_prior_until), 0);
 }
 
-/* --prior_open_above past --prior_until's cut: the end prior off, the
- * per-sample one kept on the rays still open.  A gate of 1 keeps it on no
- * ray (the step of both priors off); one below every ray's T_n keeps it on
- * all (the per-sample prior alone).  Without prior_until, or outside [0, 1],
- * the trainer refuses it. */
+/* --prior_open_above past --prior_until's cut: the end prior kept, the
+ * per-sample one on the rays still open.  A gate of 1 keeps it on no ray
+ * (the step of the end prior alone); one below every ray's T_n keeps it on
+ * all, so the run is that of the priors on, bit for bit.  Without
+ * prior_until, or outside [0, 1], the trainer refuses it. */
 ST_TEST(train_prior_open_above_keeps_the_open_rays_prior) {
   st_dataset *ds = NULL;
   st_train_config on;
   CHECK_OK(one_step_setup(&ds, &on));
   if (!ds) return;
   CHECK(on.prior_open_above == 0);
-  st_train_config until = on, both_off = on, sample_only = on;
+  st_train_config until = on, end_only = on, both_off = on;
   const double bad[3] = {-0.1, 1.5, NAN};
   for (int i = 0; i < 4; i++) {
     st_trainer *x = NULL;
@@ -737,12 +737,28 @@ ST_TEST(train_prior_open_above_keeps_the_open_rays_prior) {
     CHECK(st_trainer_create(&x, ds, &until) == ST_ERR_ARG && !x);
   }
   until.prior_until = 2.5 / 40;
+  end_only.prior_weight = 0;
   both_off.prior_weight = both_off.end_prior_weight = 0;
-  sample_only.end_prior_weight = 0;
   until.prior_open_above = 1;
-  check_cut_step("prior_open_above_1", ds, &on, &until, &both_off, &sample_only);
+  check_cut_step("prior_open_above_1", ds, &on, &until, &end_only, &both_off);
   until.prior_open_above = 1e-300;
-  check_cut_step("prior_open_above_tiny", ds, &on, &until, &sample_only, &both_off);
+  st_trainer *a = NULL, *c = NULL;
+  CHECK_OK(st_trainer_create(&a, ds, &until));
+  CHECK_OK(st_trainer_create(&c, ds, &on));
+  if (a && c) {
+    for (int s = 0; s < 5; s++) {
+      CHECK_OK(st_trainer_step(a, NULL));
+      CHECK_OK(st_trainer_step(c, NULL));
+    }
+    float *pa, *pc;
+    size_t na, nc;
+    params_of(a, &pa, &na);
+    params_of(c, &pc, &nc);
+    CHECK_MSG(na == nc && !memcmp(pa, pc, na * sizeof(float)), "a gate below every ray is not the priors on");
+    free(pa), free(pc);
+  }
+  st_trainer_free(a);
+  st_trainer_free(c);
   st_dataset_free(ds);
 }
 

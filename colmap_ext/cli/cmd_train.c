@@ -211,7 +211,7 @@ int st_cmd_train(int argc, char **argv) {
        "from this fraction of the schedule on, both transmittance priors are off (0 = never)", 0},
       {"prior_open_above", ST_OPT_DOUBLE, &prior_open_above, 0,
        "with --prior_until: past its cut the per-sample prior stays on the rays whose final object transmittance is "
-       "above this (still open water), the end prior off (0 = off: both priors off on every ray)", 0},
+       "above this (still open water), the end prior on every ray (0 = off: both priors off on every ray)", 0},
       {"sample_prior_until", ST_OPT_DOUBLE, &sample_prior_until, 0,
        "from this fraction of the schedule on, the per-sample transmittance prior is off, the end prior kept (0 = never)", 0},
       {"medium_hold", ST_OPT_DOUBLE, &medium_hold, 0,
