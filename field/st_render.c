@@ -513,21 +513,16 @@ typedef struct {
   const ggrad *gr;
   int per_ray;      /* per-ray prior: each ray's samples weigh ray_scale / their count */
   double ray_scale;
-  double open_above; /* > 0: the per-sample prior only on rays with T_n above it */
 } backward_ctx;
 
 static double backward_ray_fn(const gin *in, size_t r, double *scratch, const void *ctx) {
   const backward_ctx *c = ctx;
   double ps = 0.0, pscale = c->pscale;
-  int64_t s0 = in->ray_start[r], n = in->ray_start[r + 1] - s0;
-  if (c->per_ray) pscale = n > 0 ? c->ray_scale / (double)n : 0.0;
-  int prior_on = c->prior_on;
-  if (prior_on && c->open_above > 0.0) {
-    double S = 0.0;
-    for (int64_t k = s0; k < s0 + n; k++) S += tau_of(ld(in->sigma, k, in->dbl), ld(in->t1, k, in->dbl) - ld(in->t0, k, in->dbl));
-    if (!(exp(-S) > c->open_above)) prior_on = 0, pscale = 0.0;
+  if (c->per_ray) {
+    int64_t n = in->ray_start[r + 1] - in->ray_start[r];
+    pscale = n > 0 ? c->ray_scale / (double)n : 0.0;
   }
-  backward_ray(in, c->d_rgb_d, c->d_rgb_f, pscale, prior_on, c->escale, c->gr, scratch, r, &ps);
+  backward_ray(in, c->d_rgb_d, c->d_rgb_f, pscale, c->prior_on, c->escale, c->gr, scratch, r, &ps);
   return ps;
 }
 
@@ -536,16 +531,12 @@ static int backward_gen(const gin *in, const double *d_rgb_d, const float *d_rgb
   if (prior_loss) *prior_loss = 0.0;
   double prior_weight = prior ? prior->sample_weight : 0.0, end_weight = prior ? prior->end_weight : 0.0;
   if (isnan(prior_weight) || isnan(end_weight)) return st_error_set(ST_ERR_ARG, "%s: a prior weight is NaN", fn);
-  double open_above = prior ? prior->open_above : 0.0;
-  if (!(open_above >= 0.0 && open_above <= 1.0))
-    return st_error_set(ST_ERR_ARG, "%s: open_above %g outside [0, 1]", fn, open_above);
   int rc = validate_all(in, fn);
   if (rc) return rc;
   size_t nr = in->nrays;
   if (nr == 0) return ST_OK;
   int64_t ntot = in->ray_start[nr] - in->ray_start[0];
-  backward_ctx c = {d_rgb_d, d_rgb_f, 0.0, end_weight / (double)nr, prior_weight != 0.0 && ntot > 0, gr, 0, 0.0,
-                    open_above};
+  backward_ctx c = {d_rgb_d, d_rgb_f, 0.0, end_weight / (double)nr, prior_weight != 0.0 && ntot > 0, gr, 0, 0.0};
   c.pscale = c.prior_on ? prior_weight / (double)ntot : 0.0;
   c.per_ray = c.prior_on && prior && prior->per_ray;
   if (c.per_ray) c.ray_scale = prior_weight / (double)nr;
@@ -575,7 +566,7 @@ int st_render_backward_ex(const st_render_input *in, const float *d_rgb, const s
 
 int st_render_backward(const st_render_input *in, const float *d_rgb, float prior_weight, st_render_grads *grads,
                        double *prior_loss) {
-  st_render_prior p = {(double)prior_weight, 0.0, 0, 0.0};
+  st_render_prior p = {(double)prior_weight, 0.0, 0};
   return st_render_backward_ex(in, d_rgb, &p, grads, prior_loss);
 }
 
@@ -589,7 +580,7 @@ int st_render_backward_ex_d(const st_render_input_d *in, const double *d_rgb, co
 
 int st_render_backward_d(const st_render_input_d *in, const double *d_rgb, double prior_weight, st_render_grads_d *grads,
                          double *prior_loss) {
-  st_render_prior p = {prior_weight, 0.0, 0, 0.0};
+  st_render_prior p = {prior_weight, 0.0, 0};
   return st_render_backward_ex_d(in, d_rgb, &p, grads, prior_loss);
 }
 

@@ -114,12 +114,6 @@ typedef struct {
    * takes many more samples, and under 0 its share of the prior grows with
    * them (docs/training.md, session 19). */
   int per_ray;
-  /* 0: every ray.  Otherwise the per-sample prior only on the rays whose
-   * final object transmittance T_n (taken as a constant, no gradient through
-   * the choice) is above open_above: the rays still open enough for the
-   * mixture's pull towards T = 1 (past T = 0.41) to clear them, not the
-   * formed surfaces it would erode (st_train_config.prior_open_above). */
-  double open_above;
 } st_render_prior;
 int st_render_backward_ex(const st_render_input *in, const float *d_rgb, const st_render_prior *prior,
                           st_render_grads *grads, double *prior_loss);

@@ -95,7 +95,6 @@ void st_train_config_default(st_train_config *c) {
   c->medium_hold = 0;
   c->prior_until = 0;
   c->sample_prior_until = 0;
-  c->prior_open_above = 0;
   c->occ_resolution = 0; /* auto: st_train_occ_resolution */
   c->occ_update_every = 0; /* auto: st_train_occ_update_every */
   c->occ_warmup = 4;
@@ -532,13 +531,10 @@ int st_trainer_create(st_trainer **out, const st_dataset *ds, const st_train_con
     double at;
   } cuts[] = {{"medium_hold", cfg->medium_hold},
               {"prior_until", cfg->prior_until},
-              {"sample_prior_until", cfg->sample_prior_until},
-              {"prior_open_above", cfg->prior_open_above}};
+              {"sample_prior_until", cfg->sample_prior_until}};
   for (size_t i = 0; i < sizeof cuts / sizeof cuts[0]; i++)
     if (!(cuts[i].at >= 0 && cuts[i].at <= 1))
       return st_error_set(ST_ERR_ARG, "trainer: %s %g outside [0, 1]", cuts[i].name, cuts[i].at);
-  if (cfg->prior_open_above > 0 && !(cfg->prior_until > 0))
-    return st_error_set(ST_ERR_ARG, "trainer: prior_open_above acts from prior_until's cut on; prior_until is off");
   st_trainer *t = calloc(1, sizeof *t);
   if (!t) return st_error_set(ST_ERR_NOMEM, "trainer: out of memory");
   t->ds = ds;
@@ -824,23 +820,14 @@ int st_trainer_step(st_trainer *t, st_train_stats *st) {
    * --max_time_s still ends at lr_final instead of mid-schedule. */
   double progress = run_progress(t);
   double prior = 0;
-  st_render_prior rp = {t->cfg.prior_weight, t->cfg.end_prior_weight, t->cfg.prior_per_ray, 0.0};
+  st_render_prior rp = {t->cfg.prior_weight, t->cfg.end_prior_weight, t->cfg.prior_per_ray};
   /* The transmittance priors make the surfaces early; once they stand, the
    * mixture's pull towards T = 1 on every sample past T = 0.41 is what erodes
    * low-contrast ones (far seabed, nearly the water's colour, whose images
    * pull on their transmittance far less than the end prior does): with it
    * off from half-way, reef-b-eq7's 8000-iteration runs held on every seed
    * and gained on all (docs/training.md, session 23). */
-  if (past_cut(t->cfg.prior_until, progress)) {
-    /* ...but the priors are also what keeps walls out of reef-b-cycles'
-     * sunlit water (both off there: open water invalid 0.153 -> 0.057 at
-     * 2700 iterations, 0.314 -> 0.073 at 8000; the per-sample prior alone on
-     * the open rays: 0.057 too, session 25).  With the gate the end prior
-     * stays on every ray and the per-sample one on the rays still open; the
-     * formed surfaces, whose T_n is low, lose only the per-sample pull. */
-    if (t->cfg.prior_open_above > 0) rp.open_above = t->cfg.prior_open_above;
-    else rp.sample_weight = rp.end_weight = 0;
-  }
+  if (past_cut(t->cfg.prior_until, progress)) rp.sample_weight = rp.end_weight = 0;
   /* The replays from 6400 (session 23) had the per-sample prior as the
    * eroder (it off: mean opacity 0.985, the end prior off: 0.700).  Whole
    * runs with only it cut (session 24) showed it is also what keeps the water

@@ -74,10 +74,6 @@ typedef struct {
                                transmittance priors are off; 0.5 held reef-b-eq7's 8000-iteration runs, 0.25 its 20000
                                (the cut must come before its collapse at ~6000 iterations; 0.5 of 20000 did
                                not), both gaining on every measure (docs/training.md, sessions 23-24) */
-  double prior_open_above;  /* 0 (off): past prior_until's cut the per-sample prior stays on the rays whose final
-                               object transmittance is above this (those still open: the water it keeps clear),
-                               off on the rest (the formed surfaces it erodes); the end prior stays on.  Needs
-                               prior_until (docs/training.md, session 25) */
   double sample_prior_until; /* 0 (off): as prior_until for the per-sample prior only; the end prior stays.  Worse
                                than prior_until: the end prior alone keeps neither the sunlit open water nor the
                                water by the cameras clear of walls (docs/training.md, session 24) */

@@ -144,7 +144,6 @@ static int render_d(const batch *b, outs *o) {
  * mean of the per-sample one (st_render_prior) */
 static double g_end_weight = 0.0;
 static int g_per_ray = 0;
-static double g_open_above = 0.0; /* st_render_prior.open_above in loss_d and gradcheck */
 /* L = sum d_rgb . rgb + w mean P(T_i) + g_end_weight mean_rays P(T_n), from
  * the production forward (and the production prior value). */
 
@@ -157,7 +156,7 @@ static double loss_d(const batch *b, const double *drgb, double w) {
     st_render_input_d in = as_input(b);
     st_render_grads_d g = {0};
     double pl = NAN;
-    st_render_prior pr = {w, g_end_weight, g_per_ray, g_open_above};
+    st_render_prior pr = {w, g_end_weight, g_per_ray};
     if (st_render_backward_ex_d(&in, drgb, &pr, &g, &pl)) return NAN;
     L += pl;
   }
@@ -213,7 +212,7 @@ static double gradcheck(batch *b, st_rng *rng, double w, const char *label) {
   st_render_input_d in = as_input(b);
   st_render_grads_d g = {gs, gc[0], gc[1], gc[2], b->has_med ? gm : NULL};
   double pl;
-  st_render_prior pr = {w, g_end_weight, g_per_ray, g_open_above};
+  st_render_prior pr = {w, g_end_weight, g_per_ray};
   CHECK_OK(st_render_backward_ex_d(&in, drgb, &pr, &g, &pl));
   /* scale for the absolute tolerance: the size of the loss terms */
   double scale = 1e-9;
@@ -568,7 +567,7 @@ ST_TEST(prior_loss_is_a_weighted_mean_over_samples_or_rays) {
     for (int64_t k = b->rs[r]; k < b->rs[r + 1]; k++) S += b->sigma[k] * (b->t1[k] - b->t0[k]);
     esum += st_prior_value(exp(-S), NULL);
   }
-  st_render_prior pr = {0.25, 0.5, 0, 0.0};
+  st_render_prior pr = {0.25, 0.5, 0};
   CHECK_OK(st_render_backward_ex_d(&in, NULL, &pr, &gr, &pl));
   CHECK_CLOSE(pl, 0.25 * sum / (double)b->rs[b->nrays] + 0.5 * esum / (double)b->nrays, 1e-13, 0);
   /* per ray: the mean of each ray's samples, then over the rays (rays of
@@ -587,91 +586,10 @@ ST_TEST(prior_loss_is_a_weighted_mean_over_samples_or_rays) {
     differ |= n != b->rs[1] - b->rs[0];
   }
   CHECK(differ);
-  st_render_prior pq = {0.25, 0.5, 1, 0.0};
+  st_render_prior pq = {0.25, 0.5, 1};
   CHECK_OK(st_render_backward_ex_d(&in, NULL, &pq, &gr, &pl));
   CHECK_CLOSE(pl, 0.25 * rsum / (double)b->nrays + 0.5 * esum / (double)b->nrays, 1e-13, 0);
   CHECK(fabs(rsum / (double)b->nrays - sum / (double)b->rs[b->nrays]) > 1e-6);
-  free(b);
-}
-
-/* open_above: the per-sample prior only on the rays whose final object
- * transmittance T_n is above it.  Each ray's gradient is then, bit for bit,
- * that of the prior on (T_n above) or off (below), the loss is the sum over
- * the open rays alone, and the whole gradient matches central differences
- * (the threshold sits mid-way in the widest gap between the rays' T_n, so
- * no finite-difference step moves a ray across it). */
-ST_TEST(prior_open_above_gates_the_per_sample_prior_by_ray) {
-  st_rng rng;
-  st_rng_seed(&rng, 17, 1);
-  batch *b = batch_new(8);
-  gen_cfg g = {1, 8, 1.0, 0.01, 0.5, -1.5, 1.0, 6, 0.05, 1.5, 2};
-  gen_batch(b, &rng, &g);
-  size_t nr = b->nrays;
-  double Tn[MAXR], srt[MAXR];
-  for (size_t r = 0; r < nr; r++) {
-    double S = 0.0;
-    for (int64_t k = b->rs[r]; k < b->rs[r + 1]; k++) S += b->sigma[k] * (b->t1[k] - b->t0[k]);
-    srt[r] = Tn[r] = exp(-S);
-  }
-  for (size_t i = 1; i < nr; i++)
-    for (size_t j = i; j > 0 && srt[j - 1] > srt[j]; j--) {
-      double x = srt[j];
-      srt[j] = srt[j - 1], srt[j - 1] = x;
-    }
-  size_t gi = 1;
-  for (size_t i = 1; i < nr; i++)
-    if (srt[i] - srt[i - 1] > srt[gi] - srt[gi - 1]) gi = i;
-  const double X = 0.5 * (srt[gi] + srt[gi - 1]);
-  CHECK_MSG(srt[gi] - srt[gi - 1] > 0.05, "the rays' T_n leave no gap (widest %g)", srt[gi] - srt[gi - 1]);
-  int64_t ns = b->rs[nr];
-  st_render_input_d in = as_input(b);
-  double drgb[3 * MAXR];
-  for (size_t i = 0; i < 3 * nr; i++) drgb[i] = 2.0 * st_rng_f64(&rng) - 1.0;
-  for (int per_ray = 0; per_ray < 2; per_ray++) {
-    double gon[MAXS], goff[MAXS], ggate[MAXS], lon, loff, lgate;
-    st_render_grads_d a = {.d_sigma = gon}, o = {.d_sigma = goff}, q = {.d_sigma = ggate};
-    st_render_prior pon = {0.3, 0.7, per_ray, 0.0}, poff = {0.0, 0.7, per_ray, 0.0}, pg = {0.3, 0.7, per_ray, X};
-    CHECK_OK(st_render_backward_ex_d(&in, drgb, &pon, &a, &lon));
-    CHECK_OK(st_render_backward_ex_d(&in, drgb, &poff, &o, &loff));
-    CHECK_OK(st_render_backward_ex_d(&in, drgb, &pg, &q, &lgate));
-    double want = loff;
-    int above = 0, below = 0;
-    for (size_t r = 0; r < nr; r++) {
-      int open = Tn[r] > X;
-      above += open, below += !open;
-      double s = 0.0, S = 0.0;
-      int64_t n = b->rs[r + 1] - b->rs[r];
-      for (int64_t k = b->rs[r]; k < b->rs[r + 1]; k++) {
-        s += st_prior_value(exp(-S), NULL);
-        S += b->sigma[k] * (b->t1[k] - b->t0[k]);
-        const double *ref = open ? gon : goff;
-        CHECK_MSG(ggate[k] == ref[k], "per_ray %d ray %zu (T_n %g, gate %g) sample %lld: %.17g, want %.17g", per_ray, r,
-                  Tn[r], X, (long long)k, ggate[k], ref[k]);
-      }
-      if (open && n > 0) want += per_ray ? 0.3 * s / (double)n / (double)nr : 0.3 * s / (double)ns;
-    }
-    CHECK(above > 0 && below > 0);
-    CHECK_CLOSE(lgate, want, 1e-13, 0);
-    CHECK(lgate != lon && lgate != loff);
-    /* a gate of 1: no ray is open, the per-sample prior is off on all */
-    st_render_prior p1 = {0.3, 0.7, per_ray, 1.0};
-    CHECK_OK(st_render_backward_ex_d(&in, drgb, &p1, &q, &lgate));
-    CHECK(lgate == loff && !memcmp(ggate, goff, (size_t)ns * sizeof *ggate));
-  }
-  g_end_weight = 0.7;
-  g_open_above = X;
-  for (int per_ray = 0; per_ray < 2; per_ray++) {
-    g_per_ray = per_ray;
-    double worst = gradcheck(b, &rng, 0.3, per_ray ? "open_above, per ray" : "open_above");
-    printf("  gradcheck open_above %.3f%s: worst rel err %.2e\n", X, per_ray ? " per ray" : "", worst);
-  }
-  g_end_weight = 0.0, g_open_above = 0.0, g_per_ray = 0;
-  const double bad[3] = {-0.1, 1.5, NAN};
-  for (int i = 0; i < 3; i++) {
-    st_render_grads_d z = {0};
-    st_render_prior pb = {0.3, 0.7, 0, bad[i]};
-    CHECK(st_render_backward_ex_d(&in, drgb, &pb, &z, NULL) == ST_ERR_ARG);
-  }
   free(b);
 }
 

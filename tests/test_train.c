@@ -637,19 +637,37 @@ ST_TEST(train_medium_hold_holds_the_medium_only) {
 }
 
 /* A prior cut-off reaches the backward: with it at 2.5/40 the first three
- * steps of `until` are those of the priors on (same bits); the fourth, from
- * a checkpoint of the third, is that of `same` and neither that of the
- * priors on nor that of `other` (the wrong prior cut). */
-static void check_cut_step(const char *name, const st_dataset *ds, const st_train_config *on,
-                           const st_train_config *until, const st_train_config *same, const st_train_config *other) {
+ * steps are those of the priors on (same bits); the fourth, from a
+ * checkpoint of the third, is that of a run with the cut prior weights 0
+ * (`off`) and neither that of the priors on nor that of `other` (the wrong
+ * prior cut).  Outside [0, 1] the trainer refuses it. */
+static void check_prior_cut(const char *name, size_t until_offset, int cut_end) {
+  st_dataset *ds = NULL;
+  st_train_config on;
+  CHECK_OK(one_step_setup(&ds, &on));
+  if (!ds) return;
+  CHECK(on.prior_until == 0 && on.sample_prior_until == 0 && on.prior_weight > 0 && on.end_prior_weight > 0);
+  st_train_config until = on, off = on, other = on;
+  double *cut = (double *)((char *)&until + until_offset);
+  const double bad[3] = {-0.1, 1.5, NAN};
+  for (int i = 0; i < 3; i++) {
+    st_trainer *x = NULL;
+    *cut = bad[i];
+    CHECK(st_trainer_create(&x, ds, &until) == ST_ERR_ARG && !x);
+  }
+  *cut = 2.5 / 40;
+  /* both off, or the per-sample prior alone: `other` is the one not asked for */
+  off.prior_weight = 0;
+  if (cut_end) off.end_prior_weight = 0, other.prior_weight = 0;
+  else other.prior_weight = other.end_prior_weight = 0;
   const char *dir = st_test_tmpdir(name);
   char ck[4200];
   snprintf(ck, sizeof ck, "%s/field.ckpt", dir);
   st_trainer *a = NULL, *c = NULL, *e = NULL, *o = NULL;
-  CHECK_OK(st_trainer_create(&a, ds, until));
-  CHECK_OK(st_trainer_create(&c, ds, on));
-  CHECK_OK(st_trainer_create(&e, ds, same));
-  CHECK_OK(st_trainer_create(&o, ds, other));
+  CHECK_OK(st_trainer_create(&a, ds, &until));
+  CHECK_OK(st_trainer_create(&c, ds, &on));
+  CHECK_OK(st_trainer_create(&e, ds, &off));
+  CHECK_OK(st_trainer_create(&o, ds, &other));
   if (a && c && e && o) {
     for (int s = 0; s < 3; s++) {
       CHECK_OK(st_trainer_step(a, NULL));
@@ -672,7 +690,7 @@ static void check_cut_step(const char *name, const st_dataset *ds, const st_trai
     params_of(c, &pc, &nc);
     params_of(e, &pe, &ne);
     params_of(o, &po, &no);
-    CHECK_MSG(na == ne && !memcmp(pa, pe, na * sizeof(float)), "%s: past the cut the step is not that of its priors", name);
+    CHECK_MSG(na == ne && !memcmp(pa, pe, na * sizeof(float)), "%s: past the cut the step is not that of its priors off", name);
     CHECK_MSG(na == nc && memcmp(pa, pc, na * sizeof(float)), "%s: past the cut the step is that of the priors on", name);
     CHECK_MSG(na == no && memcmp(pa, po, na * sizeof(float)), "%s: past the cut the wrong priors are off", name);
     free(pa), free(pc), free(pe), free(po);
@@ -681,30 +699,6 @@ static void check_cut_step(const char *name, const st_dataset *ds, const st_trai
   st_trainer_free(c);
   st_trainer_free(e);
   st_trainer_free(o);
-}
-
-/* The cut's fraction: outside [0, 1] the trainer refuses it; `same` has the
- * cut prior weights 0. */
-static void check_prior_cut(const char *name, size_t until_offset, int cut_end) {
-  st_dataset *ds = NULL;
-  st_train_config on;
-  CHECK_OK(one_step_setup(&ds, &on));
-  if (!ds) return;
-  CHECK(on.prior_until == 0 && on.sample_prior_until == 0 && on.prior_weight > 0 && on.end_prior_weight > 0);
-  st_train_config until = on, off = on, other = on;
-  double *cut = (double *)((char *)&until + until_offset);
-  const double bad[3] = {-0.1, 1.5, NAN};
-  for (int i = 0; i < 3; i++) {
-    st_trainer *x = NULL;
-    *cut = bad[i];
-    CHECK(st_trainer_create(&x, ds, &until) == ST_ERR_ARG && !x);
-  }
-  *cut = 2.5 / 40;
-  /* both off, or the per-sample prior alone: `other` is the one not asked for */
-  off.prior_weight = 0;
-  if (cut_end) off.end_prior_weight = 0, other.prior_weight = 0;
-  else other.prior_weight = other.end_prior_weight = 0;
-  check_cut_step(name, ds, &on, &until, &off, &other);
   st_dataset_free(ds);
 }
 
@@ -715,51 +709,6 @@ ST_TEST(train_prior_until_turns_both_priors_off) {
 /* --sample_prior_until: the per-sample prior off, the end prior kept */
 ST_TEST(train_sample_prior_until_keeps_the_end_prior) {
   check_prior_cut("sample_prior_until", offsetof(st_train_config, sample_prior_until), 0);
-}
-
-/* --prior_open_above past --prior_until's cut: the end prior kept, the
- * per-sample one on the rays still open.  A gate of 1 keeps it on no ray
- * (the step of the end prior alone); one below every ray's T_n keeps it on
- * all, so the run is that of the priors on, bit for bit.  Without
- * prior_until, or outside [0, 1], the trainer refuses it. */
-ST_TEST(train_prior_open_above_keeps_the_open_rays_prior) {
-  st_dataset *ds = NULL;
-  st_train_config on;
-  CHECK_OK(one_step_setup(&ds, &on));
-  if (!ds) return;
-  CHECK(on.prior_open_above == 0);
-  st_train_config until = on, end_only = on, both_off = on;
-  const double bad[3] = {-0.1, 1.5, NAN};
-  for (int i = 0; i < 4; i++) {
-    st_trainer *x = NULL;
-    until.prior_open_above = i < 3 ? bad[i] : 0.5; /* the fourth: no prior_until */
-    until.prior_until = i < 3 ? 0.5 : 0;
-    CHECK(st_trainer_create(&x, ds, &until) == ST_ERR_ARG && !x);
-  }
-  until.prior_until = 2.5 / 40;
-  end_only.prior_weight = 0;
-  both_off.prior_weight = both_off.end_prior_weight = 0;
-  until.prior_open_above = 1;
-  check_cut_step("prior_open_above_1", ds, &on, &until, &end_only, &both_off);
-  until.prior_open_above = 1e-300;
-  st_trainer *a = NULL, *c = NULL;
-  CHECK_OK(st_trainer_create(&a, ds, &until));
-  CHECK_OK(st_trainer_create(&c, ds, &on));
-  if (a && c) {
-    for (int s = 0; s < 5; s++) {
-      CHECK_OK(st_trainer_step(a, NULL));
-      CHECK_OK(st_trainer_step(c, NULL));
-    }
-    float *pa, *pc;
-    size_t na, nc;
-    params_of(a, &pa, &na);
-    params_of(c, &pc, &nc);
-    CHECK_MSG(na == nc && !memcmp(pa, pc, na * sizeof(float)), "a gate below every ray is not the priors on");
-    free(pa), free(pc);
-  }
-  st_trainer_free(a);
-  st_trainer_free(c);
-  st_dataset_free(ds);
 }
 
 /* The occupancy grid's auto resolution: 128 in water (and for auto, which

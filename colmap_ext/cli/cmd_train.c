@@ -160,7 +160,7 @@ int st_cmd_train(int argc, char **argv) {
   const char *medium_path = NULL;
   const char *test_list = NULL, *medium = "auto", *encoding = "auto", *loss = "auto";
   double dt_min = -1, max_time = 0, lr_init = -1, lr_final = -1, prior_weight = -1, end_prior_weight = -1;
-  double water_weight = 0, mlp_wd = -1, adam_beta2 = -1, medium_hold = -1, prior_until = -1, prior_open_above = -1, sample_prior_until = -1, distortion_weight = -1, depth_weight = -1, depth_kappa = -1, depth_rays = -1, depth_force = -1;
+  double water_weight = 0, mlp_wd = -1, adam_beta2 = -1, medium_hold = -1, prior_until = -1, sample_prior_until = -1, distortion_weight = -1, depth_weight = -1, depth_kappa = -1, depth_rays = -1, depth_force = -1;
   int64_t seed_iterations = -1; /* ST_OPT_INT writes an int64_t */
   double density_bias = NAN, medium_sigma = -1, medium_cmed = -1, object_radius = 0, t_min = -1, max_pixel_mb = 0;
   const char *pixel_cache = NULL;
@@ -209,9 +209,6 @@ int st_cmd_train(int argc, char **argv) {
        "Adam's second-moment decay (0.99; 0.999 held 8000-iteration runs that collapse with 0.99, not 20000)", 0},
       {"prior_until", ST_OPT_DOUBLE, &prior_until, 0,
        "from this fraction of the schedule on, both transmittance priors are off (0 = never)", 0},
-      {"prior_open_above", ST_OPT_DOUBLE, &prior_open_above, 0,
-       "with --prior_until: past its cut the per-sample prior stays on the rays whose final object transmittance is "
-       "above this (still open water), the end prior on every ray (0 = off: both priors off on every ray)", 0},
       {"sample_prior_until", ST_OPT_DOUBLE, &sample_prior_until, 0,
        "from this fraction of the schedule on, the per-sample transmittance prior is off, the end prior kept (0 = never)", 0},
       {"medium_hold", ST_OPT_DOUBLE, &medium_hold, 0,
@@ -336,15 +333,13 @@ int st_cmd_train(int argc, char **argv) {
       !(max_pixel_mb >= 0 && max_pixel_mb < 1e12) || !(water_weight >= 0) || !((mlp_wd >= 0 && mlp_wd < 1) || mlp_wd == -1) ||
       !((adam_beta2 > 0 && adam_beta2 < 1) || adam_beta2 == -1) || !((medium_hold >= 0 && medium_hold <= 1) || medium_hold == -1) ||
       !((prior_until >= 0 && prior_until <= 1) || prior_until == -1) ||
-      !((prior_open_above >= 0 && prior_open_above <= 1) || prior_open_above == -1) ||
-      (prior_open_above > 0 && !(prior_until > 0)) ||
       !((sample_prior_until >= 0 && sample_prior_until <= 1) || sample_prior_until == -1) || !(distortion_weight >= 0 || distortion_weight == -1) ||
       !(depth_weight >= 0 || depth_weight == -1) || !(depth_kappa > 0 || depth_kappa == -1) ||
       !((depth_rays > 0 && depth_rays <= 1) || depth_rays == -1) || refine_rounds < 1 || refine_rounds > 100 ||
       refine_pixels < 1 || refine_pixels > (1 << 24) || refine_iters < 1 || !(refine_min_gain >= 0)) {
     st_error_set(ST_ERR_ARG, "--max_iterations, --batch_rays must be positive; --max_time_s, --num_threads, "
                              "--auto_decide_iteration, --prepass_stage, --max_pixel_memory_mb, --water_weight, "
-                             "--distortion_weight, --depth_weight >= 0; --mlp_weight_decay in [0, 1); --adam_beta2 in (0, 1); --medium_hold, --prior_until, --prior_open_above (with --prior_until), --sample_prior_until in [0, 1]; "
+                             "--distortion_weight, --depth_weight >= 0; --mlp_weight_decay in [0, 1); --adam_beta2 in (0, 1); --medium_hold, --prior_until, --sample_prior_until in [0, 1]; "
                              "--depth_kappa > 0; "
                              "--depth_rays in (0, 1]; "
                              "--refine_min_gain >= 0; --refine_poses_rounds 1-100, --refine_pixels_per_image, "
@@ -384,7 +379,6 @@ int st_cmd_train(int argc, char **argv) {
   if (medium_hold >= 0) tc.medium_hold = medium_hold;
   if (prior_until >= 0) tc.prior_until = prior_until;
   if (sample_prior_until >= 0) tc.sample_prior_until = sample_prior_until;
-  if (prior_open_above >= 0) tc.prior_open_above = prior_open_above;
   if (prior_weight >= 0) tc.prior_weight = prior_weight;
   if (end_prior_weight >= 0) tc.end_prior_weight = end_prior_weight;
   if (prior_per_ray >= 0) tc.prior_per_ray = prior_per_ray;
