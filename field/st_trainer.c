@@ -526,6 +526,8 @@ int st_trainer_create(st_trainer **out, const st_dataset *ds, const st_train_con
     return st_error_set(ST_ERR_ARG, "trainer: learning rates must be positive");
   if (!(cfg->adam_beta2 > 0 && cfg->adam_beta2 < 1))
     return st_error_set(ST_ERR_ARG, "trainer: adam_beta2 %g outside (0, 1)", cfg->adam_beta2);
+  if (!(cfg->prior_scale >= 0 && cfg->prior_scale < 1e6))
+    return st_error_set(ST_ERR_ARG, "trainer: prior_scale %g outside [0, 1e6) (0: auto)", cfg->prior_scale);
   const struct {
     const char *name;
     double at;
@@ -551,6 +553,11 @@ int st_trainer_create(st_trainer **out, const st_dataset *ds, const st_train_con
   if (t->loss_kind == ST_LOSS_AUTO)
     t->loss_kind = st_dataset_encoding(ds) == ST_ENC_SRGB && cfg->medium == ST_MEDIUM_NONE ? ST_LOSS_MSE_SRGB
                                                                                          : ST_LOSS_RAWNERF;
+  {
+    const double ps = st_train_prior_scale(cfg, t->loss_kind);
+    t->cfg.prior_weight *= ps;
+    t->cfg.end_prior_weight *= ps;
+  }
   st_field_config fc = cfg->field;
   fc.medium_kind = t->medium_kind;
   fc.seed = cfg->seed;
@@ -600,6 +607,10 @@ int st_trainer_create(st_trainer **out, const st_dataset *ds, const st_train_con
             cfg->medium_fixed ? "held at" : "starts at", m[ST_MED_ATTN_R], m[ST_MED_ATTN_G], m[ST_MED_ATTN_B],
             m[ST_MED_BS_R], m[ST_MED_BS_G], m[ST_MED_BS_B], m[ST_MED_CMED_R], m[ST_MED_CMED_G], m[ST_MED_CMED_B]);
   }
+  if (cfg->progress && t->cfg.prior_weight != cfg->prior_weight)
+    fprintf(stderr, "seathru train: %s loss: transmittance priors x%g (%g per sample, %g on the ray's end; --prior_scale)\n",
+            st_loss_kind_name(t->loss_kind), t->cfg.prior_weight / cfg->prior_weight, t->cfg.prior_weight,
+            t->cfg.end_prior_weight);
   if (cfg->progress && cfg->depth_weight > 0) {
     size_t no = st_dataset_num_sfm(ds);
     if (no)
@@ -645,6 +656,17 @@ static int check_finite(const float *v, size_t n) {
   for (size_t i = 0; i < n; i++)
     if (!isfinite(v[i])) return 0;
   return 1;
+}
+
+double st_train_prior_scale(const st_train_config *c, int loss_kind) {
+  if (c->prior_scale > 0) return c->prior_scale;
+  /* The prior weights were tuned against the RawNeRF loss (the official
+   * code's), whose squared relative error weighs a linear colour error e as
+   * (e / C)^2; the sRGB MSE weighs it as (e * dsRGB/dC)^2, 6x less at C = 0.5
+   * and 60x less at C = 0.05, so at the same weights the priors outweigh the
+   * colours ~10x more.  Fern (sRGB, in air), 2200 iterations: 23.87 dB at 1,
+   * 25.05 at 0.1 (docs/training.md, session 26). */
+  return loss_kind == ST_LOSS_MSE_SRGB ? 0.1 : 1.0;
 }
 
 int st_train_occ_resolution(const st_train_config *c) {

@@ -50,6 +50,9 @@ typedef struct {
   int64_t lr_warmup;        /* 100 (capped at max_iterations / 8) */
   double prior_weight;      /* 1e-3 (eq. 24 lambda; the official 1e-4 averages over samples spread through empty space too) */
   double end_prior_weight;  /* 1e-1: the same prior on each ray's final object transmittance (st_render_prior) */
+  double prior_scale;       /* 0: auto (st_train_prior_scale): both prior weights are multiplied by it; they are set
+                               against the RawNeRF loss, and an sRGB MSE of the same colour error is 6-60x smaller,
+                               so under mse_srgb they take 0.1 (fern +1.2 dB, docs/training.md, session 26) */
   int prior_per_ray;        /* 1: the per-sample prior is a mean over each ray's samples, then over the rays, as
                                the official code's fixed samples per ray make it; 0: over all samples of the batch */
   double water_weight;      /* 0 (off): the water term (st_render_water_loss) on the medium, against the open-water wall */
@@ -101,6 +104,10 @@ typedef struct {
 } st_train_config;
 
 void st_train_config_default(st_train_config *c);
+/* The factor on both transmittance priors' weights for a resolved loss kind
+ * (st_loss_kind): prior_scale when set (> 0), else 1 with the RawNeRF loss
+ * and 0.1 with mse_srgb (mse, linear, keeps 1: not measured). */
+double st_train_prior_scale(const st_train_config *c, int loss_kind);
 /* The occupancy grid resolution a config trains with (occ_resolution, or
  * its auto value). */
 int st_train_occ_resolution(const st_train_config *c);

@@ -711,6 +711,57 @@ ST_TEST(train_sample_prior_until_keeps_the_end_prior) {
   check_prior_cut("sample_prior_until", offsetof(st_train_config, sample_prior_until), 0);
 }
 
+/* The priors' loss scale: 0.1 under mse_srgb, 1 under RawNeRF and mse, a set
+ * value as given.  Under mse_srgb two steps with the auto scale are bit for
+ * bit those of the weights x0.1 at scale 1, and not those of the unscaled
+ * weights; under RawNeRF the auto scale changes nothing.  Negative or NaN
+ * scales are refused. */
+ST_TEST(train_prior_scale_follows_the_loss) {
+  st_dataset *ds = NULL;
+  st_train_config base;
+  CHECK_OK(one_step_setup(&ds, &base));
+  if (!ds) return;
+  CHECK(base.prior_scale == 0);
+  CHECK(st_train_prior_scale(&base, ST_LOSS_MSE_SRGB) == 0.1);
+  CHECK(st_train_prior_scale(&base, ST_LOSS_RAWNERF) == 1.0);
+  CHECK(st_train_prior_scale(&base, ST_LOSS_MSE) == 1.0);
+  st_train_config set = base;
+  set.prior_scale = 0.5;
+  CHECK(st_train_prior_scale(&set, ST_LOSS_MSE_SRGB) == 0.5 && st_train_prior_scale(&set, ST_LOSS_RAWNERF) == 0.5);
+  const double bad[2] = {-0.1, NAN};
+  for (int i = 0; i < 2; i++) {
+    st_trainer *x = NULL;
+    set.prior_scale = bad[i];
+    CHECK(st_trainer_create(&x, ds, &set) == ST_ERR_ARG && !x);
+  }
+  for (int rawnerf = 0; rawnerf < 2; rawnerf++) {
+    st_train_config cfg[3] = {base, base, base};
+    for (int k = 0; k < 3; k++) cfg[k].loss = rawnerf ? ST_LOSS_RAWNERF : ST_LOSS_MSE_SRGB;
+    /* cfg[1]: the auto scale written out; cfg[2]: the weights unscaled */
+    const double s = rawnerf ? 1.0 : 0.1;
+    cfg[1].prior_weight *= s, cfg[1].end_prior_weight *= s, cfg[1].prior_scale = 1;
+    cfg[2].prior_scale = 1;
+    st_trainer *t[3] = {NULL, NULL, NULL};
+    float *p[3] = {NULL, NULL, NULL};
+    size_t n[3] = {0, 0, 0};
+    for (int k = 0; k < 3; k++) {
+      CHECK_OK(st_trainer_create(&t[k], ds, &cfg[k]));
+      if (!t[k]) continue;
+      for (int i = 0; i < 2; i++) CHECK_OK(st_trainer_step(t[k], NULL));
+      params_of(t[k], &p[k], &n[k]);
+    }
+    if (p[0] && p[1] && p[2]) {
+      CHECK_MSG(n[0] == n[1] && !memcmp(p[0], p[1], n[0] * sizeof(float)),
+                "%s: the auto scale is not the weights x%g", rawnerf ? "rawnerf" : "mse_srgb", s);
+      CHECK_MSG(n[0] == n[2] && (memcmp(p[0], p[2], n[0] * sizeof(float)) == 0) == rawnerf,
+                "%s: the auto scale %s the unscaled weights", rawnerf ? "rawnerf" : "mse_srgb",
+                rawnerf ? "differs from" : "gave the same step as");
+    }
+    for (int k = 0; k < 3; k++) free(p[k]), st_trainer_free(t[k]);
+  }
+  st_dataset_free(ds);
+}
+
 /* The occupancy grid's auto resolution: 128 in water (and for auto, which
  * starts in water), 64 in air, an explicit value as given. */
 ST_TEST(train_occupancy_resolution_auto) {

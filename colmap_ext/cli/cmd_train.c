@@ -160,7 +160,7 @@ int st_cmd_train(int argc, char **argv) {
   const char *medium_path = NULL;
   const char *test_list = NULL, *medium = "auto", *encoding = "auto", *loss = "auto";
   double dt_min = -1, max_time = 0, lr_init = -1, lr_final = -1, prior_weight = -1, end_prior_weight = -1;
-  double water_weight = 0, mlp_wd = -1, adam_beta2 = -1, medium_hold = -1, prior_until = -1, sample_prior_until = -1, distortion_weight = -1, depth_weight = -1, depth_kappa = -1, depth_rays = -1, depth_force = -1;
+  double water_weight = 0, mlp_wd = -1, adam_beta2 = -1, medium_hold = -1, prior_until = -1, sample_prior_until = -1, prior_scale = -1, distortion_weight = -1, depth_weight = -1, depth_kappa = -1, depth_rays = -1, depth_force = -1;
   int64_t seed_iterations = -1; /* ST_OPT_INT writes an int64_t */
   double density_bias = NAN, medium_sigma = -1, medium_cmed = -1, object_radius = 0, t_min = -1, max_pixel_mb = 0;
   const char *pixel_cache = NULL;
@@ -224,6 +224,10 @@ int st_cmd_train(int argc, char **argv) {
       {"depth_rays", ST_OPT_DOUBLE, &depth_rays, 0, "share of each batch's rays through SfM keypoints, with --depth_weight (1/16)", 0},
       {"end_prior_weight", ST_OPT_DOUBLE, &end_prior_weight, 0,
        "weight of the same prior on each ray's final object transmittance (1e-1)", 0},
+      {"prior_scale", ST_OPT_DOUBLE, &prior_scale, 0,
+       "factor on both prior weights (0 = auto: 1 with the RawNeRF loss, 0.1 with mse_srgb, whose errors are 6-60x "
+       "smaller for the same colour error)",
+       0},
       {"prior_per_ray", ST_OPT_BOOL, &prior_per_ray, 0,
        "1: the prior's mean over samples is taken per ray, then over the rays, as the official code's fixed samples per "
        "ray make it; 0: over all samples of the batch, so rays with more samples weigh more (1)",
@@ -332,7 +336,7 @@ int st_cmd_train(int argc, char **argv) {
   if (max_iter == 0 || max_iter < -1 || batch == 0 || batch < -1 || max_time < 0 || num_threads < 0 || auto_decide < 0 || prepass_stage < -1 ||
       !(max_pixel_mb >= 0 && max_pixel_mb < 1e12) || !(water_weight >= 0) || !((mlp_wd >= 0 && mlp_wd < 1) || mlp_wd == -1) ||
       !((adam_beta2 > 0 && adam_beta2 < 1) || adam_beta2 == -1) || !((medium_hold >= 0 && medium_hold <= 1) || medium_hold == -1) ||
-      !((prior_until >= 0 && prior_until <= 1) || prior_until == -1) ||
+      !((prior_until >= 0 && prior_until <= 1) || prior_until == -1) || !((prior_scale >= 0 && prior_scale < 1e6) || prior_scale == -1) ||
       !((sample_prior_until >= 0 && sample_prior_until <= 1) || sample_prior_until == -1) || !(distortion_weight >= 0 || distortion_weight == -1) ||
       !(depth_weight >= 0 || depth_weight == -1) || !(depth_kappa > 0 || depth_kappa == -1) ||
       !((depth_rays > 0 && depth_rays <= 1) || depth_rays == -1) || refine_rounds < 1 || refine_rounds > 100 ||
@@ -340,6 +344,7 @@ int st_cmd_train(int argc, char **argv) {
     st_error_set(ST_ERR_ARG, "--max_iterations, --batch_rays must be positive; --max_time_s, --num_threads, "
                              "--auto_decide_iteration, --prepass_stage, --max_pixel_memory_mb, --water_weight, "
                              "--distortion_weight, --depth_weight >= 0; --mlp_weight_decay in [0, 1); --adam_beta2 in (0, 1); --medium_hold, --prior_until, --sample_prior_until in [0, 1]; "
+                             "--prior_scale in [0, 1e6); "
                              "--depth_kappa > 0; "
                              "--depth_rays in (0, 1]; "
                              "--refine_min_gain >= 0; --refine_poses_rounds 1-100, --refine_pixels_per_image, "
@@ -377,6 +382,7 @@ int st_cmd_train(int argc, char **argv) {
   if (mlp_wd >= 0) tc.mlp_weight_decay = mlp_wd;
   if (adam_beta2 > 0) tc.adam_beta2 = adam_beta2;
   if (medium_hold >= 0) tc.medium_hold = medium_hold;
+  if (prior_scale >= 0) tc.prior_scale = prior_scale;
   if (prior_until >= 0) tc.prior_until = prior_until;
   if (sample_prior_until >= 0) tc.sample_prior_until = sample_prior_until;
   if (prior_weight >= 0) tc.prior_weight = prior_weight;
