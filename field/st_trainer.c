@@ -553,11 +553,6 @@ int st_trainer_create(st_trainer **out, const st_dataset *ds, const st_train_con
   if (t->loss_kind == ST_LOSS_AUTO)
     t->loss_kind = st_dataset_encoding(ds) == ST_ENC_SRGB && cfg->medium == ST_MEDIUM_NONE ? ST_LOSS_MSE_SRGB
                                                                                          : ST_LOSS_RAWNERF;
-  {
-    const double ps = st_train_prior_scale(cfg, t->loss_kind);
-    t->cfg.prior_weight *= ps;
-    t->cfg.end_prior_weight *= ps;
-  }
   st_field_config fc = cfg->field;
   fc.medium_kind = t->medium_kind;
   fc.seed = cfg->seed;
@@ -607,10 +602,11 @@ int st_trainer_create(st_trainer **out, const st_dataset *ds, const st_train_con
             cfg->medium_fixed ? "held at" : "starts at", m[ST_MED_ATTN_R], m[ST_MED_ATTN_G], m[ST_MED_ATTN_B],
             m[ST_MED_BS_R], m[ST_MED_BS_G], m[ST_MED_BS_B], m[ST_MED_CMED_R], m[ST_MED_CMED_G], m[ST_MED_CMED_B]);
   }
-  if (cfg->progress && t->cfg.prior_weight != cfg->prior_weight)
+  const double prior_scale = st_train_prior_scale(cfg, t->loss_kind);
+  if (cfg->progress && prior_scale != 1.0)
     fprintf(stderr, "seathru train: %s loss: transmittance priors x%g (%g per sample, %g on the ray's end; --prior_scale)\n",
-            st_loss_kind_name(t->loss_kind), t->cfg.prior_weight / cfg->prior_weight, t->cfg.prior_weight,
-            t->cfg.end_prior_weight);
+            st_loss_kind_name(t->loss_kind), prior_scale, cfg->prior_weight * prior_scale,
+            cfg->end_prior_weight * prior_scale);
   if (cfg->progress && cfg->depth_weight > 0) {
     size_t no = st_dataset_num_sfm(ds);
     if (no)
@@ -842,7 +838,9 @@ int st_trainer_step(st_trainer *t, st_train_stats *st) {
    * --max_time_s still ends at lr_final instead of mid-schedule. */
   double progress = run_progress(t);
   double prior = 0;
-  st_render_prior rp = {t->cfg.prior_weight, t->cfg.end_prior_weight, t->cfg.prior_per_ray};
+  /* from the loss in use (a resumed run's is the checkpoint's) */
+  const double ps = st_train_prior_scale(&t->cfg, t->loss_kind);
+  st_render_prior rp = {t->cfg.prior_weight * ps, t->cfg.end_prior_weight * ps, t->cfg.prior_per_ray};
   /* The transmittance priors make the surfaces early; once they stand, the
    * mixture's pull towards T = 1 on every sample past T = 0.41 is what erodes
    * low-contrast ones (far seabed, nearly the water's colour, whose images

@@ -715,7 +715,7 @@ ST_TEST(train_sample_prior_until_keeps_the_end_prior) {
  * value as given.  Under mse_srgb two steps with the auto scale are bit for
  * bit those of the weights x0.1 at scale 1, and not those of the unscaled
  * weights; under RawNeRF the auto scale changes nothing.  Negative or NaN
- * scales are refused. */
+ * scales are refused; a resumed run scales by its checkpoint's loss. */
 ST_TEST(train_prior_scale_follows_the_loss) {
   st_dataset *ds = NULL;
   st_train_config base;
@@ -759,6 +759,32 @@ ST_TEST(train_prior_scale_follows_the_loss) {
     }
     for (int k = 0; k < 3; k++) free(p[k]), st_trainer_free(t[k]);
   }
+  /* A resumed run takes the checkpoint's loss, and the priors' scale with it:
+   * an mse_srgb run resumed by a RawNeRF-configured trainer steps as the
+   * mse_srgb run does. */
+  st_train_config srgb = base, raw = base;
+  srgb.loss = ST_LOSS_MSE_SRGB;
+  raw.loss = ST_LOSS_RAWNERF;
+  char ck[4200];
+  snprintf(ck, sizeof ck, "%s/field.ckpt", st_test_tmpdir("prior_scale"));
+  st_trainer *a = NULL, *b = NULL;
+  CHECK_OK(st_trainer_create(&a, ds, &srgb));
+  CHECK_OK(st_trainer_create(&b, ds, &raw));
+  if (a && b) {
+    CHECK_OK(st_trainer_step(a, NULL));
+    CHECK_OK(st_trainer_save(a, ck));
+    CHECK_OK(st_trainer_resume(b, ck));
+    CHECK_OK(st_trainer_step(a, NULL));
+    CHECK_OK(st_trainer_step(b, NULL));
+    float *pa = NULL, *pb = NULL;
+    size_t na = 0, nb = 0;
+    params_of(a, &pa, &na);
+    params_of(b, &pb, &nb);
+    CHECK_MSG(na == nb && !memcmp(pa, pb, na * sizeof(float)), "resumed: the priors' scale is not the checkpoint's loss's");
+    free(pa), free(pb);
+  }
+  st_trainer_free(a);
+  st_trainer_free(b);
   st_dataset_free(ds);
 }
 
