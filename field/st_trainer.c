@@ -82,7 +82,7 @@ void st_train_config_default(st_train_config *c) {
   c->prior_per_ray = 1; /* docs/training.md, session 19 */
   c->water_weight = 0.0;
   c->distortion_weight = 0.0;
-  c->depth_weight = 0.03;
+  c->depth_weight = -1; /* auto: st_train_depth_weight */
   c->depth_kappa = 0.05;
   c->depth_rays = 1.0 / 16.0;
   c->depth_force = 0.1; /* docs/training.md, session 16 */
@@ -528,6 +528,8 @@ int st_trainer_create(st_trainer **out, const st_dataset *ds, const st_train_con
     return st_error_set(ST_ERR_ARG, "trainer: adam_beta2 %g outside (0, 1)", cfg->adam_beta2);
   if (!(cfg->prior_scale >= 0 && cfg->prior_scale < 1e6))
     return st_error_set(ST_ERR_ARG, "trainer: prior_scale %g outside [0, 1e6) (0: auto)", cfg->prior_scale);
+  if (isnan(cfg->depth_weight) || isinf(cfg->depth_weight))
+    return st_error_set(ST_ERR_ARG, "trainer: depth_weight %g is not finite (< 0: auto)", cfg->depth_weight);
   const struct {
     const char *name;
     double at;
@@ -607,11 +609,12 @@ int st_trainer_create(st_trainer **out, const st_dataset *ds, const st_train_con
     fprintf(stderr, "seathru train: %s loss: transmittance priors x%g (%g per sample, %g on the ray's end; --prior_scale)\n",
             st_loss_kind_name(t->loss_kind), prior_scale, cfg->prior_weight * prior_scale,
             cfg->end_prior_weight * prior_scale);
-  if (cfg->progress && cfg->depth_weight > 0) {
+  const double depth_weight = st_train_depth_weight(cfg, t->loss_kind);
+  if (cfg->progress && depth_weight > 0) {
     size_t no = st_dataset_num_sfm(ds);
     if (no)
-      fprintf(stderr, "seathru train: SfM depth loss on %zu keypoints of the training views (--depth_weight %g)\n", no,
-              cfg->depth_weight);
+      fprintf(stderr, "seathru train: SfM depth loss on %zu keypoints of the training views (--depth_weight %g%s)\n",
+              no, depth_weight, cfg->depth_weight < 0 ? ", auto" : "");
     else
       fprintf(stderr, "seathru train: no SfM points observed in the training views: no SfM depth loss\n");
   }
@@ -663,6 +666,15 @@ double st_train_prior_scale(const st_train_config *c, int loss_kind) {
    * colours ~10x more.  Fern (sRGB, in air), 2200 iterations: 23.87 dB at 1,
    * 25.05 at 0.1 (docs/training.md, session 26). */
   return loss_kind == ST_LOSS_MSE_SRGB ? 0.1 : 1.0;
+}
+
+double st_train_depth_weight(const st_train_config *c, int loss_kind) {
+  if (c->depth_weight >= 0) return c->depth_weight;
+  /* Tuned (0.03) against the RawNeRF loss, like the priors, so under the
+   * sRGB MSE it takes their scale: fern (sRGB, in air), 2200 iterations,
+   * priors x0.1: 25.05 dB at 0.03, 25.54 at 0.003, 25.24 at 0.001, 25.05
+   * without (docs/training.md, session 27). */
+  return 0.03 * (loss_kind == ST_LOSS_MSE_SRGB ? 0.1 : 1.0);
 }
 
 int st_train_occ_resolution(const st_train_config *c) {
@@ -719,7 +731,9 @@ int st_trainer_step(st_trainer *t, st_train_stats *st) {
   st_ray_batch *rb = &t->batch;
   /* SfM depth rays first (the sample budget keeps a prefix of the batch),
    * then B - K uniform rays */
-  const int depth_on = t->cfg.depth_weight > 0 && st_dataset_num_sfm(t->ds) > 0 && B > 1;
+  /* from the loss in use, as the priors' scale: a resumed run's is its checkpoint's */
+  const double depth_weight = st_train_depth_weight(&t->cfg, t->loss_kind);
+  const int depth_on = depth_weight > 0 && st_dataset_num_sfm(t->ds) > 0 && B > 1;
   const size_t K = depth_on ? (size_t)fmax(1.0, fmin((double)B - 1, ceil(t->cfg.depth_rays * (double)B))) : 0;
   if ((rc = st_dataset_sample_batch(t->ds, &t->rng[RNG_BATCH], B - K, rb))) return rc;
   if (depth_on) {
@@ -863,7 +877,7 @@ int st_trainer_step(st_trainer *t, st_train_stats *st) {
   }
   if (depth_on) {
     double dl = 0;
-    if ((rc = st_render_depth_loss(&in, t->target_t, t->cfg.depth_weight, t->cfg.depth_kappa, t->d_sigma, &dl)))
+    if ((rc = st_render_depth_loss(&in, t->target_t, depth_weight, t->cfg.depth_kappa, t->d_sigma, &dl)))
       return rc;
     prior += dl;
   }

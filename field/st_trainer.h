@@ -58,8 +58,9 @@ typedef struct {
   double water_weight;      /* 0 (off): the water term (st_render_water_loss) on the medium, against the open-water wall */
   double water_kappa;       /* 0.1: its Geman-McClure scale (relative colour error) */
   double distortion_weight; /* 0 (off): mip-NeRF 360's distortion loss on the object weights (st_render_distortion_loss) */
-  double depth_weight;      /* 0.03: the SfM depth loss (st_render_depth_loss) on rays through SfM keypoints; nothing
-                               without SfM observations in the training views; 0: off */
+  double depth_weight;      /* < 0: auto (st_train_depth_weight: 0.03, 0.003 under mse_srgb): the SfM depth loss
+                               (st_render_depth_loss) on rays through SfM keypoints; nothing without SfM
+                               observations in the training views; 0: off */
   double depth_kappa;       /* 0.05: its kernel's width, relative to the point's distance */
   double depth_rays;        /* 1/16: the batch's share of SfM keypoint rays (with depth_weight > 0) */
   double depth_force;       /* 0.1: in water, each SfM depth ray's cells within [t (1 - h), t (1 + h)] of its point
@@ -108,6 +109,10 @@ void st_train_config_default(st_train_config *c);
  * (st_loss_kind): prior_scale when set (> 0), else 1 with the RawNeRF loss
  * and 0.1 with mse_srgb (mse, linear, keeps 1: not measured). */
 double st_train_prior_scale(const st_train_config *c, int loss_kind);
+/* The SfM depth loss's weight a config trains with under a loss kind:
+ * depth_weight when >= 0, else 0.03 x the same loss scale the priors take
+ * (0.1 under mse_srgb, docs/training.md, session 27). */
+double st_train_depth_weight(const st_train_config *c, int loss_kind);
 /* The occupancy grid resolution a config trains with (occ_resolution, or
  * its auto value). */
 int st_train_occ_resolution(const st_train_config *c);

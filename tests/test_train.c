@@ -788,6 +788,91 @@ ST_TEST(train_prior_scale_follows_the_loss) {
   st_dataset_free(ds);
 }
 
+/* The SfM depth loss's auto weight takes the priors' loss scale: 0.003 under
+ * mse_srgb, 0.03 under RawNeRF and mse, a set value (0 included) as given.
+ * Under mse_srgb two steps at the auto weight are bit for bit those at 0.003
+ * and not those at 0.03; under RawNeRF those at 0.03.  A NaN weight is
+ * refused; a resumed run weighs by its checkpoint's loss. */
+ST_TEST(train_depth_weight_follows_the_loss) {
+  st_dataset *ds = NULL;
+  st_train_config base;
+  CHECK_OK(one_step_setup(&ds, &base));
+  if (!ds) return;
+  CHECK(base.depth_weight < 0 && st_dataset_num_sfm(ds) > 0);
+  CHECK(st_train_depth_weight(&base, ST_LOSS_MSE_SRGB) == 0.03 * 0.1);
+  CHECK(st_train_depth_weight(&base, ST_LOSS_RAWNERF) == 0.03);
+  CHECK(st_train_depth_weight(&base, ST_LOSS_MSE) == 0.03);
+  st_train_config set = base;
+  set.depth_weight = 0;
+  CHECK(st_train_depth_weight(&set, ST_LOSS_MSE_SRGB) == 0 && st_train_depth_weight(&set, ST_LOSS_RAWNERF) == 0);
+  set.depth_weight = 0.05;
+  CHECK(st_train_depth_weight(&set, ST_LOSS_MSE_SRGB) == 0.05);
+  {
+    st_trainer *x = NULL;
+    set.depth_weight = NAN;
+    CHECK(st_trainer_create(&x, ds, &set) == ST_ERR_ARG && !x);
+  }
+  for (int rawnerf = 0; rawnerf < 2; rawnerf++) {
+    st_train_config cfg[3] = {base, base, base};
+    for (int k = 0; k < 3; k++) cfg[k].loss = rawnerf ? ST_LOSS_RAWNERF : ST_LOSS_MSE_SRGB;
+    /* cfg[1]: the auto weight written out; cfg[2]: the other loss's */
+    cfg[1].depth_weight = rawnerf ? 0.03 : 0.003;
+    cfg[2].depth_weight = rawnerf ? 0.003 : 0.03;
+    st_trainer *t[3] = {NULL, NULL, NULL};
+    float *p[3] = {NULL, NULL, NULL};
+    size_t n[3] = {0, 0, 0};
+    for (int k = 0; k < 3; k++) {
+      CHECK_OK(st_trainer_create(&t[k], ds, &cfg[k]));
+      if (!t[k]) continue;
+      for (int i = 0; i < 2; i++) CHECK_OK(st_trainer_step(t[k], NULL));
+      params_of(t[k], &p[k], &n[k]);
+    }
+    if (p[0] && p[1] && p[2]) {
+      CHECK_MSG(n[0] == n[1] && !memcmp(p[0], p[1], n[0] * sizeof(float)), "%s: the auto depth weight is not %g",
+                rawnerf ? "rawnerf" : "mse_srgb", cfg[1].depth_weight);
+      CHECK_MSG(n[0] == n[2] && memcmp(p[0], p[2], n[0] * sizeof(float)), "%s: depth weights %g and %g gave one step",
+                rawnerf ? "rawnerf" : "mse_srgb", cfg[1].depth_weight, cfg[2].depth_weight);
+    }
+    for (int k = 0; k < 3; k++) free(p[k]), st_trainer_free(t[k]);
+  }
+  /* an mse_srgb checkpoint resumed by a RawNeRF-configured trainer steps as
+   * the mse_srgb run; the priors' scale is pinned so that only the depth
+   * weight follows the loss */
+  st_train_config srgb = base, raw = base;
+  srgb.loss = ST_LOSS_MSE_SRGB;
+  raw.loss = ST_LOSS_RAWNERF;
+  srgb.prior_scale = raw.prior_scale = 1;
+  char ck[4200];
+  snprintf(ck, sizeof ck, "%s/field.ckpt", st_test_tmpdir("depth_weight"));
+  st_trainer *a = NULL, *b = NULL, *c = NULL;
+  st_train_config strong = srgb;
+  strong.depth_weight = 0.03;
+  CHECK_OK(st_trainer_create(&a, ds, &srgb));
+  CHECK_OK(st_trainer_create(&b, ds, &raw));
+  CHECK_OK(st_trainer_create(&c, ds, &strong));
+  if (a && b && c) {
+    CHECK_OK(st_trainer_step(a, NULL));
+    CHECK_OK(st_trainer_save(a, ck));
+    CHECK_OK(st_trainer_resume(b, ck));
+    CHECK_OK(st_trainer_resume(c, ck));
+    CHECK_OK(st_trainer_step(a, NULL));
+    CHECK_OK(st_trainer_step(b, NULL));
+    CHECK_OK(st_trainer_step(c, NULL));
+    float *pa = NULL, *pb = NULL, *pc = NULL;
+    size_t na = 0, nb = 0, nc = 0;
+    params_of(a, &pa, &na);
+    params_of(b, &pb, &nb);
+    params_of(c, &pc, &nc);
+    CHECK_MSG(na == nb && !memcmp(pa, pb, na * sizeof(float)), "resumed: the depth weight is not the checkpoint's loss's");
+    CHECK_MSG(na == nc && memcmp(pa, pc, na * sizeof(float)), "resumed: 0.03 under mse_srgb stepped as the auto weight");
+    free(pa), free(pb), free(pc);
+  }
+  st_trainer_free(a);
+  st_trainer_free(b);
+  st_trainer_free(c);
+  st_dataset_free(ds);
+}
+
 /* The occupancy grid's auto resolution: 128 in water (and for auto, which
  * starts in water), 64 in air, an explicit value as given. */
 ST_TEST(train_occupancy_resolution_auto) {

@@ -219,7 +219,8 @@ int st_cmd_train(int argc, char **argv) {
       {"distortion_weight", ST_OPT_DOUBLE, &distortion_weight, 0,
        "weight of mip-NeRF 360's distortion loss on the object weights: one compact surface a ray (0 = off)", 0},
       {"depth_weight", ST_OPT_DOUBLE, &depth_weight, 0,
-       "weight of the SfM depth loss: rays through the training views' SfM keypoints end at their points (0.03; 0 = off; nothing without SfM points)", 0},
+       "weight of the SfM depth loss: rays through the training views' SfM keypoints end at their points (auto: 0.03, "
+       "0.003 under the sRGB MSE loss; 0 = off; nothing without SfM points)", 0},
       {"depth_kappa", ST_OPT_DOUBLE, &depth_kappa, 0, "the SfM depth loss's width, relative to the point's distance (0.05)", 0},
       {"depth_rays", ST_OPT_DOUBLE, &depth_rays, 0, "share of each batch's rays through SfM keypoints, with --depth_weight (1/16)", 0},
       {"end_prior_weight", ST_OPT_DOUBLE, &end_prior_weight, 0,
