@@ -318,6 +318,25 @@ static void params_of(st_trainer *t, float **out, size_t *n) {
   *n = tot;
 }
 
+/* The parameters after `steps` steps of a fresh trainer for each of the k
+ * configs (p[i] NULL where creating it failed); the caller frees p[i]. */
+static void params_after_steps(const st_dataset *ds, const st_train_config *cfg, int k, int steps, float **p,
+                               size_t *n) {
+  for (int i = 0; i < k; i++) {
+    st_trainer *t = NULL;
+    p[i] = NULL, n[i] = 0;
+    CHECK_OK(st_trainer_create(&t, ds, &cfg[i]));
+    if (!t) continue;
+    for (int s = 0; s < steps; s++) CHECK_OK(st_trainer_step(t, NULL));
+    params_of(t, &p[i], &n[i]);
+    st_trainer_free(t);
+  }
+}
+
+static int same_params(const float *a, size_t na, const float *b, size_t nb) {
+  return na == nb && !memcmp(a, b, na * sizeof(float));
+}
+
 /* A run of tc killed at 24 (after one grid update) and resumed by a fresh
  * trainer ends bit-exact where the straight run does; *iso: whether the
  * resumed run's medium is isotropic. */
@@ -741,23 +760,16 @@ ST_TEST(train_prior_scale_follows_the_loss) {
     const double s = rawnerf ? 1.0 : 0.1;
     cfg[1].prior_weight *= s, cfg[1].end_prior_weight *= s, cfg[1].prior_scale = 1;
     cfg[2].prior_scale = 1;
-    st_trainer *t[3] = {NULL, NULL, NULL};
-    float *p[3] = {NULL, NULL, NULL};
-    size_t n[3] = {0, 0, 0};
-    for (int k = 0; k < 3; k++) {
-      CHECK_OK(st_trainer_create(&t[k], ds, &cfg[k]));
-      if (!t[k]) continue;
-      for (int i = 0; i < 2; i++) CHECK_OK(st_trainer_step(t[k], NULL));
-      params_of(t[k], &p[k], &n[k]);
-    }
+    float *p[3];
+    size_t n[3];
+    params_after_steps(ds, cfg, 3, 2, p, n);
     if (p[0] && p[1] && p[2]) {
-      CHECK_MSG(n[0] == n[1] && !memcmp(p[0], p[1], n[0] * sizeof(float)),
-                "%s: the auto scale is not the weights x%g", rawnerf ? "rawnerf" : "mse_srgb", s);
-      CHECK_MSG(n[0] == n[2] && (memcmp(p[0], p[2], n[0] * sizeof(float)) == 0) == rawnerf,
-                "%s: the auto scale %s the unscaled weights", rawnerf ? "rawnerf" : "mse_srgb",
-                rawnerf ? "differs from" : "gave the same step as");
+      CHECK_MSG(same_params(p[0], n[0], p[1], n[1]), "%s: the auto scale is not the weights x%g",
+                rawnerf ? "rawnerf" : "mse_srgb", s);
+      CHECK_MSG(same_params(p[0], n[0], p[2], n[2]) == rawnerf, "%s: the auto scale %s the unscaled weights",
+                rawnerf ? "rawnerf" : "mse_srgb", rawnerf ? "differs from" : "gave the same step as");
     }
-    for (int k = 0; k < 3; k++) free(p[k]), st_trainer_free(t[k]);
+    for (int k = 0; k < 3; k++) free(p[k]);
   }
   /* A resumed run takes the checkpoint's loss, and the priors' scale with it:
    * an mse_srgb run resumed by a RawNeRF-configured trainer steps as the
@@ -818,22 +830,16 @@ ST_TEST(train_depth_weight_follows_the_loss) {
     /* cfg[1]: the auto weight written out; cfg[2]: the other loss's */
     cfg[1].depth_weight = rawnerf ? 0.03 : 0.003;
     cfg[2].depth_weight = rawnerf ? 0.003 : 0.03;
-    st_trainer *t[3] = {NULL, NULL, NULL};
-    float *p[3] = {NULL, NULL, NULL};
-    size_t n[3] = {0, 0, 0};
-    for (int k = 0; k < 3; k++) {
-      CHECK_OK(st_trainer_create(&t[k], ds, &cfg[k]));
-      if (!t[k]) continue;
-      for (int i = 0; i < 2; i++) CHECK_OK(st_trainer_step(t[k], NULL));
-      params_of(t[k], &p[k], &n[k]);
-    }
+    float *p[3];
+    size_t n[3];
+    params_after_steps(ds, cfg, 3, 2, p, n);
     if (p[0] && p[1] && p[2]) {
-      CHECK_MSG(n[0] == n[1] && !memcmp(p[0], p[1], n[0] * sizeof(float)), "%s: the auto depth weight is not %g",
+      CHECK_MSG(same_params(p[0], n[0], p[1], n[1]), "%s: the auto depth weight is not %g",
                 rawnerf ? "rawnerf" : "mse_srgb", cfg[1].depth_weight);
-      CHECK_MSG(n[0] == n[2] && memcmp(p[0], p[2], n[0] * sizeof(float)), "%s: depth weights %g and %g gave one step",
+      CHECK_MSG(!same_params(p[0], n[0], p[2], n[2]), "%s: depth weights %g and %g gave one step",
                 rawnerf ? "rawnerf" : "mse_srgb", cfg[1].depth_weight, cfg[2].depth_weight);
     }
-    for (int k = 0; k < 3; k++) free(p[k]), st_trainer_free(t[k]);
+    for (int k = 0; k < 3; k++) free(p[k]);
   }
   /* an mse_srgb checkpoint resumed by a RawNeRF-configured trainer steps as
    * the mse_srgb run; the priors' scale is pinned so that only the depth
@@ -863,8 +869,8 @@ ST_TEST(train_depth_weight_follows_the_loss) {
     params_of(a, &pa, &na);
     params_of(b, &pb, &nb);
     params_of(c, &pc, &nc);
-    CHECK_MSG(na == nb && !memcmp(pa, pb, na * sizeof(float)), "resumed: the depth weight is not the checkpoint's loss's");
-    CHECK_MSG(na == nc && memcmp(pa, pc, na * sizeof(float)), "resumed: 0.03 under mse_srgb stepped as the auto weight");
+    CHECK_MSG(same_params(pa, na, pb, nb), "resumed: the depth weight is not the checkpoint's loss's");
+    CHECK_MSG(!same_params(pa, na, pc, nc), "resumed: 0.03 under mse_srgb stepped as the auto weight");
     free(pa), free(pb), free(pc);
   }
   st_trainer_free(a);
