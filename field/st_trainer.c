@@ -528,7 +528,7 @@ int st_trainer_create(st_trainer **out, const st_dataset *ds, const st_train_con
     return st_error_set(ST_ERR_ARG, "trainer: adam_beta2 %g outside (0, 1)", cfg->adam_beta2);
   if (!(cfg->prior_scale >= 0 && cfg->prior_scale < 1e6))
     return st_error_set(ST_ERR_ARG, "trainer: prior_scale %g outside [0, 1e6) (0: auto)", cfg->prior_scale);
-  if (isnan(cfg->depth_weight) || isinf(cfg->depth_weight))
+  if (!isfinite(cfg->depth_weight))
     return st_error_set(ST_ERR_ARG, "trainer: depth_weight %g is not finite (< 0: auto)", cfg->depth_weight);
   const struct {
     const char *name;
@@ -657,24 +657,27 @@ static int check_finite(const float *v, size_t n) {
   return 1;
 }
 
+/* The regularisers' weights (the transmittance priors, the SfM depth loss)
+ * were tuned against the RawNeRF loss (the official code's), whose squared
+ * relative error weighs a linear colour error e as (e / C)^2; the sRGB MSE
+ * weighs it as (e * dsRGB/dC)^2, 6x less at C = 0.5 and 60x less at
+ * C = 0.05, so at the same weights they outweigh the colours ~10x more.
+ * One scale a loss kind for all of them. */
+static double loss_regulariser_scale(int loss_kind) { return loss_kind == ST_LOSS_MSE_SRGB ? 0.1 : 1.0; }
+
 double st_train_prior_scale(const st_train_config *c, int loss_kind) {
   if (c->prior_scale > 0) return c->prior_scale;
-  /* The prior weights were tuned against the RawNeRF loss (the official
-   * code's), whose squared relative error weighs a linear colour error e as
-   * (e / C)^2; the sRGB MSE weighs it as (e * dsRGB/dC)^2, 6x less at C = 0.5
-   * and 60x less at C = 0.05, so at the same weights the priors outweigh the
-   * colours ~10x more.  Fern (sRGB, in air), 2200 iterations: 23.87 dB at 1,
-   * 25.05 at 0.1 (docs/training.md, session 26). */
-  return loss_kind == ST_LOSS_MSE_SRGB ? 0.1 : 1.0;
+  /* Fern (sRGB, in air), 2200 iterations: 23.87 dB at 1, 25.05 at 0.1
+   * (docs/training.md, session 26). */
+  return loss_regulariser_scale(loss_kind);
 }
 
 double st_train_depth_weight(const st_train_config *c, int loss_kind) {
   if (c->depth_weight >= 0) return c->depth_weight;
-  /* Tuned (0.03) against the RawNeRF loss, like the priors, so under the
-   * sRGB MSE it takes their scale: fern (sRGB, in air), 2200 iterations,
+  /* 0.03 under RawNeRF (session 13).  Fern (sRGB, in air), 2200 iterations,
    * priors x0.1: 25.05 dB at 0.03, 25.54 at 0.003, 25.24 at 0.001, 25.05
    * without (docs/training.md, session 27). */
-  return 0.03 * (loss_kind == ST_LOSS_MSE_SRGB ? 0.1 : 1.0);
+  return 0.03 * loss_regulariser_scale(loss_kind);
 }
 
 int st_train_occ_resolution(const st_train_config *c) {
