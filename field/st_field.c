@@ -935,18 +935,44 @@ void st_field_zero_grad(st_field *f) {
   }
 }
 
-/* Sum of squares in double, in a fixed order; *finite = 0 on NaN/Inf. */
+/* Sum of squares of g[0, n) in double with 8 running sums in a fixed order
+ * (the result does not depend on the SIMD level or the thread count).  Eight
+ * independent chains instead of one: a single double add chain costs its
+ * 4-cycle latency per element, 12 M elements ~13 ms. */
+static double sq_sum(const float *g, size_t n) {
+  double a[8] = {0};
+  size_t k = 0;
+  for (; k + 8 <= n; k += 8)
+    for (int j = 0; j < 8; j++) a[j] += (double)g[k + (size_t)j] * g[k + (size_t)j];
+  for (int j = 0; k < n; k++, j++) a[j] += (double)g[k] * g[k];
+  return ((a[0] + a[1]) + (a[2] + a[3])) + ((a[4] + a[5]) + (a[6] + a[7]));
+}
+
+/* Sum of squares in double, in a fixed order; *finite = 0 on NaN/Inf (a NaN
+ * or Inf gradient makes its square and the sum NaN/Inf: a float squared
+ * stays below 1.2e77, no finite gradient overflows the double sum). */
 static double grad_sq(const st_field *f, int *finite) {
   double per_level[ST_HG_MAX_LEVELS] = {0};
   int bad[ST_HG_MAX_LEVELS] = {0};
   const int F = f->hg.n_features;
 #pragma omp parallel for schedule(dynamic, 1)
   for (int l = 0; l < f->hg.n_levels; l++) {
+    size_t lo = f->hg.row_offset[l], hi = f->hg.row_offset[l + 1];
     double s = 0.0;
-    FOR_TOUCHED_ROWS(f, l, r, {
-      const float *g = f->g[0] + r * F;
-      for (int j = 0; j < F; j++) s += (double)g[j] * g[j];
-    });
+    if (f->list_count[l] == ST_LIST_SCAN || f->list_count[l] * 8 > hi - lo) {
+      /* Most rows touched: sum the whole level, branch-free.  Only the
+       * backward scatter writes the table's gradient and it flags every row
+       * it writes, so an untouched row's gradient is 0 and adds nothing.
+       * The per-row flag test this replaces mispredicted on the ~40% of
+       * untouched rows scattered at random, and took 3x the Adam update
+       * itself (docs/benchmarks.md, "Roofline", session 28). */
+      s = sq_sum(f->g[0] + lo * (size_t)F, (hi - lo) * (size_t)F);
+    } else {
+      FOR_TOUCHED_ROWS(f, l, r, {
+        const float *g = f->g[0] + r * F;
+        for (int j = 0; j < F; j++) s += (double)g[j] * g[j];
+      });
+    }
     per_level[l] = s;
     bad[l] = !isfinite(s);
   }

@@ -1180,6 +1180,76 @@ ST_TEST(adam_scan_simd_matches_scalar) {
   free(out);
 }
 
+/* The gradient norm and the NaN guard on levels that take the scan path
+ * (summed over the whole level, without the per-row flags): the norm is the
+ * plain sum over every gradient, and a NaN or Inf in a touched row of a
+ * scanned level skips the step with every parameter unchanged. */
+ST_TEST(adam_scan_norm_and_nan_guard) {
+  st_field_config c;
+  st_field_config_default(&c);
+  c.log2_table_size = 12;
+  enum { N = 6000 };
+  float *x = malloc(sizeof(float) * N * 7), *y = x + N, *z = y + N, *dsg = z + N, *dr = dsg + N, *dg = dr + N,
+        *db = dg + N;
+  float *out = malloc(sizeof(float) * N * 4);
+  st_field *f;
+  CHECK_OK(st_field_create(&f, &c));
+  st_field_ws *ws;
+  CHECK_OK(st_field_ws_create(&ws, f, N, 8));
+  st_rng r;
+  st_rng_seed(&r, 5, 5);
+  const float bad[2] = {NAN, INFINITY};
+  for (int trial = 0; trial < 3; trial++) {
+    for (int k = 0; k < N * 7; k++) x[k] = st_rng_f32(&r);
+    for (int k = 3 * N; k < 7 * N; k++) x[k] -= 0.5f;
+    CHECK_OK(st_field_forward(f, ws, N, x, y, z, NULL, NULL, NULL, out, out + N, out + 2 * N, out + 3 * N));
+    CHECK_OK(st_field_backward(f, ws, N, dsg, dr, dg, db));
+    int scan_level = -1;
+    for (int l = f->hg.n_levels - 1; l >= 0 && scan_level < 0; l--)
+      if (f->list_count[l] == ST_LIST_SCAN) scan_level = l;
+    CHECK_MSG(scan_level >= 0, "no level took the scan path");
+    if (scan_level < 0) break;
+    double sq = 0;
+    size_t nonzero = 0;
+    for (int g = 0; g < 4; g++)
+      for (size_t k = 0; k < st_field_param_count(f, g); k++) {
+        sq += (double)f->g[g][k] * f->g[g][k];
+        nonzero += g == 0 && f->g[g][k] != 0;
+      }
+    CHECK(nonzero > 1000);
+    CHECK_CLOSE(st_field_grad_norm(f), sqrt(sq), 1e-12, 0);
+    if (trial == 2) break; /* the last batch steps cleanly */
+    /* a touched row of the scanned level carries the bad value */
+    size_t lo = f->hg.row_offset[scan_level], hi = f->hg.row_offset[scan_level + 1], row = hi;
+    for (size_t q = lo + (hi - lo) / 2; q < hi && row == hi; q++)
+      if (f->touched[q]) row = q;
+    CHECK(row < hi);
+    if (row >= hi) break;
+    f->g[0][row * (size_t)c.n_features + 1] = bad[trial];
+    float *before[4];
+    for (int g = 0; g < 4; g++) {
+      before[g] = malloc(sizeof(float) * st_field_param_count(f, g));
+      memcpy(before[g], f->p[g], sizeof(float) * st_field_param_count(f, g));
+    }
+    st_adam_config ac;
+    st_adam_config_default(&ac);
+    CHECK(st_field_adam_step(f, &ac) == ST_ERR_NUMERIC);
+    for (int g = 0; g < 4; g++) {
+      CHECK(!memcmp(before[g], f->p[g], sizeof(float) * st_field_param_count(f, g)));
+      free(before[g]);
+    }
+    CHECK(st_field_grad_norm(f) == 0 && f->step == 0);
+  }
+  st_adam_config ac;
+  st_adam_config_default(&ac);
+  CHECK_OK(st_field_adam_step(f, &ac));
+  CHECK(f->step == 1 && st_field_grad_norm(f) == 0);
+  st_field_ws_free(ws);
+  st_field_free(f);
+  free(x);
+  free(out);
+}
+
 /* Two runs with the same seed and thread count are bitwise equal (gradients
  * after several forward/backward calls and Adam steps). */
 ST_TEST(deterministic) {
