@@ -569,6 +569,23 @@ typedef struct {
   uint32_t *ri;
 } sink_t;
 
+/* What a cell's exit depends on: the cell, and in the shell the dominant
+ * axis and its sign, whose switch also ends a segment (shell_exit). */
+typedef struct {
+  int c[3], ka;
+  double sa;
+  int inner;
+} cell_key;
+
+static inline int same_key(const cell_key *k, const loc_t *L) {
+  return k->c[0] == L->c[0] && k->c[1] == L->c[1] && k->c[2] == L->c[2] && k->inner == L->inner &&
+         (L->inner || (k->ka == L->ka && k->sa == L->sa));
+}
+static inline void set_key(cell_key *k, const loc_t *L) {
+  k->c[0] = L->c[0], k->c[1] = L->c[1], k->c[2] = L->c[2];
+  k->ka = L->ka, k->sa = L->sa, k->inner = L->inner;
+}
+
 /* Marches one ray; writes up to cap samples into sink at offset `off` when
  * sink is non-NULL; returns the count.  Pass 1 (count) and pass 2 (fill) run
  * the identical computation, including the per-ray random stream. */
@@ -588,6 +605,8 @@ static int64_t march_one(const st_occupancy *o, const st_march_config *c, const 
   long guard = 64L * res + 8L * (long)cap + 1024;
   if (!sink) *t_first = INFINITY;
   loc_t L, L2;
+  cell_key ck = {{-1, -1, -1}, -1, 0, 0};
+  double te_kept = 0.0;
   while (t < tend && n < cap && guard-- > 0) {
     locate(r, res, t + nudge(t), &L);
     int outer = outer_layer(&L, res);
@@ -610,8 +629,19 @@ static int64_t march_one(const st_occupancy *o, const st_march_config *c, const 
     }
     double t1 = t + dt;
     if (t1 > tend) t1 = tend;
-    /* clip at the first empty cell within [t, t1] */
-    double te = t + nudge(t) + exit_dist(r, &L, res, 1);
+    /* clip at the first empty cell within [t, t1].  A cell holds several
+     * samples (~9 at dt_min in the box), so its exit is computed once and
+     * kept with the cell's key while it lies ahead (in the shell a ray can
+     * leave a cell and come back to it); not before the ray's first sample,
+     * so that pass 2, which starts there with nothing kept, computes what
+     * pass 1 did. */
+    double te;
+    if (n > 0 && te_kept > t + nudge(t) && same_key(&ck, &L)) {
+      te = te_kept;
+    } else {
+      te = t + nudge(t) + exit_dist(r, &L, res, 1);
+      set_key(&ck, &L), te_kept = te;
+    }
     for (int it = 0; te < t1 && it < 64; it++) {
       locate(r, res, te + nudge(te), &L2);
       if (outer_layer(&L2, res) || !occupied_at(o, &L2)) {
@@ -619,6 +649,7 @@ static int64_t march_one(const st_occupancy *o, const st_march_config *c, const 
         break;
       }
       te = te + nudge(te) + exit_dist(r, &L2, res, 1);
+      set_key(&ck, &L2), te_kept = te;
     }
     if (t1 > t) {
       if (n == 0 && !sink) *t_first = t;

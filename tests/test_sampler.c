@@ -297,6 +297,74 @@ ST_TEST(march_shell_block_matches_dense_indicator) {
   st_occ_free(o);
 }
 
+/* A grid of scattered cells (40% occupied at random, box and shell) makes
+ * rays cross hundreds of cell faces and, in the shell, leave cells and come
+ * back to them.  The intervals must lie in occupied cells and cover exactly
+ * the occupied length that a dense walk along each ray measures, the check
+ * on the marcher's kept cell exits (st_sampler.c, march_one). */
+ST_TEST(march_scattered_cells_match_dense_indicator) {
+  const int res = 32;
+  st_occupancy *o = NULL;
+  CHECK_OK(st_occ_create(&o, res));
+  if (!o) return;
+  st_rng g;
+  st_rng_seed(&g, 31, 3);
+  float *d = st_occ_density(o);
+  for (size_t k = 0; k < (size_t)res * res * res; k++) d[k] = st_rng_f32(&g) < 0.4f ? 1.0f : 0.0f;
+  st_occ_rebuild_bits(o, 1e-4f);
+  st_march_config c;
+  st_march_config_default(&c);
+  c.max_samples_per_ray = 1000000;
+  const double far = 6.0;
+  rays_t r;
+  rays_alloc(&r, 120);
+  rays_random(&r, &g, 0.8f, (float)far);
+  st_samples s;
+  st_samples_init(&s);
+  CHECK_OK(march(o, &c, &r, 3, &s));
+  size_t bad_pts = 0, nhit = 0, worse = 0;
+  double worst = 0, total = 0;
+  for (size_t i = 0; i < r.n; i++) {
+    double len = 0;
+    for (int64_t j = s.ray_start[i]; j < s.ray_start[i + 1]; j++) {
+      double t0 = s.t0[j], t1 = s.t1[j];
+      len += t1 - t0;
+      for (int q = 1; q < 8; q++) {
+        double tq = t0 + (t1 - t0) * q / 8.0, gg[3];
+        st_occ_contract(r.ox[i] + tq * r.dx[i], r.oy[i] + tq * r.dy[i], r.oz[i] + tq * r.dz[i], gg);
+        if (!st_occ_is_occupied(o, (float)gg[0], (float)gg[1], (float)gg[2])) bad_pts++;
+      }
+    }
+    /* the outermost layer of cells is never sampled (it stands for infinity) */
+    double dense = 0, h = 1e-4;
+    int prev = 0, flips = 0;
+    for (double t = 0; t < far; t += h) {
+      double tq = t + 0.5 * h, gg[3];
+      st_occ_contract(r.ox[i] + tq * r.dx[i], r.oy[i] + tq * r.dy[i], r.oz[i] + tq * r.dz[i], gg);
+      int cx = (int)(gg[0] * res), cy = (int)(gg[1] * res), cz = (int)(gg[2] * res);
+      int outer = cx <= 0 || cy <= 0 || cz <= 0 || cx >= res - 1 || cy >= res - 1 || cz >= res - 1;
+      int in = !outer && st_occ_is_occupied(o, (float)gg[0], (float)gg[1], (float)gg[2]);
+      if (in) dense += h;
+      flips += in != prev;
+      prev = in;
+    }
+    nhit += dense > 0;
+    total += len;
+    double err = fabs(len - dense), tol = h * (2.0 + flips);
+    if (err > worst) worst = err;
+    if (err > tol) worse++;
+  }
+  printf("  scattered cells: %zu of %zu rays hit, %zu samples, length %.4g, %zu interval points outside, worst "
+         "coverage error %.3g, %zu rays over tolerance\n",
+         nhit, r.n, s.nsamples, total, bad_pts, worst, worse);
+  CHECK(nhit > 100);
+  CHECK(bad_pts == 0);
+  CHECK(worse == 0);
+  st_samples_free(&s);
+  rays_free(&r);
+  st_occ_free(o);
+}
+
 /* Open water: an empty grid, and rays that miss the occupied box, emit
  * nothing. */
 ST_TEST(march_open_water_emits_nothing) {
