@@ -28,9 +28,9 @@ static void fill(st_rng *r, float *x, size_t n, int mode) {
   }
 }
 
-static const int Os[] = {1, 3, 4, 8, 9, 16, 17, 64};
+static const int Os[] = {1, 2, 3, 4, 5, 7, 8, 9, 11, 15, 16, 17, 64};
 static const int Is[] = {1, 3, 4, 5, 15, 32, 64};
-static const size_t Ns[] = {1, 7, 8, 15, 16, 17, 31, 32, 33, 100, 512};
+static const size_t Ns[] = {1, 7, 8, 15, 16, 17, 31, 32, 33, 100, 160, 200, 512};
 
 ST_TEST(simd_forward_matches_scalar) {
   st_rng r;
