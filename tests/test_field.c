@@ -1106,14 +1106,28 @@ ST_TEST(adam_medium_lr_scale_scales_and_holds) {
  * the touched rows, and its AVX-512 twin gives the scalar reference's bits:
  * two identical fields, one forced to the scalar level, three steps of
  * backward + Adam on batches large enough that the fine levels scan. */
+/* A small table (2^12 rows) and batches of SCAN_N samples: the fine levels
+ * take the scan path.  x holds [7][SCAN_N]: positions in [lo, lo + span)^3,
+ * then the four output gradients in [-0.5, 0.5); out [4][SCAN_N]. */
+enum { SCAN_N = 6000 };
+static void scan_config(st_field_config *c) {
+  st_field_config_default(c);
+  c->log2_table_size = 12;
+}
+static int scan_batch(st_field *f, st_field_ws *ws, st_rng *r, float lo, float span, float *x, float *out) {
+  const int N = SCAN_N;
+  for (int k = 0; k < N * 7; k++) x[k] = st_rng_f32(r);
+  for (int k = 0; k < 3 * N; k++) x[k] = lo + span * x[k];
+  for (int k = 3 * N; k < 7 * N; k++) x[k] -= 0.5f;
+  int rc = st_field_forward(f, ws, N, x, x + N, x + 2 * N, NULL, NULL, NULL, out, out + N, out + 2 * N, out + 3 * N);
+  return rc ? rc : st_field_backward(f, ws, N, x + 3 * N, x + 4 * N, x + 5 * N, x + 6 * N);
+}
+
 ST_TEST(adam_scan_simd_matches_scalar) {
   st_field_config c;
-  st_field_config_default(&c);
-  c.log2_table_size = 12;
-  enum { N = 6000 };
-  float *x = malloc(sizeof(float) * N * 7), *y = x + N, *z = y + N, *dsg = z + N, *dr = dsg + N, *dg = dr + N,
-        *db = dg + N;
-  float *out = malloc(sizeof(float) * N * 4);
+  scan_config(&c);
+  enum { N = SCAN_N };
+  float *x = malloc(sizeof(float) * N * 7), *out = malloc(sizeof(float) * N * 4);
   st_field *f[2];
   uint8_t *was = NULL;
   size_t nrows = 0, moved_rows = 0, kept_rows = 0, scanned_levels = 0;
@@ -1128,11 +1142,7 @@ ST_TEST(adam_scan_simd_matches_scalar) {
     st_rng_seed(&r, 9, 9);
     for (int it = 0; it < 3; it++) {
       /* a different corner of the grid each step: some rows stay untouched */
-      for (int k = 0; k < N * 7; k++) x[k] = st_rng_f32(&r);
-      for (int k = 0; k < 3 * N; k++) x[k] = 0.2f * (float)it + 0.6f * x[k];
-      for (int k = 3 * N; k < 7 * N; k++) x[k] -= 0.5f;
-      CHECK_OK(st_field_forward(f[run], ws, N, x, y, z, NULL, NULL, NULL, out, out + N, out + 2 * N, out + 3 * N));
-      CHECK_OK(st_field_backward(f[run], ws, N, dsg, dr, dg, db));
+      CHECK_OK(scan_batch(f[run], ws, &r, 0.2f * (float)it, 0.6f, x, out));
       if (run == 0 && it == 2) {
         nrows = f[0]->hg.row_offset[f[0]->hg.n_levels];
         was = malloc(nrows);
@@ -1186,12 +1196,9 @@ ST_TEST(adam_scan_simd_matches_scalar) {
  * scanned level skips the step with every parameter unchanged. */
 ST_TEST(adam_scan_norm_and_nan_guard) {
   st_field_config c;
-  st_field_config_default(&c);
-  c.log2_table_size = 12;
-  enum { N = 6000 };
-  float *x = malloc(sizeof(float) * N * 7), *y = x + N, *z = y + N, *dsg = z + N, *dr = dsg + N, *dg = dr + N,
-        *db = dg + N;
-  float *out = malloc(sizeof(float) * N * 4);
+  scan_config(&c);
+  enum { N = SCAN_N };
+  float *x = malloc(sizeof(float) * N * 7), *out = malloc(sizeof(float) * N * 4);
   st_field *f;
   CHECK_OK(st_field_create(&f, &c));
   st_field_ws *ws;
@@ -1200,10 +1207,7 @@ ST_TEST(adam_scan_norm_and_nan_guard) {
   st_rng_seed(&r, 5, 5);
   const float bad[2] = {NAN, INFINITY};
   for (int trial = 0; trial < 3; trial++) {
-    for (int k = 0; k < N * 7; k++) x[k] = st_rng_f32(&r);
-    for (int k = 3 * N; k < 7 * N; k++) x[k] -= 0.5f;
-    CHECK_OK(st_field_forward(f, ws, N, x, y, z, NULL, NULL, NULL, out, out + N, out + 2 * N, out + 3 * N));
-    CHECK_OK(st_field_backward(f, ws, N, dsg, dr, dg, db));
+    CHECK_OK(scan_batch(f, ws, &r, 0.0f, 1.0f, x, out));
     int scan_level = -1;
     for (int l = f->hg.n_levels - 1; l >= 0 && scan_level < 0; l--)
       if (f->list_count[l] == ST_LIST_SCAN) scan_level = l;

@@ -97,6 +97,22 @@ static int march(const st_occupancy *o, const st_march_config *c, const rays_t *
   return st_march_rays(o, c, r->n, r->ox, r->oy, r->oz, r->dx, r->dy, r->dz, r->nr, r->fr, &g, s);
 }
 
+/* Summed interval length of ray i; counts in *bad the points inside its
+ * intervals (7 a interval) that fall in empty cells. */
+static double sampled_length(const st_occupancy *o, const rays_t *r, size_t i, const st_samples *s, size_t *bad) {
+  double len = 0;
+  for (int64_t j = s->ray_start[i]; j < s->ray_start[i + 1]; j++) {
+    double t0 = s->t0[j], t1 = s->t1[j];
+    len += t1 - t0;
+    for (int q = 1; q < 8; q++) {
+      double tq = t0 + (t1 - t0) * q / 8.0, gg[3];
+      st_occ_contract(r->ox[i] + tq * r->dx[i], r->oy[i] + tq * r->dy[i], r->oz[i] + tq * r->dz[i], gg);
+      if (!st_occ_is_occupied(o, (float)gg[0], (float)gg[1], (float)gg[2])) (*bad)++;
+    }
+  }
+  return len;
+}
+
 /* Every interval of a ray against the analytic intersection with a box of
  * occupied cells: inside it, contiguous, covering it. */
 ST_TEST(march_box_matches_analytic_intersection) {
@@ -266,16 +282,7 @@ ST_TEST(march_shell_block_matches_dense_indicator) {
   size_t bad_pts = 0, nhit = 0;
   double worst_rel = 0;
   for (size_t i = 0; i < r.n; i++) {
-    double len = 0;
-    for (int64_t j = s.ray_start[i]; j < s.ray_start[i + 1]; j++) {
-      double t0 = s.t0[j], t1 = s.t1[j];
-      len += t1 - t0;
-      for (int q = 1; q < 8; q++) {
-        double tq = t0 + (t1 - t0) * q / 8.0, gg[3];
-        st_occ_contract(r.ox[i] + tq * r.dx[i], r.oy[i] + tq * r.dy[i], r.oz[i] + tq * r.dz[i], gg);
-        if (!st_occ_is_occupied(o, (float)gg[0], (float)gg[1], (float)gg[2])) bad_pts++;
-      }
-    }
+    double len = sampled_length(o, &r, i, &s, &bad_pts);
     /* dense indicator: the block spans normalised distance ~1.1..2.7 */
     double dense = 0, h = 2e-4;
     for (double t = 0.5; t < 6.0; t += h) {
@@ -325,16 +332,7 @@ ST_TEST(march_scattered_cells_match_dense_indicator) {
   size_t bad_pts = 0, nhit = 0, worse = 0;
   double worst = 0, total = 0;
   for (size_t i = 0; i < r.n; i++) {
-    double len = 0;
-    for (int64_t j = s.ray_start[i]; j < s.ray_start[i + 1]; j++) {
-      double t0 = s.t0[j], t1 = s.t1[j];
-      len += t1 - t0;
-      for (int q = 1; q < 8; q++) {
-        double tq = t0 + (t1 - t0) * q / 8.0, gg[3];
-        st_occ_contract(r.ox[i] + tq * r.dx[i], r.oy[i] + tq * r.dy[i], r.oz[i] + tq * r.dz[i], gg);
-        if (!st_occ_is_occupied(o, (float)gg[0], (float)gg[1], (float)gg[2])) bad_pts++;
-      }
-    }
+    double len = sampled_length(o, &r, i, &s, &bad_pts);
     /* the outermost layer of cells is never sampled (it stands for infinity) */
     double dense = 0, h = 1e-4;
     int prev = 0, flips = 0;
