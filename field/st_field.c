@@ -521,7 +521,7 @@ int st_field_density(const st_field *f, st_field_ws *ws, size_t n, const float *
   {
     int t = omp_get_thread_num();
     float *A = ws->scratch + (size_t)t * 2 * ws->maxdim * ST_TILE_LD, *B = A + (size_t)ws->maxdim * ST_TILE_LD;
-#pragma omp for schedule(dynamic, 4)
+#pragma omp for schedule(dynamic, 1)
     for (size_t k = 0; k < ntiles; k++) {
       size_t n0 = k * ST_TILE, ns = n - n0 < ST_TILE ? n - n0 : ST_TILE;
       /* encode into A with the tile as its own frame (ld = ST_TILE_LD) */
@@ -542,6 +542,9 @@ int st_field_ws_set_encoding(const st_field *f, st_field_ws *ws, size_t n, const
     return st_error_set(ST_ERR_ARG, "field encoding: %zu samples (leading dimension %zu) for a workspace of %zu", n, ld,
                         ws->max_samples);
   const size_t wld = st_field_ws_ld(n);
+  /* 32 rows of up to a few MB each: copied by the workspace's threads (one
+   * thread alone left the others waiting; st_prepass.c, assembly) */
+#pragma omp parallel for schedule(static) num_threads(ws->nthreads)
   for (int e = 0; e < f->enc_dim; e++) memcpy(ws->enc + (size_t)e * wld, enc + (size_t)e * ld, n * sizeof(float));
   return ST_OK;
 }
@@ -552,7 +555,9 @@ int st_field_encode(const st_field *f, st_field_ws *ws, size_t n, const float *g
   if (ws_check(f, ws, "field encode")) return ST_ERR_ARG;
   if (ld < n) return st_error_set(ST_ERR_ARG, "field encode: leading dimension %zu < %zu samples", ld, n);
   size_t ntiles = (n + ST_TILE - 1) / ST_TILE;
-#pragma omp parallel for schedule(dynamic, 4) num_threads(ws->nthreads)
+  /* one tile (512 samples, ~0.1 ms) at a time: the pre-pass's late rounds
+   * hold a few tiles, which chunks of 4 gave to one thread */
+#pragma omp parallel for schedule(dynamic, 1) num_threads(ws->nthreads)
   for (size_t k = 0; k < ntiles; k++) {
     size_t n0 = k * ST_TILE, ns = n - n0 < ST_TILE ? n - n0 : ST_TILE;
     st_hashgrid_encode_level(f->simd, &f->hg, f->p[0], gx, gy, gz, n0, n0 + ns, enc, ld);
@@ -568,7 +573,7 @@ int st_field_density_encoded(const st_field *f, st_field_ws *ws, size_t n, const
   {
     int t = omp_get_thread_num();
     float *A = ws->scratch + (size_t)t * 2 * ws->maxdim * ST_TILE_LD, *B = A + (size_t)ws->maxdim * ST_TILE_LD;
-#pragma omp for schedule(dynamic, 4)
+#pragma omp for schedule(dynamic, 1)
     for (size_t k = 0; k < ntiles; k++) {
       size_t n0 = k * ST_TILE, ns = n - n0 < ST_TILE ? n - n0 : ST_TILE;
       density_tile(f, enc + n0, ld, A, B, ns, sigma + n0);

@@ -188,7 +188,14 @@ int st_prepass_march(st_prepass *p, const st_field *f, st_field_ws *ws, const st
     const round_t *R = &p->r[r];
     const st_samples *s = &R->s;
     size_t ld = st_field_ws_ld(s->nsamples);
-    for (size_t j = 0; j < s->nrays; j++) {
+    /* a round holds each ray once, so the rays' segments (and fill[i]) are
+     * disjoint: copied in parallel (serial, the copies of samples and
+     * features here, in the trainer and into the field's workspace took ~5%
+     * of the main thread in a 2-thread fern profile while the other spun) */
+    const long long nrr = (long long)s->nrays;
+#pragma omp parallel for schedule(dynamic, 16)
+    for (long long jj = 0; jj < nrr; jj++) {
+      size_t j = (size_t)jj;
       size_t i = R->ray[j], len = (size_t)R->keep[j], src = (size_t)s->ray_start[j];
       if (!len) continue;
       size_t dst = (size_t)(rs[i] + p->fill[i]);

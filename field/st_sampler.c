@@ -724,7 +724,11 @@ int st_march_rays(const st_occupancy *o, const st_march_config *c, size_t nrays,
   double *tf = malloc((nrays ? nrays : 1) * sizeof *tf);
   if (!tf) return st_error_set(ST_ERR_NOMEM, "march: out of memory for %zu rays", nrays);
   int64_t cap = c->max_samples_per_ray;
-#pragma omp parallel for schedule(dynamic, 64)
+  /* Small chunks: the trainer's pre-pass marches 256 rays at a time and its
+   * later rounds only the few still open, which chunks of 64 left to one
+   * thread while the other waited (a ray costs microseconds, a chunk grab
+   * far less).  The schedule does not change any sample. */
+#pragma omp parallel for schedule(dynamic, 8)
   for (long long i = 0; i < nr; i++) {
     ray_t r = {{ox[i], oy[i], oz[i]}, {dx[i], dy[i], dz[i]}};
     rs[i + 1] = march_one(o, c, &r, near[i], far[i], seed, (size_t)i, NULL, 0, cap, &tf[i]);
@@ -736,7 +740,7 @@ int st_march_rays(const st_occupancy *o, const st_march_config *c, size_t nrays,
     return st_error_set(ST_ERR_NOMEM, "march: out of memory for %zu samples", ns);
   }
   sink_t sink = {out->t0, out->t1, out->gx, out->gy, out->gz, out->ray_index};
-#pragma omp parallel for schedule(dynamic, 64)
+#pragma omp parallel for schedule(dynamic, 8)
   for (long long i = 0; i < nr; i++) {
     int64_t cnt = rs[i + 1] - rs[i];
     if (cnt == 0) continue; /* open water costs one pass only */

@@ -776,8 +776,10 @@ int st_trainer_step(st_trainer *t, st_train_stats *st) {
       if (take < c->nrays) full = 1;
       const float *F = st_prepass_features(t->pre);
       const size_t E = st_field_enc_dim(t->field), len = (size_t)c->ray_start[take];
-      for (size_t e = 0; e < E; e++)
-        memcpy(t->enc_keep + e * budget + s->nsamples, F + e * c->nsamples, len * sizeof(float));
+      const long long EE = (long long)E;
+#pragma omp parallel for schedule(static)
+      for (long long e = 0; e < EE; e++)
+        memcpy(t->enc_keep + (size_t)e * budget + s->nsamples, F + (size_t)e * c->nsamples, len * sizeof(float));
       if ((rc = st_samples_append(s, c, take, (uint32_t)r0))) return rc;
     }
     nr = s->nrays;
