@@ -504,9 +504,13 @@ static const float *LB(const st_field *f, int k) { return f->p[f->layer[k].group
 static void density_tile(const st_field *f, const float *enc, size_t ld, float *A, float *B, size_t ns,
                          float *sigma) {
   const int E = f->enc_dim, H = f->cfg.density_hidden;
-  st_layer_fwd(f->simd, H, E, LW(f, 0), LB(f, 0), enc, ld, B, ST_TILE_LD, ns);
-  relu_rows(B, ST_TILE_LD, H, ns);
-  st_layer_fwd(f->simd, 1, H, LW(f, 1), LB(f, 1), B, ST_TILE_LD, A, ST_TILE_LD, ns);
+  /* fused where the kernel exists (AVX-512), the same bits either way */
+  size_t d = st_layer_fwd_relu_dot(f->simd, H, E, LW(f, 0), LB(f, 0), LW(f, 1), LB(f, 1)[0], enc, ld, A, ns);
+  if (d < ns) {
+    st_layer_fwd(f->simd, H, E, LW(f, 0), LB(f, 0), enc + d, ld, B, ST_TILE_LD, ns - d);
+    relu_rows(B, ST_TILE_LD, H, ns - d);
+    st_layer_fwd(f->simd, 1, H, LW(f, 1), LB(f, 1), B, ST_TILE_LD, A + d, ST_TILE_LD, ns - d);
+  }
   for (size_t s = 0; s < ns; s++) sigma[s] = st_trunc_expf(A[s]);
 }
 

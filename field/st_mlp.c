@@ -261,6 +261,44 @@ T_AVX512 static void fwd_avx512(int O, int I, const float *W, const float *b, co
   }
 }
 
+/* A hidden ReLU layer and a one-output head without storing the hidden
+ * layer: per 32 samples, 8 hidden rows at a time in 16 accumulators (the
+ * 8 x 2 block of fwd_avx512, the same operations), ReLU'd and folded into the
+ * head's two accumulators in row order, the head's own operation order in
+ * fwd_avx512.  So the result is st_layer_fwd(H, I) -> ReLU -> st_layer_fwd(1,
+ * H) at this level, bit for bit, without the hidden layer's 64 rows going
+ * to memory and back twice (the pre-pass MLP ran at 34% of the FMA peak). */
+T_AVX512 static size_t fwd_relu_dot_avx512(int H, int I, const float *W0, const float *b0, const float *w1, float b1,
+                                           const float *in, size_t ldi, float *out, size_t ns) {
+  const size_t n32 = ns & ~(size_t)31;
+  for (size_t n = 0; n < n32; n += 32) {
+    __m512 h0 = _mm512_set1_ps(b1), h1 = h0;
+    const __m512 zero = _mm512_setzero_ps();
+    for (int o = 0; o < H; o += 8) {
+      __m512 a[8][2];
+      for (int k = 0; k < 8; k++) a[k][0] = a[k][1] = _mm512_set1_ps(b0 ? b0[o + k] : 0.0f);
+      const float *w0 = W0 + (size_t)o * I;
+      for (int i = 0; i < I; i++) {
+        const float *x = in + (size_t)i * ldi + n;
+        __m512 x0 = _mm512_loadu_ps(x), x1 = _mm512_loadu_ps(x + 16);
+        for (int k = 0; k < 8; k++) {
+          __m512 w = _mm512_set1_ps(w0[(size_t)k * I + i]);
+          a[k][0] = _mm512_fmadd_ps(w, x0, a[k][0]);
+          a[k][1] = _mm512_fmadd_ps(w, x1, a[k][1]);
+        }
+      }
+      for (int k = 0; k < 8; k++) {
+        __m512 w = _mm512_set1_ps(w1[o + k]);
+        h0 = _mm512_fmadd_ps(w, _mm512_max_ps(a[k][0], zero), h0);
+        h1 = _mm512_fmadd_ps(w, _mm512_max_ps(a[k][1], zero), h1);
+      }
+    }
+    _mm512_storeu_ps(out + n, h0);
+    _mm512_storeu_ps(out + n + 16, h1);
+  }
+  return n32;
+}
+
 T_AVX512 static void bwdw_avx512(int O, int I, const float *dout, size_t ldd, const float *in, size_t ldi, size_t ns,
                                  float *dW, float *db) {
   int o = 0;
@@ -345,6 +383,17 @@ void st_layer_fwd(st_simd_level level, int O, int I, const float *W, const float
   (void)level;
 #endif
   fwd_scalar(O, I, W, b, in, ldi, out, ldo, ns);
+}
+
+size_t st_layer_fwd_relu_dot(st_simd_level level, int H, int I, const float *W0, const float *b0, const float *w1,
+                             float b1, const float *in, size_t ldi, float *out, size_t ns) {
+#ifdef ST_X86
+  if (st_mlp_effective_level(level) == ST_SIMD_AVX512 && H % 8 == 0)
+    return fwd_relu_dot_avx512(H, I, W0, b0, w1, b1, in, ldi, out, ns);
+#else
+  (void)level, (void)H, (void)I, (void)W0, (void)b0, (void)w1, (void)b1, (void)in, (void)ldi, (void)out, (void)ns;
+#endif
+  return 0;
 }
 
 void st_layer_bwd_w(st_simd_level level, int O, int I, const float *dout, size_t ldd, const float *in, size_t ldi,

@@ -26,6 +26,14 @@ void st_layer_fwd(st_simd_level level, int O, int I, const float *W, const float
  * Sums run in a fixed order for a given level and ns. */
 void st_layer_bwd_w(st_simd_level level, int O, int I, const float *dout, size_t ldd, const float *in, size_t ldi,
                     size_t ns, float *dW, float *db);
+/* out[n] = b1 + sum_o w1[o] relu(b0[o] + sum_i W0[o][i] in[i][n]) without
+ * storing the hidden layer, for the leading samples it handles (a multiple
+ * of 32; 0 below AVX-512 or when H is not a multiple of 8): returns how many.
+ * Bit for bit st_layer_fwd(H, I) -> relu -> st_layer_fwd(1, H) at the same
+ * level.  out may alias row 0 of in: a block's outputs are written after its
+ * inputs are read. */
+size_t st_layer_fwd_relu_dot(st_simd_level level, int H, int I, const float *W0, const float *b0, const float *w1,
+                             float b1, const float *in, size_t ldi, float *out, size_t ns);
 /* Transposes W[O][I] into Wt[I][O]. */
 void st_transpose(int O, int I, const float *W, float *Wt);
 

@@ -135,6 +135,46 @@ ST_TEST(simd_weight_grad_matches_scalar) {
 }
 
 /* Float kernels agree with the double reference kernels to float rounding. */
+/* The fused hidden-ReLU-head kernel (the density MLP without its hidden
+ * layer in memory) against the two layers and the ReLU it replaces, at the
+ * same level: the same bits, random and extreme inputs, out in its own
+ * buffer and aliasing row 0 of the input; below AVX-512 it declines (0). */
+ST_TEST(fused_relu_dot_matches_two_layers) {
+  st_rng r;
+  st_rng_seed(&r, 3, 7);
+  const int Hs[] = {8, 16, 64}, Ins[] = {1, 5, 32};
+  const size_t ns_list[] = {31, 32, 64, 100, 512};
+  st_simd_level hw = st_cpu_simd_hw();
+  for (int lvl = ST_SIMD_SCALAR; lvl <= (int)hw; lvl++)
+    for (int mode = 0; mode < 2; mode++)
+      for (size_t a = 0; a < 3; a++)
+        for (size_t bb = 0; bb < 3; bb++)
+          for (size_t c = 0; c < 5; c++) {
+            int H = Hs[a], I = Ins[bb];
+            size_t ns = ns_list[c], ld = ns + 3;
+            float *W0 = malloc(sizeof(float) * H * I), *b0 = malloc(sizeof(float) * H), *w1 = malloc(sizeof(float) * H);
+            float *in = malloc(sizeof(float) * I * ld), *in2 = malloc(sizeof(float) * I * ld);
+            float *hid = malloc(sizeof(float) * H * ld), *ref = malloc(sizeof(float) * ld), *got = malloc(sizeof(float) * ld);
+            fill(&r, W0, (size_t)H * I, mode);
+            fill(&r, b0, H, mode);
+            fill(&r, w1, H, mode);
+            fill(&r, in, (size_t)I * ld, mode);
+            float b1 = frand(&r, 1.0f);
+            st_layer_fwd((st_simd_level)lvl, H, I, W0, b0, in, ld, hid, ld, ns);
+            for (size_t k = 0; k < (size_t)H * ld; k++) hid[k] = hid[k] > 0.0f ? hid[k] : 0.0f;
+            st_layer_fwd((st_simd_level)lvl, 1, H, w1, &b1, hid, ld, ref, ld, ns);
+            size_t d = st_layer_fwd_relu_dot((st_simd_level)lvl, H, I, W0, b0, w1, b1, in, ld, got, ns);
+            int fused = st_mlp_effective_level((st_simd_level)lvl) == ST_SIMD_AVX512;
+            CHECK(d == (fused ? (ns & ~(size_t)31) : 0));
+            CHECK_MSG(!memcmp(ref, got, d * sizeof(float)), "level %d H %d I %d ns %zu: fused differs", lvl, H, I, ns);
+            /* out on row 0 of the input */
+            memcpy(in2, in, sizeof(float) * I * ld);
+            size_t d2 = st_layer_fwd_relu_dot((st_simd_level)lvl, H, I, W0, b0, w1, b1, in2, ld, in2, ns);
+            CHECK(d2 == d && !memcmp(ref, in2, d * sizeof(float)));
+            free(W0), free(b0), free(w1), free(in), free(in2), free(hid), free(ref), free(got);
+          }
+}
+
 ST_TEST(float_kernels_match_double_reference) {
   st_rng r;
   st_rng_seed(&r, 3, 1);
