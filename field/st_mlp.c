@@ -186,6 +186,26 @@ T_AVX512 static inline __mmask16 avx512_mask(size_t rem) {
   return rem >= 16 ? (__mmask16)0xffff : (__mmask16)((1u << rem) - 1u);
 }
 
+/* Outputs o..o+7 of a layer for samples n..n+31 into 16 accumulators: each
+ * lane the bias, then an FMA per input in order i = 0..I-1 (the scalar
+ * reference's order).  Shared by the plain layer and the fused density MLP,
+ * which must give the same bits. */
+T_AVX512 static inline __attribute__((always_inline)) void fwd_8x32_avx512(int I, const float *W, const float *b,
+                                                                          const float *in, size_t ldi, int o,
+                                                                          size_t n, __m512 a[8][2]) {
+  for (int k = 0; k < 8; k++) a[k][0] = a[k][1] = _mm512_set1_ps(b ? b[o + k] : 0.0f);
+  const float *w0 = W + (size_t)o * I;
+  for (int i = 0; i < I; i++) {
+    const float *x = in + (size_t)i * ldi + n;
+    __m512 x0 = _mm512_loadu_ps(x), x1 = _mm512_loadu_ps(x + 16);
+    for (int k = 0; k < 8; k++) {
+      __m512 w = _mm512_set1_ps(w0[(size_t)k * I + i]);
+      a[k][0] = _mm512_fmadd_ps(w, x0, a[k][0]);
+      a[k][1] = _mm512_fmadd_ps(w, x1, a[k][1]);
+    }
+  }
+}
+
 T_AVX512 static void fwd_avx512(int O, int I, const float *W, const float *b, const float *in, size_t ldi, float *out,
                                 size_t ldo, size_t ns) {
   size_t n = 0;
@@ -195,17 +215,7 @@ T_AVX512 static void fwd_avx512(int O, int I, const float *W, const float *b, co
     int o = 0;
     for (; o + 8 <= O; o += 8) {
       __m512 a[8][2];
-      for (int k = 0; k < 8; k++) a[k][0] = a[k][1] = _mm512_set1_ps(b ? b[o + k] : 0.0f);
-      const float *w0 = W + (size_t)o * I;
-      for (int i = 0; i < I; i++) {
-        const float *x = in + (size_t)i * ldi + n;
-        __m512 x0 = _mm512_loadu_ps(x), x1 = _mm512_loadu_ps(x + 16);
-        for (int k = 0; k < 8; k++) {
-          __m512 w = _mm512_set1_ps(w0[(size_t)k * I + i]);
-          a[k][0] = _mm512_fmadd_ps(w, x0, a[k][0]);
-          a[k][1] = _mm512_fmadd_ps(w, x1, a[k][1]);
-        }
-      }
+      fwd_8x32_avx512(I, W, b, in, ldi, o, n, a);
       for (int k = 0; k < 8; k++) {
         _mm512_storeu_ps(out + (size_t)(o + k) * ldo + n, a[k][0]);
         _mm512_storeu_ps(out + (size_t)(o + k) * ldo + n + 16, a[k][1]);
@@ -276,17 +286,7 @@ T_AVX512 static size_t fwd_relu_dot_avx512(int H, int I, const float *W0, const 
     const __m512 zero = _mm512_setzero_ps();
     for (int o = 0; o < H; o += 8) {
       __m512 a[8][2];
-      for (int k = 0; k < 8; k++) a[k][0] = a[k][1] = _mm512_set1_ps(b0 ? b0[o + k] : 0.0f);
-      const float *w0 = W0 + (size_t)o * I;
-      for (int i = 0; i < I; i++) {
-        const float *x = in + (size_t)i * ldi + n;
-        __m512 x0 = _mm512_loadu_ps(x), x1 = _mm512_loadu_ps(x + 16);
-        for (int k = 0; k < 8; k++) {
-          __m512 w = _mm512_set1_ps(w0[(size_t)k * I + i]);
-          a[k][0] = _mm512_fmadd_ps(w, x0, a[k][0]);
-          a[k][1] = _mm512_fmadd_ps(w, x1, a[k][1]);
-        }
-      }
+      fwd_8x32_avx512(I, W0, b0, in, ldi, o, n, a);
       for (int k = 0; k < 8; k++) {
         __m512 w = _mm512_set1_ps(w1[o + k]);
         h0 = _mm512_fmadd_ps(w, _mm512_max_ps(a[k][0], zero), h0);
