@@ -905,13 +905,21 @@ void st_adam_config_default(st_adam_config *c) {
   c->medium_lr_scale = 1.0f;
 }
 
-/* Visits the touched rows of level l.  When many rows of a level are touched
- * (common for the fine hashed levels) a sequential scan of the flags beats
- * the list, whose first-touch order is random in memory. */
+/* Whether level l's touched rows are found by scanning its flags (the
+ * scatter marked it, or its list covers more than 1/8 of the rows) rather
+ * than through its list.  When many rows of a level are touched (common for
+ * the fine hashed levels) a sequential scan of the flags beats the list,
+ * whose first-touch order is random in memory. */
+static inline int level_scans(const st_field *f, int l) {
+  size_t rows = f->hg.row_offset[l + 1] - f->hg.row_offset[l];
+  return f->list_count[l] == ST_LIST_SCAN || f->list_count[l] * 8 > rows;
+}
+
+/* Visits the touched rows of level l (see level_scans). */
 #define FOR_TOUCHED_ROWS(f, l, r, BODY)                                            \
   do {                                                                             \
     size_t lo_ = (f)->hg.row_offset[l], hi_ = (f)->hg.row_offset[(l) + 1];         \
-    if ((f)->list_count[l] == ST_LIST_SCAN || (f)->list_count[l] * 8 > hi_ - lo_) { \
+    if (level_scans((f), (l))) {                                                   \
       for (size_t r = lo_; r < hi_; r++)                                           \
         if ((f)->touched[r]) BODY                                                  \
     } else {                                                                       \
@@ -968,7 +976,7 @@ static double grad_sq(const st_field *f, int *finite) {
   for (int l = 0; l < f->hg.n_levels; l++) {
     size_t lo = f->hg.row_offset[l], hi = f->hg.row_offset[l + 1];
     double s = 0.0;
-    if (f->list_count[l] == ST_LIST_SCAN || f->list_count[l] * 8 > hi - lo) {
+    if (level_scans(f, l)) {
       /* Most rows touched: sum the whole level, branch-free.  Only the
        * backward scatter writes the table's gradient and it flags every row
        * it writes, so an untouched row's gradient is 0 and adds nothing.
@@ -1124,7 +1132,7 @@ int st_field_adam_step(st_field *f, const st_adam_config *c) {
 #pragma omp parallel for schedule(dynamic, 1)
   for (int l = 0; l < f->hg.n_levels; l++) {
     size_t lo = f->hg.row_offset[l], hi = f->hg.row_offset[l + 1];
-    if (f->list_count[l] == ST_LIST_SCAN || f->list_count[l] * 8 > hi - lo) {
+    if (level_scans(f, l)) {
       /* most rows touched (the fine levels): a branch-free pass over the
        * level, vectorised, then the flags cleared at once */
       adam_scan(f->simd, F, lo, hi, f->p[0], f->m[0], f->v[0], f->g[0], f->touched, scale, b1, b2, lr_t, eps_t);
