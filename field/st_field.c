@@ -487,13 +487,6 @@ void st_field_contract(size_t n, const float *x, const float *y, const float *z,
 
 /* ------------------------------------------------------------------ object forward */
 
-static void relu_rows(float *x, size_t ld, int rows, size_t ns) {
-  for (int r = 0; r < rows; r++) {
-    float *p = x + (size_t)r * ld;
-    for (size_t n = 0; n < ns; n++) p[n] = p[n] > 0.0f ? p[n] : 0.0f;
-  }
-}
-
 static const float *LW(const st_field *f, int k) { return f->p[f->layer[k].group] + f->layer[k].w; }
 static const float *LB(const st_field *f, int k) { return f->p[f->layer[k].group] + f->layer[k].b; }
 
@@ -507,11 +500,10 @@ static void density_tile(const st_field *f, const float *enc, size_t ld, float *
   /* fused where the kernel exists (AVX-512), the same bits either way */
   size_t d = st_layer_fwd_relu_dot(f->simd, H, E, LW(f, 0), LB(f, 0), LW(f, 1), LB(f, 1)[0], enc, ld, A, ns);
   if (d < ns) {
-    st_layer_fwd(f->simd, H, E, LW(f, 0), LB(f, 0), enc + d, ld, B, ST_TILE_LD, ns - d);
-    relu_rows(B, ST_TILE_LD, H, ns - d);
+    st_layer_fwd_relu(f->simd, H, E, LW(f, 0), LB(f, 0), enc + d, ld, B, ST_TILE_LD, ns - d);
     st_layer_fwd(f->simd, 1, H, LW(f, 1), LB(f, 1), B, ST_TILE_LD, A + d, ST_TILE_LD, ns - d);
   }
-  for (size_t s = 0; s < ns; s++) sigma[s] = st_trunc_expf(A[s]);
+  st_trunc_exp_row(f->simd, A, sigma, ns);
 }
 
 int st_field_density(const st_field *f, st_field_ws *ws, size_t n, const float *gx, const float *gy, const float *gz,
@@ -613,28 +605,27 @@ static int forward_impl(const st_field *f, st_field_ws *ws, size_t n, const floa
     for (size_t n0 = a; n0 < e; n0 += ST_TILE) {
       size_t ns = e - n0 < ST_TILE ? e - n0 : ST_TILE;
       if (!encoded) st_hashgrid_encode_level(f->simd, &f->hg, f->p[0], gx, gy, gz, n0, n0 + ns, ws->enc, ld);
-      st_layer_fwd(f->simd, H, E, LW(f, 0), LB(f, 0), ws->enc + n0, ld, ws->h1 + n0, ld, ns);
-      relu_rows(ws->h1 + n0, ld, H, ns);
+      /* the ReLUs applied as the layers store, the output activations in
+       * SIMD passes: each was a scalar pass over the tile (the sigmoid's
+       * libm expf alone a seventh of this loop's time) */
+      st_layer_fwd_relu(f->simd, H, E, LW(f, 0), LB(f, 0), ws->enc + n0, ld, ws->h1 + n0, ld, ns);
       st_layer_fwd(f->simd, D, H, LW(f, 1), LB(f, 1), ws->h1 + n0, ld, ws->dout + n0, ld, ns);
-      for (size_t s = 0; s < ns; s++) sigma[n0 + s] = st_trunc_expf(ws->dout[n0 + s]);
+      st_trunc_exp_row(f->simd, ws->dout + n0, sigma + n0, ns);
       if (c->view_dependent)
         st_sh_eval(c->dir_sh_degree, ns, dx + n0, dy + n0, dz + n0, ws->dout + (size_t)(1 + G) * ld + n0, ld);
       const float *in = ws->dout + ld + n0;
       for (int k = 0; k < CL; k++) {
         float *o = ws->hc + (size_t)k * CH * ld + n0;
-        st_layer_fwd(f->simd, CH, f->layer[2 + k].I, LW(f, 2 + k), LB(f, 2 + k), in, ld, o, ld, ns);
-        relu_rows(o, ld, CH, ns);
+        st_layer_fwd_relu(f->simd, CH, f->layer[2 + k].I, LW(f, 2 + k), LB(f, 2 + k), in, ld, o, ld, ns);
         in = o;
       }
       float *o = ws->rgb + n0;
       st_layer_fwd(f->simd, 3, CH, LW(f, 2 + CL), LB(f, 2 + CL), in, ld, o, ld, ns);
       float *outs[3] = {r, g, b};
-      for (int ch = 0; ch < 3; ch++)
-        for (size_t s = 0; s < ns; s++) {
-          float v = st_sigmoidf(o[(size_t)ch * ld + s]);
-          o[(size_t)ch * ld + s] = v;
-          outs[ch][n0 + s] = v;
-        }
+      for (int ch = 0; ch < 3; ch++) {
+        st_sigmoid_row(f->simd, o + (size_t)ch * ld, o + (size_t)ch * ld, ns);
+        memcpy(outs[ch] + n0, o + (size_t)ch * ld, ns * sizeof(float));
+      }
     }
   }
   return ST_OK;
@@ -652,14 +643,6 @@ int st_field_forward_encoded(const st_field *f, st_field_ws *ws, size_t n, const
 }
 
 /* ------------------------------------------------------------------ object backward */
-
-static void mask_relu(float *d, size_t ldd, const float *act, size_t lda, int rows, size_t ns) {
-  for (int r = 0; r < rows; r++) {
-    float *p = d + (size_t)r * ldd;
-    const float *q = act + (size_t)r * lda;
-    for (size_t n = 0; n < ns; n++) p[n] = q[n] > 0.0f ? p[n] : 0.0f;
-  }
-}
 
 /* Sums per-thread partial gradients into the field's gradient in thread
  * order (deterministic), and clears the partials. */
@@ -728,8 +711,7 @@ int st_field_backward(st_field *f, st_field_ws *ws, size_t n, const float *d_sig
         float *pw = partial_of(ws, f, t, 2, L->w), *pb = partial_of(ws, f, t, 2, L->b);
         st_layer_bwd_w(f->simd, L->O, L->I, cur, ST_TILE_LD, in, ld, ns, pw, pb);
         if (k > 0) {
-          st_layer_fwd(f->simd, L->I, L->O, ws->wt[2] + L->w, NULL, cur, ST_TILE_LD, nxt, ST_TILE_LD, ns);
-          mask_relu(nxt, ST_TILE_LD, in, ld, L->I, ns);
+          st_layer_fwd_mask(f->simd, L->I, L->O, ws->wt[2] + L->w, NULL, cur, ST_TILE_LD, in, ld, nxt, ST_TILE_LD, ns);
         } else if (G > 0) {
           /* only the geo-feature rows of the colour input need a gradient;
            * they land in rows 1..G of nxt, row 0 is the density */
@@ -740,13 +722,11 @@ int st_field_backward(st_field *f, st_field_ws *ws, size_t n, const float *d_sig
         nxt = tmp;
       }
       /* cur = d(density MLP output) [D][TILE]; row 0 through trunc_exp */
-      for (size_t s = 0; s < ns; s++)
-        cur[s] = d_sigma ? d_sigma[n0 + s] * st_trunc_exp_gradf(ws->dout[n0 + s]) : 0.0f;
+      st_trunc_exp_grad_row(f->simd, ws->dout + n0, d_sigma ? d_sigma + n0 : NULL, cur, ns);
       const st_layer_desc *L1 = &f->layer[1], *L0 = &f->layer[0];
       st_layer_bwd_w(f->simd, D, H, cur, ST_TILE_LD, ws->h1 + n0, ld, ns, partial_of(ws, f, t, 1, L1->w),
                      partial_of(ws, f, t, 1, L1->b));
-      st_layer_fwd(f->simd, H, D, ws->wt[1] + L1->w, NULL, cur, ST_TILE_LD, nxt, ST_TILE_LD, ns);
-      mask_relu(nxt, ST_TILE_LD, ws->h1 + n0, ld, H, ns);
+      st_layer_fwd_mask(f->simd, H, D, ws->wt[1] + L1->w, NULL, cur, ST_TILE_LD, ws->h1 + n0, ld, nxt, ST_TILE_LD, ns);
       st_layer_bwd_w(f->simd, H, E, nxt, ST_TILE_LD, ws->enc + n0, ld, ns, partial_of(ws, f, t, 1, L0->w),
                      partial_of(ws, f, t, 1, L0->b));
       st_layer_fwd(f->simd, E, H, ws->wt[1] + L0->w, NULL, nxt, ST_TILE_LD, ws->d_enc + n0, ld, ns);

@@ -177,24 +177,18 @@ int st_field_input_grad(const st_field *f, size_t n, const float *gx, const floa
       size_t n0 = ti * GT, ns = n - n0 < GT ? n - n0 : GT;
       /* ---- forward (same kernels and order as st_field_forward) ---- */
       st_hashgrid_encode_level(f->simd, &f->hg, f->p[0], gx + n0, gy + n0, gz + n0, 0, ns, enc, GT);
-      st_layer_fwd(f->simd, H, E, LW(f, 0), LB(f, 0), enc, GT, h1, GT, ns);
-      for (int h = 0; h < H; h++)
-        for (size_t s = 0; s < ns; s++) h1[(size_t)h * GT + s] = fmaxf(h1[(size_t)h * GT + s], 0.0f);
+      st_layer_fwd_relu(f->simd, H, E, LW(f, 0), LB(f, 0), enc, GT, h1, GT, ns);
       st_layer_fwd(f->simd, D, H, LW(f, 1), LB(f, 1), h1, GT, dout, GT, ns);
       if (VD) st_sh_eval(c->dir_sh_degree, ns, dx + n0, dy + n0, dz + n0, dout + (size_t)(1 + G) * GT, GT);
       const float *in = dout + GT;
       for (int k = 0; k < CL; k++) {
         float *o = hc + (size_t)k * CH * GT;
-        st_layer_fwd(f->simd, CH, f->layer[2 + k].I, LW(f, 2 + k), LB(f, 2 + k), in, GT, o, GT, ns);
-        for (int h = 0; h < CH; h++)
-          for (size_t s = 0; s < ns; s++) o[(size_t)h * GT + s] = fmaxf(o[(size_t)h * GT + s], 0.0f);
+        st_layer_fwd_relu(f->simd, CH, f->layer[2 + k].I, LW(f, 2 + k), LB(f, 2 + k), in, GT, o, GT, ns);
         in = o;
       }
       st_layer_fwd(f->simd, 3, CH, LW(f, 2 + CL), LB(f, 2 + CL), in, GT, rgb, GT, ns);
-      for (int ch = 0; ch < 3; ch++)
-        for (size_t s = 0; s < ns; s++) rgb[(size_t)ch * GT + s] = st_sigmoidf(rgb[(size_t)ch * GT + s]);
-      if (sigma)
-        for (size_t s = 0; s < ns; s++) sigma[n0 + s] = st_trunc_expf(dout[s]);
+      for (int ch = 0; ch < 3; ch++) st_sigmoid_row(f->simd, rgb + (size_t)ch * GT, rgb + (size_t)ch * GT, ns);
+      if (sigma) st_trunc_exp_row(f->simd, dout, sigma + n0, ns);
       for (int ch = 0; ch < 3; ch++)
         if (outc[ch]) memcpy(outc[ch] + n0, rgb + (size_t)ch * GT, ns * sizeof(float));
       /* ---- data backward ---- */
@@ -206,13 +200,11 @@ int st_field_input_grad(const st_field *f, size_t n, const float *gx, const floa
       float *cur = A, *nxt = B;
       for (int k = CL; k >= 0; k--) {
         const st_layer_desc *Ld = &f->layer[2 + k];
-        st_layer_fwd(f->simd, Ld->I, Ld->O, wtg[2] + Ld->w, NULL, cur, GT, nxt, GT, ns);
-        if (k > 0) {
-          const float *act = hc + (size_t)(k - 1) * CH * GT;
-          for (int h = 0; h < Ld->I; h++)
-            for (size_t s = 0; s < ns; s++)
-              if (!(act[(size_t)h * GT + s] > 0.0f)) nxt[(size_t)h * GT + s] = 0.0f;
-        }
+        if (k > 0)
+          st_layer_fwd_mask(f->simd, Ld->I, Ld->O, wtg[2] + Ld->w, NULL, cur, GT, hc + (size_t)(k - 1) * CH * GT, GT, nxt,
+                            GT, ns);
+        else
+          st_layer_fwd(f->simd, Ld->I, Ld->O, wtg[2] + Ld->w, NULL, cur, GT, nxt, GT, ns);
         float *tmp = cur;
         cur = nxt;
         nxt = tmp;
@@ -236,12 +228,9 @@ int st_field_input_grad(const st_field *f, size_t n, const float *gx, const floa
       }
       /* d(density MLP output) into nxt: row 0 through trunc_exp (0 past
        * its bound, as in st_field_backward), rows 1..G geo */
-      for (size_t s = 0; s < ns; s++) nxt[s] = d_sigma ? d_sigma[n0 + s] * st_trunc_exp_gradf(dout[s]) : 0.0f;
+      st_trunc_exp_grad_row(f->simd, dout, d_sigma ? d_sigma + n0 : NULL, nxt, ns);
       for (int k = 0; k < G; k++) memcpy(nxt + (size_t)(1 + k) * GT, cur + (size_t)k * GT, ns * sizeof(float));
-      st_layer_fwd(f->simd, H, D, wtg[1] + f->layer[1].w, NULL, nxt, GT, cur, GT, ns);
-      for (int h = 0; h < H; h++)
-        for (size_t s = 0; s < ns; s++)
-          if (!(h1[(size_t)h * GT + s] > 0.0f)) cur[(size_t)h * GT + s] = 0.0f;
+      st_layer_fwd_mask(f->simd, H, D, wtg[1] + f->layer[1].w, NULL, nxt, GT, h1, GT, cur, GT, ns);
       st_layer_fwd(f->simd, E, H, wtg[1] + f->layer[0].w, NULL, cur, GT, nxt, GT, ns); /* d_enc */
       for (size_t s = 0; s < ns; s++) {
         float p[3] = {gx[n0 + s], gy[n0 + s], gz[n0 + s]}, dp[3] = {0, 0, 0};

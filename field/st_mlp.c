@@ -9,8 +9,13 @@
 
 /* ---------------------------------------------------------------- scalar */
 
+/* What a layer does to its sums before they are stored (the ReLU forward,
+ * or the ReLU backward's mask by the stored activation): applied in
+ * registers, so the outputs are not read and written a second time. */
+enum { EPI_NONE, EPI_RELU, EPI_MASK };
+
 static void fwd_scalar(int O, int I, const float *W, const float *b, const float *in, size_t ldi, float *out,
-                       size_t ldo, size_t ns) {
+                       size_t ldo, size_t ns, int epi, const float *act, size_t lda) {
   for (int o = 0; o < O; o++) {
     float *y = out + (size_t)o * ldo;
     float bo = b ? b[o] : 0.0f;
@@ -22,6 +27,11 @@ static void fwd_scalar(int O, int I, const float *W, const float *b, const float
       const float *x = in + (size_t)i * ldi;
       for (size_t n = 0; n < ns; n++) y[n] += w * x[n];
     }
+    /* NaN and -0 go to +0, as max(v, +0) does in the SIMD kernels */
+    if (epi == EPI_RELU)
+      for (size_t n = 0; n < ns; n++) y[n] = y[n] > 0.0f ? y[n] : 0.0f;
+    else if (epi == EPI_MASK)
+      for (size_t n = 0; n < ns; n++) y[n] = act[(size_t)o * lda + n] > 0.0f ? y[n] : 0.0f;
   }
 }
 
@@ -53,8 +63,19 @@ T_AVX2 static inline __m256i avx2_tail_mask(size_t rem) {
   return _mm256_cmpgt_epi32(_mm256_set1_epi32((int)rem), idx);
 }
 
+/* The epilogue on 8 sums; act points at the same lanes of the activation
+ * row (m: the lanes to read, all of them in the main loop). */
+T_AVX2 static inline __m256 epi_avx2(int epi, __m256 v, const float *act, __m256i m) {
+  if (epi == EPI_RELU) return _mm256_max_ps(v, _mm256_setzero_ps()); /* max(NaN, 0) = 0, max(-0, +0) = +0 */
+  if (epi == EPI_MASK)
+    return _mm256_and_ps(v, _mm256_cmp_ps(_mm256_maskload_ps(act, m), _mm256_setzero_ps(), _CMP_GT_OQ));
+  return v;
+}
+
 T_AVX2 static void fwd_avx2(int O, int I, const float *W, const float *b, const float *in, size_t ldi, float *out,
-                            size_t ldo, size_t ns) {
+                            size_t ldo, size_t ns, int epi, const float *act, size_t lda) {
+  const __m256i all = _mm256_set1_epi32(-1);
+#define EPI8(v, o_, n_, m_) epi_avx2(epi, (v), act ? act + (size_t)(o_) * lda + (n_) : NULL, (m_))
   size_t n = 0;
   /* 4 outputs x 16 samples = 8 independent accumulators (FMA latency 4 x 2 ports). */
   for (; n + 16 <= ns; n += 16) {
@@ -73,8 +94,8 @@ T_AVX2 static void fwd_avx2(int O, int I, const float *W, const float *b, const 
         }
       }
       for (int k = 0; k < 4; k++) {
-        _mm256_storeu_ps(out + (size_t)(o + k) * ldo + n, a[k][0]);
-        _mm256_storeu_ps(out + (size_t)(o + k) * ldo + n + 8, a[k][1]);
+        _mm256_storeu_ps(out + (size_t)(o + k) * ldo + n, EPI8(a[k][0], o + k, n, all));
+        _mm256_storeu_ps(out + (size_t)(o + k) * ldo + n + 8, EPI8(a[k][1], o + k, n + 8, all));
       }
     }
     for (; o < O; o++) {
@@ -85,8 +106,8 @@ T_AVX2 static void fwd_avx2(int O, int I, const float *W, const float *b, const 
         a0 = _mm256_fmadd_ps(w, _mm256_loadu_ps(x), a0);
         a1 = _mm256_fmadd_ps(w, _mm256_loadu_ps(x + 8), a1);
       }
-      _mm256_storeu_ps(out + (size_t)o * ldo + n, a0);
-      _mm256_storeu_ps(out + (size_t)o * ldo + n + 8, a1);
+      _mm256_storeu_ps(out + (size_t)o * ldo + n, EPI8(a0, o, n, all));
+      _mm256_storeu_ps(out + (size_t)o * ldo + n + 8, EPI8(a1, o, n + 8, all));
     }
   }
   for (; n < ns; n += 8) {
@@ -98,9 +119,10 @@ T_AVX2 static void fwd_avx2(int O, int I, const float *W, const float *b, const 
         __m256 w = _mm256_broadcast_ss(W + (size_t)o * I + i);
         a = _mm256_fmadd_ps(w, _mm256_maskload_ps(in + (size_t)i * ldi + n, m), a);
       }
-      _mm256_maskstore_ps(out + (size_t)o * ldo + n, m, a);
+      _mm256_maskstore_ps(out + (size_t)o * ldo + n, m, EPI8(a, o, n, m));
     }
   }
+#undef EPI8
 }
 
 T_AVX2 static inline float avx2_hsum(__m256 v) {
@@ -206,8 +228,17 @@ T_AVX512 static inline __attribute__((always_inline)) void fwd_8x32_avx512(int I
   }
 }
 
+/* The epilogue on 16 sums (m: the lanes of act to read). */
+T_AVX512 static inline __m512 epi_avx512(int epi, __m512 v, const float *act, __mmask16 m) {
+  if (epi == EPI_RELU) return _mm512_max_ps(v, _mm512_setzero_ps()); /* max(NaN, 0) = 0, max(-0, +0) = +0 */
+  if (epi == EPI_MASK)
+    return _mm512_maskz_mov_ps(_mm512_cmp_ps_mask(_mm512_maskz_loadu_ps(m, act), _mm512_setzero_ps(), _CMP_GT_OQ), v);
+  return v;
+}
+
 T_AVX512 static void fwd_avx512(int O, int I, const float *W, const float *b, const float *in, size_t ldi, float *out,
-                                size_t ldo, size_t ns) {
+                                size_t ldo, size_t ns, int epi, const float *act, size_t lda) {
+#define EPI16(v, o_, n_, m_) epi_avx512(epi, (v), act ? act + (size_t)(o_) * lda + (n_) : NULL, (m_))
   size_t n = 0;
   /* 8 outputs x 32 samples = 16 accumulators; the weight broadcasts fold
    * into the FMA's memory operand, so per 16 FMAs only 2 vector loads. */
@@ -217,8 +248,8 @@ T_AVX512 static void fwd_avx512(int O, int I, const float *W, const float *b, co
       __m512 a[8][2];
       fwd_8x32_avx512(I, W, b, in, ldi, o, n, a);
       for (int k = 0; k < 8; k++) {
-        _mm512_storeu_ps(out + (size_t)(o + k) * ldo + n, a[k][0]);
-        _mm512_storeu_ps(out + (size_t)(o + k) * ldo + n + 16, a[k][1]);
+        _mm512_storeu_ps(out + (size_t)(o + k) * ldo + n, EPI16(a[k][0], o + k, n, 0xffff));
+        _mm512_storeu_ps(out + (size_t)(o + k) * ldo + n + 16, EPI16(a[k][1], o + k, n + 16, 0xffff));
       }
     }
     for (; o + 2 <= O; o += 2) {
@@ -233,10 +264,10 @@ T_AVX512 static void fwd_avx512(int O, int I, const float *W, const float *b, co
         a10 = _mm512_fmadd_ps(w1, x0, a10);
         a11 = _mm512_fmadd_ps(w1, x1, a11);
       }
-      _mm512_storeu_ps(out + (size_t)o * ldo + n, a00);
-      _mm512_storeu_ps(out + (size_t)o * ldo + n + 16, a01);
-      _mm512_storeu_ps(out + (size_t)(o + 1) * ldo + n, a10);
-      _mm512_storeu_ps(out + (size_t)(o + 1) * ldo + n + 16, a11);
+      _mm512_storeu_ps(out + (size_t)o * ldo + n, EPI16(a00, o, n, 0xffff));
+      _mm512_storeu_ps(out + (size_t)o * ldo + n + 16, EPI16(a01, o, n + 16, 0xffff));
+      _mm512_storeu_ps(out + (size_t)(o + 1) * ldo + n, EPI16(a10, o + 1, n, 0xffff));
+      _mm512_storeu_ps(out + (size_t)(o + 1) * ldo + n + 16, EPI16(a11, o + 1, n + 16, 0xffff));
     }
     for (; o < O; o++) {
       __m512 a0 = _mm512_set1_ps(b ? b[o] : 0.0f), a1 = a0;
@@ -246,8 +277,8 @@ T_AVX512 static void fwd_avx512(int O, int I, const float *W, const float *b, co
         a0 = _mm512_fmadd_ps(w, _mm512_loadu_ps(x), a0);
         a1 = _mm512_fmadd_ps(w, _mm512_loadu_ps(x + 16), a1);
       }
-      _mm512_storeu_ps(out + (size_t)o * ldo + n, a0);
-      _mm512_storeu_ps(out + (size_t)o * ldo + n + 16, a1);
+      _mm512_storeu_ps(out + (size_t)o * ldo + n, EPI16(a0, o, n, 0xffff));
+      _mm512_storeu_ps(out + (size_t)o * ldo + n + 16, EPI16(a1, o, n + 16, 0xffff));
     }
   }
   for (; n < ns; n += 16) {
@@ -260,15 +291,16 @@ T_AVX512 static void fwd_avx512(int O, int I, const float *W, const float *b, co
         __m512 x = _mm512_maskz_loadu_ps(m, in + (size_t)i * ldi + n);
         for (int k = 0; k < 4; k++) a[k] = _mm512_fmadd_ps(_mm512_set1_ps(W[(size_t)(o + k) * I + i]), x, a[k]);
       }
-      for (int k = 0; k < 4; k++) _mm512_mask_storeu_ps(out + (size_t)(o + k) * ldo + n, m, a[k]);
+      for (int k = 0; k < 4; k++) _mm512_mask_storeu_ps(out + (size_t)(o + k) * ldo + n, m, EPI16(a[k], o + k, n, m));
     }
     for (; o < O; o++) {
       __m512 a = _mm512_set1_ps(b ? b[o] : 0.0f);
       for (int i = 0; i < I; i++)
         a = _mm512_fmadd_ps(_mm512_set1_ps(W[(size_t)o * I + i]), _mm512_maskz_loadu_ps(m, in + (size_t)i * ldi + n), a);
-      _mm512_mask_storeu_ps(out + (size_t)o * ldo + n, m, a);
+      _mm512_mask_storeu_ps(out + (size_t)o * ldo + n, m, EPI16(a, o, n, m));
     }
   }
+#undef EPI16
 }
 
 /* A hidden ReLU layer and a one-output head without storing the hidden
@@ -363,6 +395,129 @@ T_AVX512 static void bwdw_avx512(int O, int I, const float *dout, size_t ldd, co
       db[o] += _mm512_reduce_add_ps(a);
     }
 }
+
+/* ---------------------------------------------------------------- activations on rows
+ * exp in SIMD: the libm call per sample was a sixth of the forward MLPs'
+ * time (the colour sigmoid's three rows, the density's trunc_exp). Range
+ * reduction x = k ln2 + r, |r| <= ln2/2, with ln2 split so that k * LN2_HI
+ * is exact (LN2_HI has 9 significant bits, |k| <= 150); exp(r) by its
+ * Taylor series to r^7 (truncation 0.347^8/8! = 5e-9, under half an ulp);
+ * 2^k applied exactly (AVX-512: scalef; AVX2: two normal powers of two, so
+ * a subnormal result is rounded once, as scalef rounds it). Both levels run
+ * the same operations, so they give the same bits. Within 2 ulp of libm's
+ * expf (test_mlp: simd_activations_match_libm); NaN stays NaN, +inf -> inf,
+ * -inf -> 0. */
+#define EXP_LOG2E 1.44269504088896341f
+#define EXP_LN2_HI 0.693359375f
+#define EXP_LN2_LO -2.12194440e-4f
+#define EXP_LO -104.0f /* exp(-104) = 6.8e-46: rounds to 0 */
+#define EXP_HI 88.8f   /* exp(88.8) overflows to inf */
+
+T_AVX512 static inline __m512 exp_avx512(__m512 x) {
+  __m512 xc = _mm512_min_ps(_mm512_max_ps(x, _mm512_set1_ps(EXP_LO)), _mm512_set1_ps(EXP_HI));
+  __m512 k = _mm512_roundscale_ps(_mm512_mul_ps(xc, _mm512_set1_ps(EXP_LOG2E)), _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC);
+  __m512 r = _mm512_fnmadd_ps(k, _mm512_set1_ps(EXP_LN2_HI), xc);
+  r = _mm512_fnmadd_ps(k, _mm512_set1_ps(EXP_LN2_LO), r);
+  __m512 p = _mm512_set1_ps(1.0f / 5040.0f);
+  p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(1.0f / 720.0f));
+  p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(1.0f / 120.0f));
+  p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(1.0f / 24.0f));
+  p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(1.0f / 6.0f));
+  p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(0.5f));
+  p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(1.0f));
+  p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(1.0f));
+  __m512 y = _mm512_scalef_ps(p, k);
+  return _mm512_mask_mov_ps(y, _mm512_cmp_ps_mask(x, x, _CMP_UNORD_Q), x);
+}
+
+T_AVX2 static inline __m256 exp_avx2(__m256 x) {
+  __m256 xc = _mm256_min_ps(_mm256_max_ps(x, _mm256_set1_ps(EXP_LO)), _mm256_set1_ps(EXP_HI));
+  __m256 k = _mm256_round_ps(_mm256_mul_ps(xc, _mm256_set1_ps(EXP_LOG2E)), _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC);
+  __m256 r = _mm256_fnmadd_ps(k, _mm256_set1_ps(EXP_LN2_HI), xc);
+  r = _mm256_fnmadd_ps(k, _mm256_set1_ps(EXP_LN2_LO), r);
+  __m256 p = _mm256_set1_ps(1.0f / 5040.0f);
+  p = _mm256_fmadd_ps(p, r, _mm256_set1_ps(1.0f / 720.0f));
+  p = _mm256_fmadd_ps(p, r, _mm256_set1_ps(1.0f / 120.0f));
+  p = _mm256_fmadd_ps(p, r, _mm256_set1_ps(1.0f / 24.0f));
+  p = _mm256_fmadd_ps(p, r, _mm256_set1_ps(1.0f / 6.0f));
+  p = _mm256_fmadd_ps(p, r, _mm256_set1_ps(0.5f));
+  p = _mm256_fmadd_ps(p, r, _mm256_set1_ps(1.0f));
+  p = _mm256_fmadd_ps(p, r, _mm256_set1_ps(1.0f));
+  /* k in [-150, 128]: k1 = floor(k/2), k2 = k - k1 in [-75, 65], each 2^ki normal */
+  __m256i ki = _mm256_cvtps_epi32(k), k1 = _mm256_srai_epi32(ki, 1), k2 = _mm256_sub_epi32(ki, k1);
+  const __m256i bias = _mm256_set1_epi32(127);
+  __m256 f1 = _mm256_castsi256_ps(_mm256_slli_epi32(_mm256_add_epi32(k1, bias), 23));
+  __m256 f2 = _mm256_castsi256_ps(_mm256_slli_epi32(_mm256_add_epi32(k2, bias), 23));
+  __m256 y = _mm256_mul_ps(_mm256_mul_ps(p, f1), f2);
+  return _mm256_blendv_ps(y, x, _mm256_cmp_ps(x, x, _CMP_UNORD_Q));
+}
+
+/* sigmoid as st_sigmoidf: exp of -|x| only; the division is IEEE's */
+T_AVX512 static inline __m512 sigmoid_avx512(__m512 x) {
+  __m512 ax = _mm512_abs_ps(x), e = exp_avx512(_mm512_sub_ps(_mm512_setzero_ps(), ax));
+  __m512 num = _mm512_mask_mov_ps(e, _mm512_cmp_ps_mask(x, _mm512_setzero_ps(), _CMP_GE_OQ), _mm512_set1_ps(1.0f));
+  return _mm512_div_ps(num, _mm512_add_ps(_mm512_set1_ps(1.0f), e));
+}
+
+T_AVX2 static inline __m256 sigmoid_avx2(__m256 x) {
+  __m256 ax = _mm256_andnot_ps(_mm256_set1_ps(-0.0f), x), e = exp_avx2(_mm256_sub_ps(_mm256_setzero_ps(), ax));
+  __m256 num = _mm256_blendv_ps(e, _mm256_set1_ps(1.0f), _mm256_cmp_ps(x, _mm256_setzero_ps(), _CMP_GE_OQ));
+  return _mm256_div_ps(num, _mm256_add_ps(_mm256_set1_ps(1.0f), e));
+}
+
+/* exp(clamp(x, +-ST_TRUNC_EXP_MAX)); max(NaN, -15) = -15 as fmaxf gives.
+ * At the bounds the correctly rounded exp(+-15) (libm's values too), so a
+ * saturated density is the same number at every level. */
+#define TRUNC_EXP_AT_MAX 0x1.8f0ccap+21f /* exp(15) = 3269017.37 */
+#define TRUNC_EXP_AT_MIN 0x1.4875cap-22f /* exp(-15) = 3.0590232e-7 */
+T_AVX512 static inline __m512 trunc_exp_avx512(__m512 x) {
+  const __m512 hi = _mm512_set1_ps(ST_TRUNC_EXP_MAX), lo = _mm512_set1_ps(-ST_TRUNC_EXP_MAX);
+  __m512 xc = _mm512_min_ps(_mm512_max_ps(x, lo), hi), y = exp_avx512(xc);
+  y = _mm512_mask_mov_ps(y, _mm512_cmp_ps_mask(xc, hi, _CMP_EQ_OQ), _mm512_set1_ps(TRUNC_EXP_AT_MAX));
+  return _mm512_mask_mov_ps(y, _mm512_cmp_ps_mask(xc, lo, _CMP_EQ_OQ), _mm512_set1_ps(TRUNC_EXP_AT_MIN));
+}
+
+T_AVX2 static inline __m256 trunc_exp_avx2(__m256 x) {
+  const __m256 hi = _mm256_set1_ps(ST_TRUNC_EXP_MAX), lo = _mm256_set1_ps(-ST_TRUNC_EXP_MAX);
+  __m256 xc = _mm256_min_ps(_mm256_max_ps(x, lo), hi), y = exp_avx2(xc);
+  y = _mm256_blendv_ps(y, _mm256_set1_ps(TRUNC_EXP_AT_MAX), _mm256_cmp_ps(xc, hi, _CMP_EQ_OQ));
+  return _mm256_blendv_ps(y, _mm256_set1_ps(TRUNC_EXP_AT_MIN), _mm256_cmp_ps(xc, lo, _CMP_EQ_OQ));
+}
+
+/* d * (|x| > max ? 0 : exp(x)); NaN stays NaN */
+T_AVX512 static inline __m512 trunc_exp_grad_avx512(__m512 x, __m512 d) {
+  __mmask16 out = _mm512_cmp_ps_mask(_mm512_abs_ps(x), _mm512_set1_ps(ST_TRUNC_EXP_MAX), _CMP_GT_OQ);
+  return _mm512_mul_ps(d, _mm512_maskz_mov_ps((__mmask16)~out, exp_avx512(x)));
+}
+
+T_AVX2 static inline __m256 trunc_exp_grad_avx2(__m256 x, __m256 d) {
+  __m256 out = _mm256_cmp_ps(_mm256_andnot_ps(_mm256_set1_ps(-0.0f), x), _mm256_set1_ps(ST_TRUNC_EXP_MAX), _CMP_GT_OQ);
+  return _mm256_mul_ps(d, _mm256_andnot_ps(out, exp_avx2(x)));
+}
+
+enum { ACT_SIGMOID, ACT_TRUNC_EXP, ACT_TRUNC_EXP_GRAD };
+
+T_AVX512 static void act_avx512(int act, const float *x, const float *d, float *y, size_t n) {
+  for (size_t k = 0; k < n; k += 16) {
+    __mmask16 m = avx512_mask(n - k);
+    __m512 v = _mm512_maskz_loadu_ps(m, x + k), r;
+    if (act == ACT_SIGMOID) r = sigmoid_avx512(v);
+    else if (act == ACT_TRUNC_EXP) r = trunc_exp_avx512(v);
+    else r = d ? trunc_exp_grad_avx512(v, _mm512_maskz_loadu_ps(m, d + k)) : _mm512_setzero_ps();
+    _mm512_mask_storeu_ps(y + k, m, r);
+  }
+}
+
+T_AVX2 static void act_avx2(int act, const float *x, const float *d, float *y, size_t n) {
+  for (size_t k = 0; k < n; k += 8) {
+    __m256i m = avx2_tail_mask(n - k > 8 ? 8 : n - k);
+    __m256 v = _mm256_maskload_ps(x + k, m), r;
+    if (act == ACT_SIGMOID) r = sigmoid_avx2(v);
+    else if (act == ACT_TRUNC_EXP) r = trunc_exp_avx2(v);
+    else r = d ? trunc_exp_grad_avx2(v, _mm256_maskload_ps(d + k, m)) : _mm256_setzero_ps();
+    _mm256_maskstore_ps(y + k, m, r);
+  }
+}
 #endif /* ST_X86 */
 
 /* ---------------------------------------------------------------- dispatch */
@@ -372,17 +527,32 @@ st_simd_level st_mlp_effective_level(st_simd_level want) {
   return want < hw ? want : hw;
 }
 
-void st_layer_fwd(st_simd_level level, int O, int I, const float *W, const float *b, const float *in, size_t ldi,
-                  float *out, size_t ldo, size_t ns) {
+static void fwd_dispatch(st_simd_level level, int O, int I, const float *W, const float *b, const float *in,
+                         size_t ldi, float *out, size_t ldo, size_t ns, int epi, const float *act, size_t lda) {
   if (ns == 0) return;
 #ifdef ST_X86
   level = st_mlp_effective_level(level);
-  if (level == ST_SIMD_AVX512) return fwd_avx512(O, I, W, b, in, ldi, out, ldo, ns);
-  if (level == ST_SIMD_AVX2) return fwd_avx2(O, I, W, b, in, ldi, out, ldo, ns);
+  if (level == ST_SIMD_AVX512) return fwd_avx512(O, I, W, b, in, ldi, out, ldo, ns, epi, act, lda);
+  if (level == ST_SIMD_AVX2) return fwd_avx2(O, I, W, b, in, ldi, out, ldo, ns, epi, act, lda);
 #else
   (void)level;
 #endif
-  fwd_scalar(O, I, W, b, in, ldi, out, ldo, ns);
+  fwd_scalar(O, I, W, b, in, ldi, out, ldo, ns, epi, act, lda);
+}
+
+void st_layer_fwd(st_simd_level level, int O, int I, const float *W, const float *b, const float *in, size_t ldi,
+                  float *out, size_t ldo, size_t ns) {
+  fwd_dispatch(level, O, I, W, b, in, ldi, out, ldo, ns, EPI_NONE, NULL, 0);
+}
+
+void st_layer_fwd_relu(st_simd_level level, int O, int I, const float *W, const float *b, const float *in,
+                       size_t ldi, float *out, size_t ldo, size_t ns) {
+  fwd_dispatch(level, O, I, W, b, in, ldi, out, ldo, ns, EPI_RELU, NULL, 0);
+}
+
+void st_layer_fwd_mask(st_simd_level level, int O, int I, const float *W, const float *b, const float *in,
+                       size_t ldi, const float *act, size_t lda, float *out, size_t ldo, size_t ns) {
+  fwd_dispatch(level, O, I, W, b, in, ldi, out, ldo, ns, EPI_MASK, act, lda);
 }
 
 size_t st_layer_fwd_relu_dot(st_simd_level level, int H, int I, const float *W0, const float *b0, const float *w1,
@@ -394,6 +564,35 @@ size_t st_layer_fwd_relu_dot(st_simd_level level, int H, int I, const float *W0,
   (void)level, (void)H, (void)I, (void)W0, (void)b0, (void)w1, (void)b1, (void)in, (void)ldi, (void)out, (void)ns;
 #endif
   return 0;
+}
+
+static void act_dispatch(st_simd_level level, int act, const float *x, const float *d, float *y, size_t n) {
+  if (n == 0) return;
+#ifdef ST_X86
+  level = st_mlp_effective_level(level);
+  if (level == ST_SIMD_AVX512) return act_avx512(act, x, d, y, n);
+  if (level == ST_SIMD_AVX2) return act_avx2(act, x, d, y, n);
+#else
+  (void)level;
+#endif
+  if (act == ACT_SIGMOID)
+    for (size_t k = 0; k < n; k++) y[k] = st_sigmoidf(x[k]);
+  else if (act == ACT_TRUNC_EXP)
+    for (size_t k = 0; k < n; k++) y[k] = st_trunc_expf(x[k]);
+  else
+    for (size_t k = 0; k < n; k++) y[k] = d ? d[k] * st_trunc_exp_gradf(x[k]) : 0.0f;
+}
+
+void st_sigmoid_row(st_simd_level level, const float *x, float *y, size_t n) {
+  act_dispatch(level, ACT_SIGMOID, x, NULL, y, n);
+}
+
+void st_trunc_exp_row(st_simd_level level, const float *x, float *y, size_t n) {
+  act_dispatch(level, ACT_TRUNC_EXP, x, NULL, y, n);
+}
+
+void st_trunc_exp_grad_row(st_simd_level level, const float *x, const float *d, float *y, size_t n) {
+  act_dispatch(level, ACT_TRUNC_EXP_GRAD, x, d, y, n);
 }
 
 void st_layer_bwd_w(st_simd_level level, int O, int I, const float *dout, size_t ldd, const float *in, size_t ldi,

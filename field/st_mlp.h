@@ -34,6 +34,21 @@ void st_layer_bwd_w(st_simd_level level, int O, int I, const float *dout, size_t
  * inputs are read. */
 size_t st_layer_fwd_relu_dot(st_simd_level level, int H, int I, const float *W0, const float *b0, const float *w1,
                              float b1, const float *in, size_t ldi, float *out, size_t ns);
+/* st_layer_fwd, then max(out, 0) on what it stores (NaN and -0 -> +0):
+ * the same bits as st_layer_fwd followed by a ReLU pass over out. */
+void st_layer_fwd_relu(st_simd_level level, int O, int I, const float *W, const float *b, const float *in,
+                       size_t ldi, float *out, size_t ldo, size_t ns);
+/* st_layer_fwd, then out[o][n] = act[o][n] > 0 ? out[o][n] : 0 (the ReLU's
+ * backward: act is the stored activation [O][lda]). */
+void st_layer_fwd_mask(st_simd_level level, int O, int I, const float *W, const float *b, const float *in,
+                       size_t ldi, const float *act, size_t lda, float *out, size_t ldo, size_t ns);
+/* Element-wise on n contiguous floats (y may be x): st_sigmoidf, st_trunc_expf,
+ * and y = d * st_trunc_exp_gradf(x) (d NULL: y = 0).  The scalar level calls
+ * those functions (libm's expf); AVX2 and AVX-512 share one polynomial exp,
+ * within 2 ulp of it and the same bits on both levels. */
+void st_sigmoid_row(st_simd_level level, const float *x, float *y, size_t n);
+void st_trunc_exp_row(st_simd_level level, const float *x, float *y, size_t n);
+void st_trunc_exp_grad_row(st_simd_level level, const float *x, const float *d, float *y, size_t n);
 /* Transposes W[O][I] into Wt[I][O]. */
 void st_transpose(int O, int I, const float *W, float *Wt);
 

@@ -175,6 +175,132 @@ ST_TEST(fused_relu_dot_matches_two_layers) {
           }
 }
 
+/* The ReLU and mask epilogues are the separate passes they replace, bit
+ * for bit, at every level and tail shape; NaN, -0 and 0 in the sums and in
+ * the mask's activations included. */
+ST_TEST(layer_epilogues_match_separate_passes) {
+  st_rng r;
+  st_rng_seed(&r, 5, 11);
+  st_simd_level hw = st_cpu_simd_hw();
+  size_t nrelu0 = 0, nmask0 = 0;
+  for (int lvl = ST_SIMD_SCALAR; lvl <= (int)hw; lvl++)
+    for (int mode = 0; mode < 2; mode++)
+      for (size_t a = 0; a < sizeof Os / sizeof *Os; a++)
+        for (size_t bb = 0; bb < sizeof Is / sizeof *Is; bb++)
+          for (size_t c = 0; c < sizeof Ns / sizeof *Ns; c++) {
+            int O = Os[a], I = Is[bb];
+            size_t ns = Ns[c], ldi = ns + 3, ldo = ns + 5, lda = ns + 1;
+            float *W = malloc(sizeof(float) * O * I), *b = malloc(sizeof(float) * O);
+            float *in = malloc(sizeof(float) * I * ldi), *act = malloc(sizeof(float) * O * lda);
+            float *ref = malloc(sizeof(float) * O * ldo), *got = malloc(sizeof(float) * O * ldo);
+            fill(&r, W, (size_t)O * I, mode);
+            fill(&r, b, O, mode);
+            fill(&r, in, (size_t)I * ldi, mode);
+            fill(&r, act, (size_t)O * lda, 1);
+            for (size_t k = 0; k < (size_t)O * lda; k += 7) act[k] = NAN;
+            if (mode == 1) in[0] = NAN; /* a NaN sum in row-major lane 0 of every output */
+            for (size_t k = 0; k < (size_t)O * ldo; k++) ref[k] = got[k] = 12345.0f;
+            st_layer_fwd((st_simd_level)lvl, O, I, W, b, in, ldi, ref, ldo, ns);
+            for (int o = 0; o < O; o++)
+              for (size_t n = 0; n < ns; n++) {
+                float *v = &ref[(size_t)o * ldo + n];
+                *v = *v > 0.0f ? *v : 0.0f;
+                nrelu0 += *v == 0.0f;
+              }
+            st_layer_fwd_relu((st_simd_level)lvl, O, I, W, b, in, ldi, got, ldo, ns);
+            CHECK_MSG(!memcmp(ref, got, sizeof(float) * O * ldo), "level %d O %d I %d ns %zu mode %d: relu differs",
+                      lvl, O, I, ns, mode);
+            for (size_t k = 0; k < (size_t)O * ldo; k++) ref[k] = got[k] = 12345.0f;
+            st_layer_fwd((st_simd_level)lvl, O, I, W, b, in, ldi, ref, ldo, ns);
+            for (int o = 0; o < O; o++)
+              for (size_t n = 0; n < ns; n++) {
+                float *v = &ref[(size_t)o * ldo + n];
+                *v = act[(size_t)o * lda + n] > 0.0f ? *v : 0.0f;
+                nmask0 += *v == 0.0f;
+              }
+            st_layer_fwd_mask((st_simd_level)lvl, O, I, W, b, in, ldi, act, lda, got, ldo, ns);
+            CHECK_MSG(!memcmp(ref, got, sizeof(float) * O * ldo), "level %d O %d I %d ns %zu mode %d: mask differs",
+                      lvl, O, I, ns, mode);
+            free(W), free(b), free(in), free(act), free(ref), free(got);
+          }
+  /* both epilogues had zeros to make (not a vacuous comparison) */
+  CHECK(nrelu0 > 1000 && nmask0 > 1000);
+}
+
+static double ulp_of(float v) {
+  float a = fabsf(v);
+  return a < FLT_MIN ? (double)FLT_TRUE_MIN : (double)nextafterf(a, INFINITY) - (double)a;
+}
+
+/* The SIMD sigmoid, trunc_exp and trunc_exp gradient against the scalar
+ * level's libm-based ones: within 2 ulp of libm (subnormal outputs within 2
+ * ulp too: the scaling rounds once), NaN where libm gives NaN, and AVX2 and
+ * AVX-512 the same bits. */
+ST_TEST(simd_activations_match_libm) {
+  enum { N = 40000 };
+  static float x[N], d[N], y0[N], y1[N], y2[N];
+  st_rng r;
+  st_rng_seed(&r, 9, 2);
+  size_t n = 0;
+  const float special[] = {0.0f, -0.0f, INFINITY, -INFINITY, NAN, 15.0f, -15.0f, nextafterf(15.0f, 16.0f),
+                           nextafterf(-15.0f, -16.0f), 88.7f, 88.72f, 89.0f, -87.0f, -87.34f, -100.0f, -103.9f,
+                           -104.0f, -105.0f, 1e-30f, -1e-30f, FLT_TRUE_MIN, 1e30f, -1e30f};
+  for (size_t k = 0; k < sizeof special / sizeof *special; k++) x[n++] = special[k];
+  /* a dense sweep over exp's whole float range, and random draws in it */
+  for (; n < N / 2; n++) x[n] = -106.0f + 196.0f * (float)n / (float)(N / 2);
+  for (; n < N; n++) x[n] = -110.0f + 200.0f * st_rng_f32(&r);
+  for (size_t k = 0; k < N; k++) d[k] = k % 5 == 0 ? -0.5f : 1.0f + st_rng_f32(&r);
+  st_simd_level hw = st_cpu_simd_hw();
+  if (hw < ST_SIMD_AVX2) {
+    printf("  no AVX2: the scalar path only\n");
+    return;
+  }
+  for (int act = 0; act < 3; act++) {
+    double worst = 0;
+    for (int lvl = ST_SIMD_SCALAR; lvl <= (int)hw; lvl++) {
+      float *y = lvl == ST_SIMD_SCALAR ? y0 : lvl == ST_SIMD_AVX2 ? y1 : y2;
+      /* an odd length: the masked tail runs */
+      size_t m = N - 3;
+      y[m] = 777.0f;
+      if (act == 0) st_sigmoid_row((st_simd_level)lvl, x, y, m);
+      else if (act == 1) st_trunc_exp_row((st_simd_level)lvl, x, y, m);
+      else st_trunc_exp_grad_row((st_simd_level)lvl, x, d, y, m);
+      CHECK(y[m] == 777.0f);
+      if (lvl == ST_SIMD_SCALAR) continue;
+      for (size_t k = 0; k < m; k++) {
+        if (isnan(y0[k]) || isnan(y[k])) {
+          CHECK_MSG(isnan(y0[k]) && isnan(y[k]), "act %d level %d x %.9g: %.9g vs libm %.9g", act, lvl, x[k], y[k], y0[k]);
+          continue;
+        }
+        if (isinf(y0[k]) || isinf(y[k])) {
+          CHECK_MSG(y0[k] == y[k], "act %d level %d x %.9g: %.9g vs libm %.9g", act, lvl, x[k], y[k], y0[k]);
+          continue;
+        }
+        double e = fabs((double)y[k] - (double)y0[k]) / ulp_of(y0[k]);
+        worst = fmax(worst, e);
+        CHECK_MSG(e <= 2.0, "act %d level %d x %.9g: %.9g vs libm %.9g (%.2f ulp)", act, lvl, x[k], y[k], y0[k], e);
+      }
+    }
+    if (hw >= ST_SIMD_AVX512) CHECK_MSG(!memcmp(y1, y2, sizeof(float) * (N - 3)), "act %d: AVX2 and AVX-512 differ", act);
+    printf("  activation %d: SIMD vs libm max %.2f ulp\n", act, worst);
+  }
+  /* spot values: subnormal sigmoid, the trunc bound, NaN in the gradient */
+  float v[4] = {-100.0f, 20.0f, NAN, 16.0f}, w[4], one[4] = {1, 1, 1, 1};
+  st_sigmoid_row(hw, v, w, 1);
+  CHECK(w[0] > 0.0f && w[0] < FLT_MIN);
+  st_trunc_exp_row(hw, v + 1, w, 2);
+  /* past the bound and NaN (-> the lower bound, as fmaxf): exactly libm's
+   * exp(+-15), so a saturated density is one number at every level */
+  CHECK(w[0] == expf(ST_TRUNC_EXP_MAX) && w[1] == expf(-ST_TRUNC_EXP_MAX));
+  float bounds[2] = {ST_TRUNC_EXP_MAX, -ST_TRUNC_EXP_MAX};
+  st_trunc_exp_row(hw, bounds, w, 2);
+  CHECK(w[0] == expf(ST_TRUNC_EXP_MAX) && w[1] == expf(-ST_TRUNC_EXP_MAX));
+  st_trunc_exp_grad_row(hw, v + 1, one, w, 3);
+  CHECK(w[0] == 0.0f && isnan(w[1]) && w[2] == 0.0f);
+  st_trunc_exp_grad_row(hw, v + 1, NULL, w, 3);
+  CHECK(w[0] == 0.0f && w[1] == 0.0f && w[2] == 0.0f);
+}
+
 ST_TEST(float_kernels_match_double_reference) {
   st_rng r;
   st_rng_seed(&r, 3, 1);
