@@ -105,8 +105,12 @@ foreach(src ${test_srcs})
   target_link_libraries(${tname} PRIVATE ${ST_ALL_LIBS})
   set_target_properties(${tname} PROPERTIES LINKER_LANGUAGE CXX)
   add_test(NAME ${tname} COMMAND ${tname})
+  # OMP_WAIT_POLICY=passive: ctest -j runs several tests, each with a thread
+  # per core; OpenMP's default spin at every barrier then takes the cores from
+  # the other test (two pose-refining trainings side by side on 2 cores: 3.8-5.8 s
+  # against 2.6 s passive).  One process alone, as users run it, keeps the spin.
   set_tests_properties(${tname} PROPERTIES
-    ENVIRONMENT "SEATHRU_BIN=$<TARGET_FILE:seathru>;SEATHRU_TEST_TMP=${CMAKE_BINARY_DIR}/test_tmp;SEATHRU_SOURCE_DIR=${CMAKE_SOURCE_DIR};QT_QPA_PLATFORM=offscreen"
+    ENVIRONMENT "SEATHRU_BIN=$<TARGET_FILE:seathru>;SEATHRU_TEST_TMP=${CMAKE_BINARY_DIR}/test_tmp;SEATHRU_SOURCE_DIR=${CMAKE_SOURCE_DIR};QT_QPA_PLATFORM=offscreen;OMP_WAIT_POLICY=passive"
     TIMEOUT 900)
 endforeach()
 
