@@ -217,6 +217,15 @@ T_AVX512 static inline __attribute__((always_inline)) void fwd_8x32_avx512(int I
                                                                           size_t n, __m512 a[8][2]) {
   for (int k = 0; k < 8; k++) a[k][0] = a[k][1] = _mm512_set1_ps(b ? b[o + k] : 0.0f);
   const float *w0 = W + (size_t)o * I;
+  /* the first block of outputs touches the inputs first: the first layer's
+   * features come from the batch-wide encoding, long out of cache, one
+   * 128-byte piece of each of I rows far apart, which the hardware's stream
+   * prefetch does not follow; fetch the piece two blocks of samples ahead */
+  if (o == 0)
+    for (int i = 0; i < I; i++) {
+      _mm_prefetch((const char *)(in + (size_t)i * ldi + n + 64), _MM_HINT_T0);
+      _mm_prefetch((const char *)(in + (size_t)i * ldi + n + 80), _MM_HINT_T0);
+    }
   for (int i = 0; i < I; i++) {
     const float *x = in + (size_t)i * ldi + n;
     __m512 x0 = _mm512_loadu_ps(x), x1 = _mm512_loadu_ps(x + 16);
@@ -345,6 +354,10 @@ T_AVX512 static void bwdw_avx512(int O, int I, const float *dout, size_t ldd, co
       const float *x0 = in + (size_t)i * ldi;
       for (size_t n = 0; n < ns; n += 16) {
         __mmask16 m = avx512_mask(ns - n);
+        /* the first pass over an input row reads the activations the
+         * forward stored for the whole batch (out of cache by now): 8 lines ahead */
+        if (o == 0)
+          for (int q = 0; q < 4; q++) _mm_prefetch((const char *)(x0 + (size_t)q * ldi + n + 128), _MM_HINT_T0);
         __m512 e[4], xs[4];
         for (int p = 0; p < 4; p++) e[p] = _mm512_maskz_loadu_ps(m, d0 + (size_t)p * ldd + n);
         for (int q = 0; q < 4; q++) xs[q] = _mm512_maskz_loadu_ps(m, x0 + (size_t)q * ldi + n);
@@ -366,6 +379,7 @@ T_AVX512 static void bwdw_avx512(int O, int I, const float *dout, size_t ldd, co
       for (int p = 0; p < 4; p++) dW[(size_t)(o + p) * I + i] += _mm512_reduce_add_ps(a[p]);
     }
   }
+  const int o_rest = o;
   for (; o < O; o++) {
     const float *d0 = dout + (size_t)o * ldd;
     int i = 0;
@@ -374,6 +388,8 @@ T_AVX512 static void bwdw_avx512(int O, int I, const float *dout, size_t ldd, co
       for (int q = 0; q < 4; q++) a[q] = _mm512_setzero_ps();
       for (size_t n = 0; n < ns; n += 16) {
         __mmask16 m = avx512_mask(ns - n);
+        if (o == o_rest && o == 0)
+          for (int q = 0; q < 4; q++) _mm_prefetch((const char *)(in + (size_t)(i + q) * ldi + n + 128), _MM_HINT_T0);
         __m512 e = _mm512_maskz_loadu_ps(m, d0 + n);
         for (int q = 0; q < 4; q++) a[q] = _mm512_fmadd_ps(e, _mm512_maskz_loadu_ps(m, in + (size_t)(i + q) * ldi + n), a[q]);
       }
