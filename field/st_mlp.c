@@ -428,20 +428,17 @@ T_AVX512 static void bwdw_avx512(int O, int I, const float *dout, size_t ldd, co
 #define EXP_LN2_LO -2.12194440e-4f
 #define EXP_LO -104.0f /* exp(-104) = 6.8e-46: rounds to 0 */
 #define EXP_HI 88.8f   /* exp(88.8) overflows to inf */
+/* exp(r) = 1 + r + r^2/2 + ... + r^7/7!, highest power first for Horner's rule */
+static const float exp_taylor[8] = {1.0f / 5040.0f, 1.0f / 720.0f, 1.0f / 120.0f, 1.0f / 24.0f,
+                                    1.0f / 6.0f,    0.5f,           1.0f,           1.0f};
 
 T_AVX512 static inline __m512 exp_avx512(__m512 x) {
   __m512 xc = _mm512_min_ps(_mm512_max_ps(x, _mm512_set1_ps(EXP_LO)), _mm512_set1_ps(EXP_HI));
   __m512 k = _mm512_roundscale_ps(_mm512_mul_ps(xc, _mm512_set1_ps(EXP_LOG2E)), _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC);
   __m512 r = _mm512_fnmadd_ps(k, _mm512_set1_ps(EXP_LN2_HI), xc);
   r = _mm512_fnmadd_ps(k, _mm512_set1_ps(EXP_LN2_LO), r);
-  __m512 p = _mm512_set1_ps(1.0f / 5040.0f);
-  p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(1.0f / 720.0f));
-  p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(1.0f / 120.0f));
-  p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(1.0f / 24.0f));
-  p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(1.0f / 6.0f));
-  p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(0.5f));
-  p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(1.0f));
-  p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(1.0f));
+  __m512 p = _mm512_set1_ps(exp_taylor[0]);
+  for (int j = 1; j < 8; j++) p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(exp_taylor[j]));
   __m512 y = _mm512_scalef_ps(p, k);
   return _mm512_mask_mov_ps(y, _mm512_cmp_ps_mask(x, x, _CMP_UNORD_Q), x);
 }
@@ -451,15 +448,9 @@ T_AVX2 static inline __m256 exp_avx2(__m256 x) {
   __m256 k = _mm256_round_ps(_mm256_mul_ps(xc, _mm256_set1_ps(EXP_LOG2E)), _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC);
   __m256 r = _mm256_fnmadd_ps(k, _mm256_set1_ps(EXP_LN2_HI), xc);
   r = _mm256_fnmadd_ps(k, _mm256_set1_ps(EXP_LN2_LO), r);
-  __m256 p = _mm256_set1_ps(1.0f / 5040.0f);
-  p = _mm256_fmadd_ps(p, r, _mm256_set1_ps(1.0f / 720.0f));
-  p = _mm256_fmadd_ps(p, r, _mm256_set1_ps(1.0f / 120.0f));
-  p = _mm256_fmadd_ps(p, r, _mm256_set1_ps(1.0f / 24.0f));
-  p = _mm256_fmadd_ps(p, r, _mm256_set1_ps(1.0f / 6.0f));
-  p = _mm256_fmadd_ps(p, r, _mm256_set1_ps(0.5f));
-  p = _mm256_fmadd_ps(p, r, _mm256_set1_ps(1.0f));
-  p = _mm256_fmadd_ps(p, r, _mm256_set1_ps(1.0f));
-  /* k in [-150, 128]: k1 = floor(k/2), k2 = k - k1 in [-75, 65], each 2^ki normal */
+  __m256 p = _mm256_set1_ps(exp_taylor[0]);
+  for (int j = 1; j < 8; j++) p = _mm256_fmadd_ps(p, r, _mm256_set1_ps(exp_taylor[j]));
+  /* k in [-150, 128]: k1 = floor(k/2), k2 = k - k1 in [-75, 64], each 2^ki normal */
   __m256i ki = _mm256_cvtps_epi32(k), k1 = _mm256_srai_epi32(ki, 1), k2 = _mm256_sub_epi32(ki, k1);
   const __m256i bias = _mm256_set1_epi32(127);
   __m256 f1 = _mm256_castsi256_ps(_mm256_slli_epi32(_mm256_add_epi32(k1, bias), 23));
