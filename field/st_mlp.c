@@ -84,6 +84,9 @@ T_AVX2 static void fwd_avx2(int O, int I, const float *W, const float *b, const 
       __m256 a[4][2];
       for (int k = 0; k < 4; k++) a[k][0] = a[k][1] = _mm256_set1_ps(b ? b[o + k] : 0.0f);
       const float *w0 = W + (size_t)o * I;
+      /* the first touch of the inputs, two sample blocks ahead (fwd_avx512) */
+      if (o == 0)
+        for (int i = 0; i < I; i++) _mm_prefetch((const char *)(in + (size_t)i * ldi + n + 32), _MM_HINT_T0);
       for (int i = 0; i < I; i++) {
         const float *x = in + (size_t)i * ldi + n;
         __m256 x0 = _mm256_loadu_ps(x), x1 = _mm256_loadu_ps(x + 8);
@@ -148,6 +151,9 @@ T_AVX2 static void bwdw_avx2(int O, int I, const float *dout, size_t ldd, const 
       const float *x0 = in + (size_t)i * ldi;
       for (size_t n = 0; n < ns; n += 8) {
         __m256 e0, e1, xs[4];
+        /* the first pass over an input row, 8 lines ahead (bwdw_avx512) */
+        if (o == 0 && n % 16 == 0)
+          for (int q = 0; q < 4; q++) _mm_prefetch((const char *)(x0 + (size_t)q * ldi + n + 128), _MM_HINT_T0);
         if (n < nv) {
           e0 = _mm256_loadu_ps(d0 + n);
           e1 = _mm256_loadu_ps(d1 + n);
