@@ -385,7 +385,6 @@ T_AVX512 static void bwdw_avx512(int O, int I, const float *dout, size_t ldd, co
       for (int p = 0; p < 4; p++) dW[(size_t)(o + p) * I + i] += _mm512_reduce_add_ps(a[p]);
     }
   }
-  const int o_rest = o;
   for (; o < O; o++) {
     const float *d0 = dout + (size_t)o * ldd;
     int i = 0;
@@ -394,7 +393,9 @@ T_AVX512 static void bwdw_avx512(int O, int I, const float *dout, size_t ldd, co
       for (int q = 0; q < 4; q++) a[q] = _mm512_setzero_ps();
       for (size_t n = 0; n < ns; n += 16) {
         __mmask16 m = avx512_mask(ns - n);
-        if (o == o_rest && o == 0)
+        /* o == 0 here only when the layer has fewer than 4 outputs (the colour
+         * head): its first pass over each row, as in the 4 x 4 blocks */
+        if (o == 0)
           for (int q = 0; q < 4; q++) _mm_prefetch((const char *)(in + (size_t)(i + q) * ldi + n + 128), _MM_HINT_T0);
         __m512 e = _mm512_maskz_loadu_ps(m, d0 + n);
         for (int q = 0; q < 4; q++) a[q] = _mm512_fmadd_ps(e, _mm512_maskz_loadu_ps(m, in + (size_t)(i + q) * ldi + n), a[q]);

@@ -182,7 +182,8 @@ ST_TEST(layer_epilogues_match_separate_passes) {
   st_rng r;
   st_rng_seed(&r, 5, 11);
   st_simd_level hw = st_cpu_simd_hw();
-  size_t nrelu0 = 0, nmask0 = 0;
+  size_t nzero[2] = {0, 0}; /* zeros made by each epilogue */
+  static const char *name[2] = {"relu", "mask"};
   for (int lvl = ST_SIMD_SCALAR; lvl <= (int)hw; lvl++)
     for (int mode = 0; mode < 2; mode++)
       for (size_t a = 0; a < sizeof Os / sizeof *Os; a++)
@@ -199,32 +200,27 @@ ST_TEST(layer_epilogues_match_separate_passes) {
             fill(&r, act, (size_t)O * lda, 1);
             for (size_t k = 0; k < (size_t)O * lda; k += 7) act[k] = NAN;
             if (mode == 1) in[0] = NAN; /* a NaN sum in row-major lane 0 of every output */
-            for (size_t k = 0; k < (size_t)O * ldo; k++) ref[k] = got[k] = 12345.0f;
-            st_layer_fwd((st_simd_level)lvl, O, I, W, b, in, ldi, ref, ldo, ns);
-            for (int o = 0; o < O; o++)
-              for (size_t n = 0; n < ns; n++) {
-                float *v = &ref[(size_t)o * ldo + n];
-                *v = *v > 0.0f ? *v : 0.0f;
-                nrelu0 += *v == 0.0f;
-              }
-            st_layer_fwd_relu((st_simd_level)lvl, O, I, W, b, in, ldi, got, ldo, ns);
-            CHECK_MSG(!memcmp(ref, got, sizeof(float) * O * ldo), "level %d O %d I %d ns %zu mode %d: relu differs",
-                      lvl, O, I, ns, mode);
-            for (size_t k = 0; k < (size_t)O * ldo; k++) ref[k] = got[k] = 12345.0f;
-            st_layer_fwd((st_simd_level)lvl, O, I, W, b, in, ldi, ref, ldo, ns);
-            for (int o = 0; o < O; o++)
-              for (size_t n = 0; n < ns; n++) {
-                float *v = &ref[(size_t)o * ldo + n];
-                *v = act[(size_t)o * lda + n] > 0.0f ? *v : 0.0f;
-                nmask0 += *v == 0.0f;
-              }
-            st_layer_fwd_mask((st_simd_level)lvl, O, I, W, b, in, ldi, act, lda, got, ldo, ns);
-            CHECK_MSG(!memcmp(ref, got, sizeof(float) * O * ldo), "level %d O %d I %d ns %zu mode %d: mask differs",
-                      lvl, O, I, ns, mode);
+            for (int epi = 0; epi < 2; epi++) {
+              for (size_t k = 0; k < (size_t)O * ldo; k++) ref[k] = got[k] = 12345.0f;
+              st_layer_fwd((st_simd_level)lvl, O, I, W, b, in, ldi, ref, ldo, ns);
+              for (int o = 0; o < O; o++)
+                for (size_t n = 0; n < ns; n++) {
+                  float *v = &ref[(size_t)o * ldo + n];
+                  float keep = epi == 0 ? *v : act[(size_t)o * lda + n];
+                  *v = keep > 0.0f ? *v : 0.0f;
+                  nzero[epi] += *v == 0.0f;
+                }
+              if (epi == 0)
+                st_layer_fwd_relu((st_simd_level)lvl, O, I, W, b, in, ldi, got, ldo, ns);
+              else
+                st_layer_fwd_mask((st_simd_level)lvl, O, I, W, b, in, ldi, act, lda, got, ldo, ns);
+              CHECK_MSG(!memcmp(ref, got, sizeof(float) * O * ldo), "level %d O %d I %d ns %zu mode %d: %s differs",
+                        lvl, O, I, ns, mode, name[epi]);
+            }
             free(W), free(b), free(in), free(act), free(ref), free(got);
           }
   /* both epilogues had zeros to make (not a vacuous comparison) */
-  CHECK(nrelu0 > 1000 && nmask0 > 1000);
+  CHECK(nzero[0] > 1000 && nzero[1] > 1000);
 }
 
 static double ulp_of(float v) {
