@@ -77,6 +77,44 @@ static inline double med_seg_dsb(double sb, double p, double L) {
   return exp(-sb * p) * (L * exp(-sb * L) - p * -expm1(-sb * L));
 }
 
+/* e^{-x} and 1 - e^{-x} (x >= 0) from one libm call: expm1 while the
+ * complement is small (exact for tiny x), exp once it is not (1 + expm1
+ * would lose e^{-x}'s relative precision as it underflows). */
+static inline void exp_pair(double x, double *e, double *om) {
+  if (x < 0.5) {
+    double m = expm1(-x);
+    *e = 1.0 + m, *om = -m;
+  } else {
+    double v = exp(-x);
+    *e = v, *om = 1.0 - v;
+  }
+}
+
+/* med_seg and med_seg_dsb along a ray as a running product: E = e^{-sb p}
+ * is carried from piece to piece, so a piece costs one libm call instead of
+ * two (and three for the derivative).  Sets seg = E (1 - e^{-sb L}) and, if
+ * dseg, E (L e^{-sb L} - p (1 - e^{-sb L})), with med_seg's and
+ * med_seg_dsb's cases at L <= 0, L = inf and sb = 0; returns e^{-sb L}, the
+ * factor that advances E past the piece.  The product's rounding grows
+ * with the sample count, ~1e-13 relative at 1000 samples. */
+static inline double med_piece(double sb, double p, double L, double E, double *seg, double *dseg) {
+  if (!(L > 0.0)) {
+    *seg = 0.0;
+    if (dseg) *dseg = 0.0;
+    return 1.0;
+  }
+  if (isinf(L)) {
+    *seg = sb > 0.0 ? E : 0.0;
+    if (dseg) *dseg = sb > 0.0 ? -p * E : 0.0;
+    return sb > 0.0 ? 0.0 : 1.0;
+  }
+  double e, om;
+  exp_pair(sb * L, &e, &om); /* sb == 0: e = 1, om = 0 */
+  *seg = E * om;
+  if (dseg) *dseg = E * (L * e - p * om);
+  return e;
+}
+
 /* tau = sigma delta, with delta == 0 giving 0 even for sigma = inf. */
 static inline double tau_of(double sigma, double delta) { return (delta > 0.0 && sigma > 0.0) ? sigma * delta : 0.0; }
 
@@ -93,9 +131,14 @@ double st_prior_value(double T, double *dP_dT) {
   double s1 = u >= 0.0 ? 1.0 : -1.0, s2 = T >= 0.0 ? 1.0 : -1.0;
   double x1 = log6 - 10.0 * fabs(u), x2 = -10.0 * fabs(T);
   double m = x1 > x2 ? x1 : x2, lo = x1 > x2 ? x2 : x1;
-  double lse = m + log1p(exp(lo - m));
+  double q = exp(lo - m); /* in (0, 1] */
+  double lse = m + log1p(q);
   if (dP_dT) {
-    double p1 = exp(x1 - lse), p2 = exp(x2 - lse);
+    /* the softmax weights e^{x - lse} of x1 and x2 from q alone: the
+     * larger's is 1 / (1 + q), the other's q / (1 + q) (two exp() calls a
+     * sample fewer in the backward) */
+    double ph = 1.0 / (1.0 + q), pl = q * ph;
+    double p1 = x1 > x2 ? ph : pl, p2 = x1 > x2 ? pl : ph;
     /* dx1/dT = 10 sign(1-T), dx2/dT = -10 sign(T) */
     *dP_dT = -10.0 * (p1 * s1 - p2 * s2);
   }
@@ -216,27 +259,32 @@ static void onset_of(const gin *in, size_t r, const rmed *m, ray_onset *o) {
   int dbl = in->dbl;
   int64_t s0 = in->ray_start[r], n = in->ray_start[r + 1] - s0;
   memset(o, 0, sizeof *o);
-  double S = 0.0, prev = 0.0;
+  /* the forward's running products (forward_ray), so that its sums and
+   * these agree to the last bit up to the onset */
+  double S = 0.0, T = 1.0, prev = 0.0, Eb[3] = {1.0, 1.0, 1.0};
   for (int64_t i = 0; i < n; i++) {
     int64_t k = s0 + i;
     double a = ld(in->t0, k, dbl), b = ld(in->t1, k, dbl), sg = ld(in->sigma, k, dbl);
     double tau = tau_of(sg, b - a);
-    double T = exp(-S);
     if (-expm1(-(S + tau)) >= ST_CONTRAST_ONSET) {
       o->found = 1;
       o->T = T, o->p = prev;
       return;
     }
-    double w = T * -expm1(-tau);
+    double en, al;
+    exp_pair(tau, &en, &al);
+    double w = T * al;
     for (int c = 0; c < 3; c++) {
-      double col = ld(in->c[c], k, dbl), e = exp(-m->at[c] * a);
+      double col = ld(in->c[c], k, dbl), e = exp(-m->at[c] * a), seg, dseg;
       o->clean[c] += w * col;
       o->direct[c] += w * e * col;
       o->d_direct_attn[c] += -a * w * e * col;
-      o->bsum[c] += T * med_seg(m->bs[c], prev, b - prev);
-      o->d_bsum_bs[c] += T * med_seg_dsb(m->bs[c], prev, b - prev);
+      Eb[c] *= med_piece(m->bs[c], prev, b - prev, Eb[c], &seg, &dseg);
+      o->bsum[c] += T * seg;
+      o->d_bsum_bs[c] += T * dseg;
     }
     S += tau;
+    T *= en;
     prev = b;
   }
 }
@@ -250,7 +298,10 @@ static void forward_ray(const gin *in, const gout *out, size_t r) {
   rmed m;
   load_med(in, r, &m);
 
-  double S = 0.0; /* log-space transmittance: T_i = e^{-S}, S = sum_{j<i} tau_j */
+  /* S = sum_{j<i} tau_j (the median and the opacity); T_i = e^{-S} and
+   * the medium's e^{-sigma_bs t} as running products (exp_pair, med_piece):
+   * one libm call a sample for T and one a channel for the medium. */
+  double S = 0.0, T = 1.0, Eb[3] = {1.0, 1.0, 1.0};
   double prev = 0.0; /* end of the previous interval; the medium starts at the camera */
   double clean[3] = {0, 0, 0}, direct[3] = {0, 0, 0}, bsum[3] = {0, 0, 0};
   double wsum = 0.0, wt = 0.0, median = 0.0;
@@ -259,15 +310,18 @@ static void forward_ray(const gin *in, const gout *out, size_t r) {
     int64_t k = s0 + i;
     double a = ld(in->t0, k, dbl), b = ld(in->t1, k, dbl), sg = ld(in->sigma, k, dbl);
     double tau = tau_of(sg, b - a);
-    double T = exp(-S);
-    double w = T * -expm1(-tau);
+    double en, al;
+    exp_pair(tau, &en, &al);
+    double w = T * al;
     for (int c = 0; c < 3; c++) {
       double col = ld(in->c[c], k, dbl);
       clean[c] += w * col;
       if (m.on) {
+        double seg;
         direct[c] += w * exp(-m.at[c] * a) * col;
         /* the gap before this interval and the interval itself share T_i */
-        bsum[c] += T * med_seg(m.bs[c], prev, b - prev);
+        Eb[c] *= med_piece(m.bs[c], prev, b - prev, Eb[c], &seg, NULL);
+        bsum[c] += T * seg;
       }
     }
     wsum += w;
@@ -280,11 +334,16 @@ static void forward_ray(const gin *in, const gout *out, size_t r) {
       median = t < a ? a : (t > b ? b : t);
     }
     S += tau;
+    T *= en;
     prev = b;
   }
-  double Tn = exp(-S);
+  double Tn = T;
   if (m.on)
-    for (int c = 0; c < 3; c++) bsum[c] += Tn * med_seg(m.bs[c], prev, m.far - prev);
+    for (int c = 0; c < 3; c++) {
+      double seg;
+      med_piece(m.bs[c], prev, m.far - prev, Eb[c], &seg, NULL);
+      bsum[c] += Tn * seg;
+    }
 
   int64_t nr = (int64_t)in->nrays, ri = (int64_t)r;
   if (out->contrast || in->water_min > 0) {
@@ -388,24 +447,27 @@ static void backward_ray(const gin *in, const double *d_rgb_d, const float *d_rg
     d[c] = d_rgb_d ? d_rgb_d[c * nr + ri] : (d_rgb_f ? (double)d_rgb_f[c * nr + ri] : 0.0);
 
   double *X = scratch, *Y = scratch + n, *Z = scratch + 2 * n;
-  double S = 0.0, prev = 0.0, psum = 0.0;
+  /* the forward's running products (forward_ray) */
+  double T = 1.0, Eb[3] = {1.0, 1.0, 1.0}, prev = 0.0, psum = 0.0;
   double g_cm[3] = {0, 0, 0}, g_bs[3] = {0, 0, 0}, g_at[3] = {0, 0, 0};
   for (int64_t i = 0; i < n; i++) {
     int64_t k = s0 + i;
     double a = ld(in->t0, k, dbl), b = ld(in->t1, k, dbl), sg = ld(in->sigma, k, dbl);
     double tau = tau_of(sg, b - a);
-    double T = exp(-S), Tnext = exp(-(S + tau));
-    double w = T * -expm1(-tau);
+    double en, al;
+    exp_pair(tau, &en, &al);
+    double Tnext = T * en, w = T * al;
     double D = 0.0, M = 0.0;
     for (int c = 0; c < 3; c++) {
       double col = ld(in->c[c], k, dbl);
       double A = 1.0;
       if (m.on) {
+        double G, Gs;
         A = exp(-m.at[c] * a);
-        double G = med_seg(m.bs[c], prev, b - prev);
+        Eb[c] *= med_piece(m.bs[c], prev, b - prev, Eb[c], &G, &Gs);
         M += d[c] * m.cm[c] * G;
         g_cm[c] += T * G;
-        g_bs[c] += T * med_seg_dsb(m.bs[c], prev, b - prev);
+        g_bs[c] += T * Gs;
         g_at[c] -= w * col * a * A;
       }
       D += d[c] * A * col;
@@ -418,18 +480,18 @@ static void backward_ray(const gin *in, const double *d_rgb_d, const float *d_rg
       psum += pscale * st_prior_value(T, &dP);
       Z[i] = dP * T;
     }
-    S += tau;
+    T = Tnext;
     prev = b;
   }
-  double Tn = exp(-S);
+  double Tn = T;
   double R = 0.0;
   if (m.on) {
     for (int c = 0; c < 3; c++) {
-      double L = m.far - prev;
-      double G = med_seg(m.bs[c], prev, L);
+      double G, Gs;
+      med_piece(m.bs[c], prev, m.far - prev, Eb[c], &G, &Gs);
       R += d[c] * m.cm[c] * G;
       g_cm[c] += Tn * G;
-      g_bs[c] += Tn * med_seg_dsb(m.bs[c], prev, L);
+      g_bs[c] += Tn * Gs;
     }
     R *= Tn;
   }
@@ -658,13 +720,14 @@ static inline double dist_u(double t) { return t <= 1.0 ? t : 2.0 - 1.0 / t; }
  * te_i = T_i e^{-tau_i} (= dw_i/dtau_i). */
 static void ray_weights(const gin *in, int64_t a, int64_t n, double *w, double *te) {
   int dbl = in->dbl;
-  double logT = 0.0;
+  double T = 1.0; /* the running product of forward_ray */
   for (int64_t k = 0; k < n; k++) {
     double tau = tau_of(ld(in->sigma, a + k, dbl), ld(in->t1, a + k, dbl) - ld(in->t0, a + k, dbl));
-    double T = exp(logT);
-    te[k] = T * exp(-tau);
-    w[k] = T * -expm1(-tau);
-    logT -= tau;
+    double en, al;
+    exp_pair(tau, &en, &al);
+    te[k] = T * en;
+    w[k] = T * al;
+    T = te[k];
   }
 }
 

@@ -380,6 +380,46 @@ ST_TEST(water_contrast_closed_form) {
   CHECK(isinf(con));
 }
 
+/* The transmittance and the medium run as products of one exp or expm1 a
+ * step (st_render.c, exp_pair): optical depths far below a rounding unit of
+ * 1 must keep their relative precision, as -expm1 gives it.  Ray 0: ten
+ * touching intervals of tau = 1e-12 and colour 1, so clean = opacity =
+ * 1 - e^{-1e-11}; ray 1: no object and sigma_bs 1e-10 .. 1e-8, so the
+ * telescoped backscatter is B (1 - e^{-sigma_bs far}). */
+ST_TEST(tiny_optical_depths_keep_relative_precision) {
+  batch *b = batch_new(2);
+  const double B[3] = {0.2, 0.3, 0.4}, bs[3] = {1e-10, 1e-9, 1e-8}, far = 3.0;
+  int64_t k = 0;
+  for (size_t r = 0; r < 2; r++) {
+    b->rs[r] = k;
+    for (int i = 0; i < 10; i++, k++) {
+      b->t0[k] = 0.5 + 0.1 * i, b->t1[k] = 0.5 + 0.1 * (i + 1);
+      b->sigma[k] = r == 0 ? 1e-11 : 0.0;
+      for (int c = 0; c < 3; c++) b->c[c][k] = 1.0;
+    }
+    b->far[r] = far;
+    for (int c = 0; c < 3; c++) {
+      *medp(b, ST_MED_CMED_R + c, r) = r == 0 ? 0.0 : B[c];
+      *medp(b, ST_MED_BS_R + c, r) = r == 0 ? 0.0 : bs[c];
+      *medp(b, ST_MED_ATTN_R + c, r) = 0.0;
+    }
+  }
+  b->rs[2] = k;
+  b->has_med = b->has_far = 1;
+  outs o;
+  CHECK_OK(render_d(b, &o));
+  const double op = -expm1(-1e-11);
+  CHECK(fabs(o.opacity[0] - op) <= 1e-13 * op);
+  for (int c = 0; c < 3; c++) {
+    CHECK(fabs(o.clean[c * 2] - op) <= 1e-13 * op);
+    double e = B[c] * -expm1(-bs[c] * far);
+    CHECK(fabs(o.bsc[c * 2 + 1] - e) <= 1e-13 * e);
+    CHECK(fabs(o.rgb[c * 2 + 1] - e) <= 1e-13 * e);
+  }
+  CHECK(o.trans[1] == 1.0);
+  free(b);
+}
+
 ST_TEST(open_water_gives_backscatter_at_range) {
   const double B[3] = {0.07, 0.2, 0.39}, bs[3] = {0.95, 0.0, 0.7};
   const double fars[] = {0.5, 3.0, 40.0, INFINITY};
