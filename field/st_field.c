@@ -195,7 +195,7 @@ int st_field_create(st_field **out, const st_field_config *cfg) {
     }
   }
   size_t rows = f->hg.row_offset[f->hg.n_levels];
-  f->touched = xcalloc(f->hg.flag_word[f->hg.n_levels], sizeof(uint64_t));
+  f->touched = xcalloc(rows, 1);
   f->list = xcalloc(rows, sizeof(uint32_t));
   if (!f->touched || !f->list) {
     st_field_free(f);
@@ -744,7 +744,7 @@ int st_field_backward(st_field *f, st_field_ws *ws, size_t n, const float *d_sig
     if (scan && f->list_count[l] != ST_LIST_SCAN) f->list_count[l] = ST_LIST_SCAN;
     size_t dummy = 0;
     st_hashgrid_backward_level_at(f->simd, hg, l, ws->pos, ws->pos + ld, ws->pos + 2 * ld, n, ws->d_enc, ld, f->g[0],
-                                  f->touched + hg->flag_word[l], scan ? NULL : f->list + hg->row_offset[l],
+                                  f->touched, scan ? NULL : f->list + hg->row_offset[l],
                                   scan ? &dummy : &f->list_count[l]);
   }
   return ST_OK;
@@ -895,24 +895,13 @@ static inline int level_scans(const st_field *f, int l) {
   return f->list_count[l] == ST_LIST_SCAN || f->list_count[l] * 8 > rows;
 }
 
-/* Level l's flag words, and one row's bit in them (k: row - row_offset[l]). */
-static inline uint64_t *level_flags(const st_field *f, int l) { return f->touched + f->hg.flag_word[l]; }
-static inline int flag_get(const uint64_t *fl, size_t k) { return (int)(fl[k >> 6] >> (k & 63) & 1u); }
-static inline void flag_clear(uint64_t *fl, size_t k) { fl[k >> 6] &= ~(1ull << (k & 63)); }
-
-/* Visits the touched rows of level l (see level_scans), in row order; BODY
- * may clear the row's own flag. */
+/* Visits the touched rows of level l (see level_scans). */
 #define FOR_TOUCHED_ROWS(f, l, r, BODY)                                            \
   do {                                                                             \
-    size_t lo_ = (f)->hg.row_offset[l];                                            \
+    size_t lo_ = (f)->hg.row_offset[l], hi_ = (f)->hg.row_offset[(l) + 1];         \
     if (level_scans((f), (l))) {                                                   \
-      const uint64_t *fw_ = level_flags((f), (l));                                 \
-      size_t nw_ = (f)->hg.flag_word[(l) + 1] - (f)->hg.flag_word[l];              \
-      for (size_t w_ = 0; w_ < nw_; w_++)                                          \
-        for (uint64_t q_ = fw_[w_]; q_; q_ &= q_ - 1) {                            \
-          size_t r = lo_ + 64 * w_ + (size_t)__builtin_ctzll(q_);                  \
-          BODY                                                                     \
-        }                                                                          \
+      for (size_t r = lo_; r < hi_; r++)                                           \
+        if ((f)->touched[r]) BODY                                                  \
     } else {                                                                       \
       const uint32_t *list_ = (f)->list + lo_;                                     \
       for (size_t k_ = 0; k_ < (f)->list_count[l]; k_++) {                         \
@@ -935,11 +924,9 @@ void st_field_zero_grad(st_field *f) {
   const int F = f->hg.n_features;
 #pragma omp parallel for schedule(dynamic, 1)
   for (int l = 0; l < f->hg.n_levels; l++) {
-    uint64_t *fl = level_flags(f, l);
-    const size_t lo = f->hg.row_offset[l];
     FOR_TOUCHED_ROWS(f, l, r, {
       memset(f->g[0] + r * F, 0, sizeof(float) * F);
-      flag_clear(fl, r - lo);
+      f->touched[r] = 0;
     });
     f->list_count[l] = 0;
   }
@@ -1017,10 +1004,10 @@ static inline void adam_update(float *p, float *m, float *v, float g, float b1, 
  * row keeps its moments and parameters), and every gradient of the range is
  * left 0 (untouched rows' gradients are 0 already).  The scalar reference;
  * the AVX-512 twin below does the same arithmetic 16 floats at a time. */
-static void adam_scan_scalar(int F, size_t lo, size_t from, size_t hi, float *p, float *m, float *v, float *g,
-                             const uint64_t *flags, float scale, float b1, float b2, float lr_t, float eps_t) {
-  for (size_t r = from; r < hi; r++)
-    if (flag_get(flags, r - lo))
+static void adam_scan_scalar(int F, size_t lo, size_t hi, float *p, float *m, float *v, float *g,
+                             const uint8_t *touched, float scale, float b1, float b2, float lr_t, float eps_t) {
+  for (size_t r = lo; r < hi; r++)
+    if (touched[r])
       for (int j = 0; j < F; j++) {
         size_t k = r * (size_t)F + (size_t)j;
         adam_update(p + k, m + k, v + k, g[k] * scale, b1, b2, lr_t, eps_t);
@@ -1030,9 +1017,7 @@ static void adam_scan_scalar(int F, size_t lo, size_t from, size_t hi, float *p,
 
 #if defined(__x86_64__)
 /* 2 features a row: 8 rows = 16 floats a step, the flags of the 8 rows
- * (one byte of the level's flag words: rows lo + 8j .. lo + 8j + 7 are
- * byte j, x86 being little-endian) spread to a 16-lane mask (bits 2i and
- * 2i+1 for row i).  Same operations
+ * spread to a 16-lane mask (bits 2i and 2i+1 for row i).  Same operations
  * in the same order as adam_update, no FMA contraction (separate mul/add
  * intrinsics, fp-contract off), so the result matches the scalar path. */
 #if defined(__GNUC__) && !defined(__clang__)
@@ -1040,7 +1025,7 @@ static void adam_scan_scalar(int F, size_t lo, size_t from, size_t hi, float *p,
 #pragma GCC optimize("fp-contract=off")
 #endif
 __attribute__((target("avx512f,avx512bw,avx512vl"))) static void adam_scan_avx512_f2(
-    size_t lo, size_t hi, float *p, float *m, float *v, float *g, const uint64_t *flags, float scale, float b1,
+    size_t lo, size_t hi, float *p, float *m, float *v, float *g, const uint8_t *touched, float scale, float b1,
     float b2, float lr_t, float eps_t) {
 #if defined(__clang__)
 #pragma clang fp contract(off)
@@ -1050,7 +1035,8 @@ __attribute__((target("avx512f,avx512bw,avx512vl"))) static void adam_scan_avx51
   const __m512 vsc = _mm512_set1_ps(scale), zero = _mm512_setzero_ps();
   size_t r = lo;
   for (; r + 8 <= hi; r += 8) {
-    __mmask16 rows = ((const uint8_t *)flags)[(r - lo) >> 3];
+    __m128i t8 = _mm_loadl_epi64((const __m128i *)(touched + r));
+    __mmask16 rows = (__mmask16)(_mm_test_epi8_mask(t8, t8) & 0xff);
     size_t k = 2 * r;
     if (!rows) continue; /* nothing to move; the gradients are 0 already */
     /* bit i -> bits 2i, 2i+1 */
@@ -1068,7 +1054,7 @@ __attribute__((target("avx512f,avx512bw,avx512vl"))) static void adam_scan_avx51
     _mm512_mask_storeu_ps(p + k, km, _mm512_sub_ps(_mm512_loadu_ps(p + k), step));
     _mm512_storeu_ps(g + k, zero);
   }
-  adam_scan_scalar(2, lo, r, hi, p, m, v, g, flags, scale, b1, b2, lr_t, eps_t);
+  adam_scan_scalar(2, r, hi, p, m, v, g, touched, scale, b1, b2, lr_t, eps_t);
 }
 #if defined(__GNUC__) && !defined(__clang__)
 #pragma GCC pop_options
@@ -1076,14 +1062,14 @@ __attribute__((target("avx512f,avx512bw,avx512vl"))) static void adam_scan_avx51
 #endif
 
 static void adam_scan(st_simd_level simd, int F, size_t lo, size_t hi, float *p, float *m, float *v, float *g,
-                      const uint64_t *flags, float scale, float b1, float b2, float lr_t, float eps_t) {
+                      const uint8_t *touched, float scale, float b1, float b2, float lr_t, float eps_t) {
 #if defined(__x86_64__)
   if (simd >= ST_SIMD_AVX512 && F == 2) {
-    adam_scan_avx512_f2(lo, hi, p, m, v, g, flags, scale, b1, b2, lr_t, eps_t);
+    adam_scan_avx512_f2(lo, hi, p, m, v, g, touched, scale, b1, b2, lr_t, eps_t);
     return;
   }
 #endif
-  adam_scan_scalar(F, lo, lo, hi, p, m, v, g, flags, scale, b1, b2, lr_t, eps_t);
+  adam_scan_scalar(F, lo, hi, p, m, v, g, touched, scale, b1, b2, lr_t, eps_t);
 }
 
 int st_field_adam_step(st_field *f, const st_adam_config *c) {
@@ -1129,9 +1115,8 @@ int st_field_adam_step(st_field *f, const st_adam_config *c) {
     if (level_scans(f, l)) {
       /* most rows touched (the fine levels): a branch-free pass over the
        * level, vectorised, then the flags cleared at once */
-      adam_scan(f->simd, F, lo, hi, f->p[0], f->m[0], f->v[0], f->g[0], level_flags(f, l), scale, b1, b2, lr_t,
-                eps_t);
-      memset(level_flags(f, l), 0, (f->hg.flag_word[l + 1] - f->hg.flag_word[l]) * sizeof(uint64_t));
+      adam_scan(f->simd, F, lo, hi, f->p[0], f->m[0], f->v[0], f->g[0], f->touched, scale, b1, b2, lr_t, eps_t);
+      memset(f->touched + lo, 0, hi - lo);
       f->list_count[l] = 0;
       continue;
     }
@@ -1143,7 +1128,7 @@ int st_field_adam_step(st_field *f, const st_adam_config *c) {
                     eps_t);
         f->g[0][base + j] = 0.0f;
       }
-      flag_clear(level_flags(f, l), r - lo);
+      f->touched[r] = 0;
     });
     f->list_count[l] = 0;
   }

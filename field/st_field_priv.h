@@ -32,9 +32,8 @@ struct st_field {
   size_t count[ST_NGROUPS];
   float *p[ST_NGROUPS], *g[ST_NGROUPS], *m[ST_NGROUPS], *v[ST_NGROUPS];
   uint64_t step; /* Adam steps taken */
-  /* table rows with a gradient since the last step: a bit per row (levels
-   * word-aligned, hg.flag_word) + per-level list */
-  uint64_t *touched;
+  /* table rows with a gradient since the last step: flag per row + per-level list */
+  uint8_t *touched;
   uint32_t *list;
   size_t list_count[ST_HG_MAX_LEVELS]; /* ST_LIST_SCAN: only the flags are valid, scan them */
   /* network shape */

@@ -36,23 +36,8 @@ int st_hashgrid_init(st_hashgrid *g, int L, int F, int log2T, int base, int maxr
     off += g->rows[l];
   }
   g->row_offset[L] = off;
-  size_t w = 0;
-  for (int l = 0; l < L; l++) {
-    g->flag_word[l] = w;
-    w += ((size_t)g->rows[l] + 63) / 64;
-  }
-  g->flag_word[L] = w;
   for (int l = 0; l < ST_HG_MAX_LEVELS; l++) g->level_weight[l] = 1.0f;
   return ST_OK;
-}
-
-int st_hashgrid_flag_test(const st_hashgrid *g, const uint64_t *flags, size_t row) {
-  for (int l = 0; l < g->n_levels; l++)
-    if (row < g->row_offset[l + 1]) {
-      size_t k = row - g->row_offset[l];
-      return (int)(flags[g->flag_word[l] + k / 64] >> (k % 64) & 1u);
-    }
-  return 0;
 }
 
 void st_hashgrid_coarse_to_fine(st_hashgrid *g, double start, double progress) {
@@ -200,11 +185,10 @@ static void encode_scalar(const st_hashgrid *g, const float *table, const float 
 }
 
 void st_hashgrid_backward_level(const st_hashgrid *g, int l, const float *x, const float *y, const float *z, size_t n,
-                                const float *d_enc, size_t ld, float *grad, uint64_t *flags, uint32_t *list,
+                                const float *d_enc, size_t ld, float *grad, uint8_t *touched, uint32_t *list,
                                 size_t *count) {
   const int F = g->n_features;
   const float lw = g->level_weight[l];
-  const uint32_t base = (uint32_t)g->row_offset[l];
   if (lw == 0.0f) return; /* a level that is off takes no gradient and touches no row */
   uint32_t rows[HG_BLOCK][8];
   float ws[HG_BLOCK][8], d[HG_BLOCK][ST_HG_MAX_FEATURES];
@@ -220,7 +204,10 @@ void st_hashgrid_backward_level(const st_hashgrid *g, int l, const float *x, con
       }
       if (!any) continue; /* samples with no gradient (e.g. masked) touch nothing */
       corners_fast(g, l, x[s], y[s], z[s], rows[m], ws[m]);
-      for (int c = 0; c < 8; c++) __builtin_prefetch(grad + (size_t)rows[m][c] * F, 1, 0);
+      for (int c = 0; c < 8; c++) {
+        __builtin_prefetch(grad + (size_t)rows[m][c] * F, 1, 0);
+        __builtin_prefetch(touched + rows[m][c], 1, 0);
+      }
       m++;
     }
     /* scatter in sample order, as the unblocked loop would */
@@ -229,12 +216,10 @@ void st_hashgrid_backward_level(const st_hashgrid *g, int l, const float *x, con
         uint32_t r = rows[k][c];
         float *gr = grad + (size_t)r * F;
         for (int f = 0; f < F; f++) gr[f] += ws[k][c] * d[k][f];
-        uint32_t q = r - base;
-        uint64_t bit = 1ull << (q & 63), *wd = flags + (q >> 6);
         if (!list) {
-          *wd |= bit; /* flag-only mode: branch-free */
-        } else if (!(*wd & bit)) {
-          *wd |= bit;
+          touched[r] = 1; /* flag-only mode: a branch-free store */
+        } else if (!touched[r]) {
+          touched[r] = 1;
           list[cnt++] = r;
         }
       }
@@ -364,11 +349,14 @@ __attribute__((always_inline ST_NO_FP_CONTRACT_ATTR)) static inline void sum_blo
  * st_hashgrid_backward_level does them; returns the new list length. */
 __attribute__((always_inline ST_NO_FP_CONTRACT_ATTR)) static inline size_t scatter_block_f2(
     uint32_t act, const uint32_t (*rows)[HG_BLOCK], const float (*ws)[HG_BLOCK], const float (*dd)[HG_BLOCK],
-    float *grad, uint64_t *flags, uint32_t base, uint32_t *list, size_t cnt) {
+    float *grad, uint8_t *touched, uint32_t *list, size_t cnt) {
   ST_NO_FP_CONTRACT_BODY
   for (uint32_t q = act; q; q &= q - 1) {
     int k = __builtin_ctz(q);
-    for (int c = 0; c < 8; c++) __builtin_prefetch(grad + (size_t)rows[c][k] * 2, 1, 0);
+    for (int c = 0; c < 8; c++) {
+      __builtin_prefetch(grad + (size_t)rows[c][k] * 2, 1, 0);
+      __builtin_prefetch(touched + rows[c][k], 1, 0);
+    }
   }
   for (uint32_t q = act; q; q &= q - 1) {
     int k = __builtin_ctz(q);
@@ -378,12 +366,10 @@ __attribute__((always_inline ST_NO_FP_CONTRACT_ATTR)) static inline size_t scatt
       float *gr = grad + (size_t)r * 2, w = ws[c][k];
       gr[0] += w * e0;
       gr[1] += w * e1;
-      uint32_t b = r - base;
-      uint64_t bit = 1ull << (b & 63), *wd = flags + (b >> 6);
       if (!list) {
-        *wd |= bit;
-      } else if (!(*wd & bit)) {
-        *wd |= bit;
+        touched[r] = 1;
+      } else if (!touched[r]) {
+        touched[r] = 1;
         list[cnt++] = r;
       }
     }
@@ -499,7 +485,7 @@ ST_AVX512_EXACT static void encode_avx512_rows_f2(const st_hashgrid *g, const fl
  * w * d + g fused would round differently. */
 ST_AVX512_EXACT static void backward_avx512_f2(const st_hashgrid *g, int l, const float *x, const float *y,
                                                const float *z, size_t n, const float *d_enc, size_t ld, float *grad,
-                                               uint64_t *flags, uint32_t *list, size_t *count) {
+                                               uint8_t *touched, uint32_t *list, size_t *count) {
   ST_NO_FP_CONTRACT_BODY
   const float lwf = g->level_weight[l];
   if (lwf == 0.0f) return;
@@ -528,7 +514,7 @@ ST_AVX512_EXACT static void backward_avx512_f2(const st_hashgrid *g, int l, cons
       corners16(&L, x + b, y + b, z + b, m, &rows[0][16 * h], &ws[0][16 * h]);
     }
     cnt = scatter_block_f2(act, (const uint32_t(*)[HG_BLOCK])rows, (const float(*)[HG_BLOCK])ws,
-                           (const float(*)[HG_BLOCK])dd, grad, flags, (uint32_t)g->row_offset[l], list, cnt);
+                           (const float(*)[HG_BLOCK])dd, grad, touched, list, cnt);
   }
   *count = cnt;
 }
@@ -615,7 +601,7 @@ ST_AVX2_EXACT static void encode_avx2_rows_f2(const st_hashgrid *g, const float 
 }
 
 ST_AVX2_EXACT static void backward_avx2_f2(const st_hashgrid *g, int l, const float *x, const float *y, const float *z,
-                                           size_t n, const float *d_enc, size_t ld, float *grad, uint64_t *flags,
+                                           size_t n, const float *d_enc, size_t ld, float *grad, uint8_t *touched,
                                            uint32_t *list, size_t *count) {
   ST_NO_FP_CONTRACT_BODY
   const float lwf = g->level_weight[l];
@@ -642,7 +628,7 @@ ST_AVX2_EXACT static void backward_avx2_f2(const st_hashgrid *g, int l, const fl
       corners8(g, l, x + b, y + b, z + b, m, &rows[0][8 * h], &ws[0][8 * h]);
     }
     cnt = scatter_block_f2(act, (const uint32_t(*)[HG_BLOCK])rows, (const float(*)[HG_BLOCK])ws,
-                           (const float(*)[HG_BLOCK])dd, grad, flags, (uint32_t)g->row_offset[l], list, cnt);
+                           (const float(*)[HG_BLOCK])dd, grad, touched, list, cnt);
   }
   *count = cnt;
 }
@@ -650,20 +636,20 @@ ST_AVX2_EXACT static void backward_avx2_f2(const st_hashgrid *g, int l, const fl
 
 void st_hashgrid_backward_level_at(st_simd_level level, const st_hashgrid *g, int l, const float *x, const float *y,
                                    const float *z, size_t n, const float *d_enc, size_t ld, float *grad,
-                                   uint64_t *flags, uint32_t *list, size_t *count) {
+                                   uint8_t *touched, uint32_t *list, size_t *count) {
 #if defined(__x86_64__)
   if (level >= ST_SIMD_AVX512 && st_cpu_simd_hw() >= ST_SIMD_AVX512 && g->n_features == 2) {
-    backward_avx512_f2(g, l, x, y, z, n, d_enc, ld, grad, flags, list, count);
+    backward_avx512_f2(g, l, x, y, z, n, d_enc, ld, grad, touched, list, count);
     return;
   }
   if (level >= ST_SIMD_AVX2 && st_cpu_simd_hw() >= ST_SIMD_AVX2 && g->n_features == 2) {
-    backward_avx2_f2(g, l, x, y, z, n, d_enc, ld, grad, flags, list, count);
+    backward_avx2_f2(g, l, x, y, z, n, d_enc, ld, grad, touched, list, count);
     return;
   }
 #else
   (void)level;
 #endif
-  st_hashgrid_backward_level(g, l, x, y, z, n, d_enc, ld, grad, flags, list, count);
+  st_hashgrid_backward_level(g, l, x, y, z, n, d_enc, ld, grad, touched, list, count);
 }
 
 

@@ -28,11 +28,6 @@ typedef struct {
   int dense[ST_HG_MAX_LEVELS];         /* 1: direct indexing */
   uint32_t rows[ST_HG_MAX_LEVELS];     /* rows in level l */
   size_t row_offset[ST_HG_MAX_LEVELS + 1]; /* first row of level l; [L] = total rows */
-  /* Row flags of the scatter (st_hashgrid_backward_level): one bit a row,
-   * each level's from a 64-bit word boundary (threads on different levels
-   * never share a word); level l's flags are words [flag_word[l],
-   * flag_word[l + 1]), bit k of them row row_offset[l] + k; [L] = total words. */
-  size_t flag_word[ST_HG_MAX_LEVELS + 1];
   /* Coarse-to-fine (st_hashgrid_coarse_to_fine): level l's features are
    * scaled by level_weight[l] in the encoding and its gradients by the same
    * weight; a level at weight 0 is not read or written at all.  1 after
@@ -82,27 +77,21 @@ int st_hashgrid_encode_gather(const st_hashgrid *g, const float *table, const fl
 
 /* Accumulates grad[row][f] += level_weight * w * d_enc (nothing at weight
  * 0) for every sample, for ONE level, in
- * sample order (so the result does not depend on threading).  `flags` is
- * the level's own flag words (all levels' flags + flag_word[level]).  Rows
- * seen for the first time (their bit clear) are flagged and appended to
- * list (global row numbers), whose length *count grows; list has room for
- * the level's rows.  With list NULL rows are only flagged (for levels where
- * most rows get touched anyway and the caller scans the flags).  A bit a
- * row rather than a byte: the flags of a 2^19-row level are 64 KiB, which
- * stay in L2 beside the gradient rows the scatter misses on. */
+ * sample order (so the result does not depend on threading).  Rows seen for
+ * the first time (touched[row] == 0) are marked and appended to list, whose
+ * length *count grows; list has room for the level's rows.  With list NULL
+ * rows are only flagged (for levels where most rows get touched anyway and
+ * the caller scans the flags). */
 void st_hashgrid_backward_level(const st_hashgrid *g, int level, const float *x, const float *y, const float *z,
-                                size_t n, const float *d_enc, size_t ld, float *grad, uint64_t *flags,
+                                size_t n, const float *d_enc, size_t ld, float *grad, uint8_t *touched,
                                 uint32_t *list, size_t *count);
-
-/* Whether table row `row` (of any level) is flagged in all levels' flags. */
-int st_hashgrid_flag_test(const st_hashgrid *g, const uint64_t *flags, size_t row);
 
 /* The same with an explicit SIMD level: with F = 2, ST_SIMD_AVX512 /
  * ST_SIMD_AVX2 compute the corners 16 / 8 samples at a time (2.5x the
  * reference's rate on AMD Zen 5); results bitwise equal to the above. */
 void st_hashgrid_backward_level_at(st_simd_level simd, const st_hashgrid *g, int level, const float *x, const float *y,
                                    const float *z, size_t n, const float *d_enc, size_t ld, float *grad,
-                                   uint64_t *flags, uint32_t *list, size_t *count);
+                                   uint8_t *touched, uint32_t *list, size_t *count);
 
 #ifdef __cplusplus
 }

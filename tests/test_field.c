@@ -903,7 +903,7 @@ ST_TEST(adam_step_sparse_clip_and_nan) {
     }
   CHECK(untouched > n0 / 2 && moved > 100);
   CHECK(st_field_grad_norm(f) == 0);
-  for (size_t k = 0; k < f->hg.flag_word[f->hg.n_levels]; k++) CHECK(f->touched[k] == 0);
+  for (size_t k = 0; k < f->hg.row_offset[f->hg.n_levels]; k++) CHECK(f->touched[k] == 0);
   for (int gr = 0; gr < 4; gr++) {
     free(before[gr]);
     free(grads[gr]);
@@ -1146,7 +1146,7 @@ ST_TEST(adam_scan_simd_matches_scalar) {
       if (run == 0 && it == 2) {
         nrows = f[0]->hg.row_offset[f[0]->hg.n_levels];
         was = malloc(nrows);
-        for (size_t q = 0; q < nrows; q++) was[q] = (uint8_t)st_hashgrid_flag_test(&f[0]->hg, f[0]->touched, q);
+        memcpy(was, f[0]->touched, nrows);
         for (int l = 0; l < f[0]->hg.n_levels; l++) scanned_levels += f[0]->list_count[l] == ST_LIST_SCAN;
       }
       float *p_before = NULL;
@@ -1226,7 +1226,7 @@ ST_TEST(adam_scan_norm_and_nan_guard) {
     /* a touched row of the scanned level carries the bad value */
     size_t lo = f->hg.row_offset[scan_level], hi = f->hg.row_offset[scan_level + 1], row = hi;
     for (size_t q = lo + (hi - lo) / 2; q < hi && row == hi; q++)
-      if (st_hashgrid_flag_test(&f->hg, f->touched, q)) row = q;
+      if (f->touched[q]) row = q;
     CHECK(row < hi);
     if (row >= hi) break;
     f->g[0][row * (size_t)c.n_features + 1] = bad[trial];

@@ -153,15 +153,12 @@ ST_TEST(backward_scatter) {
   for (int k = 0; k < N; k += 7) d[0 * N + k] = d[1 * N + k] = 0.0f; /* zero-gradient samples skip level 0 */
   float *table = malloc(np * sizeof(float)), *grad = calloc(np, sizeof(float));
   double *ref = calloc(np, sizeof(double));
-  const size_t nw = g.flag_word[4];
-  uint64_t *touched = calloc(nw, sizeof(uint64_t));
-  uint8_t *seen = calloc(rows, 1);
+  uint8_t *touched = calloc(rows, 1), *seen = calloc(rows, 1);
   uint32_t *list = calloc(rows, sizeof(uint32_t));
   size_t count[4] = {0};
   for (size_t k = 0; k < np; k++) table[k] = 2.0f * st_rng_f32(&r) - 1.0f;
   for (int l = 0; l < 4; l++)
-    st_hashgrid_backward_level(&g, l, x, y, z, N, d, N, grad, touched + g.flag_word[l], list + g.row_offset[l],
-                               &count[l]);
+    st_hashgrid_backward_level(&g, l, x, y, z, N, d, N, grad, touched, list + g.row_offset[l], &count[l]);
   for (int l = 0; l < 4; l++)
     for (int k = 0; k < N; k++) {
       uint32_t rw[8];
@@ -182,13 +179,7 @@ ST_TEST(backward_scatter) {
   size_t nseen = 0, nlist = 0;
   for (size_t k = 0; k < rows; k++) {
     nseen += seen[k];
-    CHECK(seen[k] == st_hashgrid_flag_test(&g, touched, k));
-  }
-  /* each level's flags start on a word; the bits past its last row stay 0 */
-  for (int l = 0; l < 4; l++) {
-    CHECK(g.flag_word[l + 1] - g.flag_word[l] == (g.rows[l] + 63) / 64);
-    for (size_t k = g.rows[l]; k < 64 * (g.flag_word[l + 1] - g.flag_word[l]); k++)
-      CHECK((touched[g.flag_word[l] + k / 64] >> (k % 64) & 1u) == 0);
+    CHECK(seen[k] == touched[k]);
   }
   for (int l = 0; l < 4; l++) {
     nlist += count[l];
@@ -201,12 +192,11 @@ ST_TEST(backward_scatter) {
   /* flag-only mode (list NULL): same gradients bit for bit, same flags */
   {
     float *grad2 = calloc(np, sizeof(float));
-    uint64_t *t2 = calloc(nw, sizeof(uint64_t));
+    uint8_t *t2 = calloc(rows, 1);
     size_t dummy = 0;
-    for (int l = 0; l < 4; l++)
-      st_hashgrid_backward_level(&g, l, x, y, z, N, d, N, grad2, t2 + g.flag_word[l], NULL, &dummy);
+    for (int l = 0; l < 4; l++) st_hashgrid_backward_level(&g, l, x, y, z, N, d, N, grad2, t2, NULL, &dummy);
     CHECK(!memcmp(grad, grad2, np * sizeof(float)));
-    CHECK(!memcmp(touched, t2, nw * sizeof(uint64_t)));
+    CHECK(!memcmp(touched, t2, rows));
     CHECK(dummy == 0);
     free(grad2);
     free(t2);
@@ -214,7 +204,7 @@ ST_TEST(backward_scatter) {
   /* float central differences of L = sum d . enc with respect to table entries */
   int checked = 0;
   for (size_t k = 0; k < np && checked < 60; k += 13) {
-    if (!st_hashgrid_flag_test(&g, touched, k / 2)) continue;
+    if (!touched[k / 2]) continue;
     float keep = table[k];
     const float h = 1e-2f;
     double lp = 0, lm = 0;
@@ -350,10 +340,10 @@ ST_TEST(coarse_to_fine_levels) {
   CHECK(g.level_weight[3] == 1.0f && g.level_weight[4] == 0.0f);
 
   enum { N = 200 };
-  const size_t np = st_hashgrid_num_params(&g);
+  const size_t np = st_hashgrid_num_params(&g), rows = g.row_offset[16];
   float *table = malloc(np * sizeof(float)), *grad = calloc(np, sizeof(float)), *grad1 = calloc(np, sizeof(float));
   float x[N], y[N], z[N], e1[32 * N], ew[32 * N], d[32 * N];
-  uint64_t *touched = calloc(g.flag_word[16], sizeof(uint64_t));
+  uint8_t *touched = calloc(rows, 1);
   st_rng r;
   st_rng_seed(&r, 5, 2);
   for (size_t k = 0; k < np; k++) table[k] = 2.0f * st_rng_f32(&r) - 1.0f;
@@ -363,9 +353,9 @@ ST_TEST(coarse_to_fine_levels) {
   st_hashgrid_encode(&g, table, x, y, z, 0, N, e1, N);
   for (int l = 0; l < 16; l++) {
     size_t cnt = 0;
-    st_hashgrid_backward_level(&g, l, x, y, z, N, d, N, grad1, touched + g.flag_word[l], NULL, &cnt);
+    st_hashgrid_backward_level(&g, l, x, y, z, N, d, N, grad1, touched, NULL, &cnt);
   }
-  memset(touched, 0, g.flag_word[16] * sizeof(uint64_t));
+  memset(touched, 0, rows);
   st_hashgrid_coarse_to_fine(&g, 4, 0.55);
   for (int lvl = 0; lvl <= (int)st_cpu_simd_hw(); lvl++) {
     for (int k = 0; k < 32 * N; k++) ew[k] = NAN;
@@ -380,13 +370,13 @@ ST_TEST(coarse_to_fine_levels) {
   }
   for (int l = 0; l < 16; l++) {
     size_t cnt = 0;
-    st_hashgrid_backward_level(&g, l, x, y, z, N, d, N, grad, touched + g.flag_word[l], NULL, &cnt);
+    st_hashgrid_backward_level(&g, l, x, y, z, N, d, N, grad, touched, NULL, &cnt);
   }
   double worst = 0;
   size_t touched_off = 0;
   for (int l = 0; l < 16; l++)
     for (size_t row = g.row_offset[l]; row < g.row_offset[l + 1]; row++) {
-      if (l > 10) touched_off += (size_t)st_hashgrid_flag_test(&g, touched, row);
+      if (l > 10) touched_off += touched[row];
       for (int f = 0; f < 2; f++)
         worst = fmax(worst, fabs(grad[row * 2 + f] - (double)g.level_weight[l] * grad1[row * 2 + f]));
     }
@@ -410,8 +400,7 @@ ST_TEST(simd_backward_matches_scalar) {
   const size_t np = st_hashgrid_num_params(&g), rows = g.row_offset[16];
   float *x = malloc(sizeof(float) * N * 3), *y = x + N, *z = y + N, *d = malloc(sizeof(float) * N * 32);
   float *g1 = calloc(np, sizeof(float)), *g2 = calloc(np, sizeof(float));
-  const size_t nw = g.flag_word[16];
-  uint64_t *t1 = calloc(nw, sizeof(uint64_t)), *t2 = calloc(nw, sizeof(uint64_t));
+  uint8_t *t1 = calloc(rows, 1), *t2 = calloc(rows, 1);
   uint32_t *l1 = malloc(sizeof(uint32_t) * rows), *l2 = malloc(sizeof(uint32_t) * rows);
   st_rng r;
   st_rng_seed(&r, 11, 3);
@@ -425,19 +414,18 @@ ST_TEST(simd_backward_matches_scalar) {
     for (int q = 0; q < 4; q++)
       for (int mode = 0; mode < 2; mode++) {
         memset(g1, 0, np * sizeof(float)), memset(g2, 0, np * sizeof(float));
-        memset(t1, 0, nw * sizeof(uint64_t)), memset(t2, 0, nw * sizeof(uint64_t));
+        memset(t1, 0, rows), memset(t2, 0, rows);
         size_t diff = 0, tdiff = 0, ldiff = 0;
         for (int l = 0; l < 16; l++) {
           size_t c1 = 0, c2 = 0;
           uint32_t *a1 = mode ? l1 + g.row_offset[l] : NULL, *a2 = mode ? l2 + g.row_offset[l] : NULL;
-          st_hashgrid_backward_level(&g, l, x, y, z, ns[q], d, N, g1, t1 + g.flag_word[l], a1, &c1);
-          st_hashgrid_backward_level_at((st_simd_level)lvl, &g, l, x, y, z, ns[q], d, N, g2, t2 + g.flag_word[l], a2,
-                                        &c2);
+          st_hashgrid_backward_level(&g, l, x, y, z, ns[q], d, N, g1, t1, a1, &c1);
+          st_hashgrid_backward_level_at((st_simd_level)lvl, &g, l, x, y, z, ns[q], d, N, g2, t2, a2, &c2);
           ldiff += c1 != c2;
           if (mode && c1 == c2) ldiff += memcmp(a1, a2, c1 * sizeof(uint32_t)) != 0;
         }
         diff = memcmp(g1, g2, np * sizeof(float)) != 0;
-        tdiff = memcmp(t1, t2, nw * sizeof(uint64_t)) != 0;
+        tdiff = memcmp(t1, t2, rows) != 0;
         CHECK_MSG(!diff && !tdiff && !ldiff, "%s, n %zu, %s mode: gradients %s, flags %s, lists %s",
                   st_simd_name((st_simd_level)lvl), ns[q], mode ? "list" : "flag", diff ? "differ" : "equal",
                   tdiff ? "differ" : "equal", ldiff ? "differ" : "equal");
@@ -460,7 +448,7 @@ ST_TEST(simd_backward_matches_scalar) {
       double t0 = now_s();
       for (int l = 0; l < 16; l++) {
         size_t c = 0;
-        st_hashgrid_backward_level_at((st_simd_level)lvl, &g, l, x, y, z, N, d, N, g2, t2 + g.flag_word[l], NULL, &c);
+        st_hashgrid_backward_level_at((st_simd_level)lvl, &g, l, x, y, z, N, d, N, g2, t2, NULL, &c);
       }
       best = fmin(best, now_s() - t0);
     }
