@@ -60,23 +60,6 @@ static inline void st(void *p, int64_t i, double v, int dbl) {
 /* ------------------------------------------------------------------ */
 /* closed-form medium pieces                                           */
 
-/* e^{-sb p} - e^{-sb (p+L)} written as e^{-sb p} (-expm1(-sb L)): exact for
- * tiny L, and for L = +inf it is e^{-sb p} without ever forming inf * 0.
- * sb == 0 means no medium at all: the piece is 0 even for L = inf. */
-static inline double med_seg(double sb, double p, double L) {
-  if (!(sb > 0.0) || !(L > 0.0)) return 0.0;
-  return exp(-sb * p) * -expm1(-sb * L);
-}
-
-/* d/d sb of med_seg: e^{-sb p} (L e^{-sb L} - p (1 - e^{-sb L})).  With
- * L = inf the first term vanishes for sb > 0; at sb == 0 the value jumps from
- * 0 to e^0 (no finite derivative), we return 0 there. */
-static inline double med_seg_dsb(double sb, double p, double L) {
-  if (!(L > 0.0)) return 0.0;
-  if (isinf(L)) return sb > 0.0 ? -p * exp(-sb * p) : 0.0;
-  return exp(-sb * p) * (L * exp(-sb * L) - p * -expm1(-sb * L));
-}
-
 /* e^{-x} and 1 - e^{-x} (x >= 0) from one libm call: expm1 while the
  * complement is small (exact for tiny x), exp once it is not (1 + expm1
  * would lose e^{-x}'s relative precision as it underflows). */
@@ -90,13 +73,17 @@ static inline void exp_pair(double x, double *e, double *om) {
   }
 }
 
-/* med_seg and med_seg_dsb along a ray as a running product: E = e^{-sb p}
- * is carried from piece to piece, so a piece costs one libm call instead of
- * two (and three for the derivative).  Sets seg = E (1 - e^{-sb L}) and, if
- * dseg, E (L e^{-sb L} - p (1 - e^{-sb L})), with med_seg's and
- * med_seg_dsb's cases at L <= 0, L = inf and sb = 0; returns e^{-sb L}, the
- * factor that advances E past the piece.  The product's rounding grows
- * with the sample count, ~1e-13 relative at 1000 samples. */
+/* The medium piece from p to p + L, e^{-sb p} - e^{-sb (p+L)}, written as
+ * seg = E (1 - e^{-sb L}) with E = e^{-sb p} carried along the ray as a
+ * running product, so a piece costs one libm call (exp_pair) and is exact
+ * for tiny L; and, if dseg, its derivative by sb,
+ * E (L e^{-sb L} - p (1 - e^{-sb L})).  L <= 0: 0.  L = +inf: seg = E
+ * without ever forming inf * 0, dseg = -p E (the first term vanishes).
+ * sb == 0 means no medium at all: the piece is 0 even for L = inf, and with
+ * L = inf its derivative 0 too (the value jumps from 0 to E there: no finite
+ * derivative).  Returns e^{-sb L}, the factor that advances E past the
+ * piece.  The product's rounding grows with the sample count, ~1e-13
+ * relative at 1000 samples. */
 static inline double med_piece(double sb, double p, double L, double E, double *seg, double *dseg) {
   if (!(L > 0.0)) {
     *seg = 0.0;
@@ -251,6 +238,7 @@ static inline void load_med(const gin *in, size_t r, rmed *m) {
 typedef struct {
   int found;
   double T, p;
+  double E[3]; /* e^{-sigma_bs p} per channel, the forward's running product */
   double direct[3], clean[3], bsum[3];
   double d_direct_attn[3], d_bsum_bs[3];
 } ray_onset;
@@ -269,6 +257,7 @@ static void onset_of(const gin *in, size_t r, const rmed *m, ray_onset *o) {
     if (-expm1(-(S + tau)) >= ST_CONTRAST_ONSET) {
       o->found = 1;
       o->T = T, o->p = prev;
+      for (int c = 0; c < 3; c++) o->E[c] = Eb[c];
       return;
     }
     double en, al;
@@ -359,7 +348,9 @@ static void forward_ray(const gin *in, const gout *out, size_t r) {
       for (int c = 0; c < 3; c++) {
         double rgb = direct[c] + m.cm[c] * bsum[c];
         double full = (direct[c] - on.direct[c]) + m.cm[c] * (bsum[c] - on.bsum[c]);
-        water[c] = on.T * med_seg(m.bs[c], on.p, m.far - on.p);
+        double seg;
+        med_piece(m.bs[c], on.p, m.far - on.p, on.E[c], &seg, NULL);
+        water[c] = on.T * seg;
         double d = fabs(full - m.cm[c] * water[c]) / (fabs(rgb) + 0.01);
         if (d > con) con = d;
       }
@@ -660,7 +651,8 @@ static double water_ray(const gin *in, size_t r, const void *target, double kapp
   if (!on.found || !m.on) return 0.0;
   double loss = 0.0;
   for (int c = 0; c < 3; c++) {
-    double seg = med_seg(m.bs[c], on.p, m.far - on.p), dseg = med_seg_dsb(m.bs[c], on.p, m.far - on.p);
+    double seg, dseg;
+    med_piece(m.bs[c], on.p, m.far - on.p, on.E[c], &seg, &dseg);
     double Cw = on.direct[c] + m.cm[c] * (on.bsum[c] + on.T * seg);
     double y = ld(target, c * nr + ri, dbl);
     /* relative error (RawNeRF's scale, differentiated through: C_w >= 0),
